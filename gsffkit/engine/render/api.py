@@ -1,0 +1,131 @@
+"""The renderer's one public function and its typed records. Every backend implements the
+same math, spelled out here so that they agree to float tolerance.
+
+Projection (per Gaussian i; world_to_cam W = se3_exp(pose_delta) @ camera.world_to_cam):
+    p = W[:3,:3] @ mean + W[:3,3];  x, y, z = p
+    culled if z < near or z > far
+    u = fx * x / z + cx,  v = fy * y / z + cy            (pixel centres at integer + 0.5)
+    s = exp(log_scale)                                      (isotropic, world units)
+    J = [[fx/z, 0, -fx*tx/z], [0, fy/z, -fy*ty/z]] with tx = clamp(x/z, -lim_xn, lim_xp),
+        ty likewise; lim_xp = (W_img - cx)/fx + 0.3*(0.5*W_img/fx),
+        lim_xn = cx/fx + 0.3*(0.5*W_img/fx)  (same for y with H_img, cy, fy; gsplat's clamp)
+    cov2d = s^2 * J @ J^T + eps2d * I                       (eps2d = 0.3, gsplat's low-pass)
+    conic = inverse(cov2d) = [[a, b], [b, c]]
+    radius = ceil(sigma_extent * sqrt(lambda_max(cov2d)))  (pixels; culled if the square
+             [u-radius, u+radius] x [v-radius, v+radius] misses the image)
+Compositing (per pixel centre q = (px + 0.5, py + 0.5), Gaussians sorted by z ascending,
+ties by index; tiles of tile_size^2 pixels are only an acceleration structure, the result
+does not depend on them):
+    d = q - (u, v);  m = a*dx^2 + 2*b*dx*dy + c*dy^2
+    skip if m > sigma_extent^2                             (3-sigma ellipse cut-off)
+    alpha = min(alpha_max, sigmoid(opacity_logit) * exp(-0.5 * m));  skip if alpha < alpha_min
+    if T * (1 - alpha) < t_min: stop this pixel (this Gaussian not blended)
+    C += colour * alpha * T;  D += z * alpha * T;  F += f * alpha * T;  T *= (1 - alpha)
+    rgb = C + T * background; depth = D (not normalised, MonoGS); alpha = 1 - T
+Per-Gaussian outputs:
+    visible[i]: blended at >= 1 pixel with transmittance T (before it) > 0.5 (GSFF's rule)
+    touched[i]: number of pixels where it was blended
+    radii[i]:   the radius above (0 if culled)
+Features: blended with the same weights but with geometry (means, scales, opacities, pose)
+detached, so their gradient reaches only ``features``. With ``render_features=False`` no
+feature work is done at all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+
+Backend = Literal["auto", "torch", "cpu", "gsplat"]
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Rasterization constants; defaults follow the 3DGS/gsplat rasterizers."""
+
+    backend: Backend = "auto"
+    """auto: gsplat on CUDA, cpu (compiled) on CPU, torch otherwise."""
+    tile_size: int = 16
+    """Tile edge in pixels (3DGS/gsplat: 16)."""
+    near: float = 0.01
+    """Near plane in metres (gsplat near_plane 0.01)."""
+    far: float = 100.0
+    """Far plane in metres."""
+    eps2d: float = 0.3
+    """Screen-space dilation added to the 2D covariance (gsplat eps2d 0.3)."""
+    sigma_extent: float = 3.0
+    """Cut-off radius in standard deviations (3DGS: 3 sigma)."""
+    alpha_min: float = 1.0 / 255.0
+    """Contributions below this alpha are skipped (3DGS)."""
+    alpha_max: float = 0.99
+    """Alpha clamp (3DGS)."""
+    t_min: float = 1e-4
+    """Stop compositing a pixel once transmittance would fall below this (3DGS)."""
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """RGB added with the final transmittance."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole camera with a world_to_cam pose ([4, 4] tensor; its device/dtype are used)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    world_to_cam: torch.Tensor
+
+    @classmethod
+    def from_intrinsics(cls, intrinsics, world_to_cam: torch.Tensor) -> "Camera":
+        return cls(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy,
+                   intrinsics.width, intrinsics.height, world_to_cam)
+
+
+@dataclass
+class RenderOutput:
+    """What every backend returns. Images are [H, W, C] (channels last)."""
+
+    rgb: torch.Tensor  # [H, W, 3], differentiable
+    depth: torch.Tensor  # [H, W] sum of z * alpha * T, differentiable
+    alpha: torch.Tensor  # [H, W] accumulated opacity 1 - T, differentiable
+    features: torch.Tensor | None  # [H, W, F] when render_features, grads reach features only
+    visible: torch.Tensor  # [N] bool, T before the Gaussian > 0.5 at some pixel (no grad)
+    touched: torch.Tensor  # [N] int32, pixels where the Gaussian was blended (no grad)
+    radii: torch.Tensor  # [N] int32 screen radius in pixels, 0 if culled (no grad)
+    stats: dict = field(default_factory=dict)  # backend name, pairs evaluated, timings
+
+
+def render(
+    means: torch.Tensor,
+    log_scales: torch.Tensor,
+    opacity_logits: torch.Tensor,
+    colors: torch.Tensor,
+    camera: Camera,
+    *,
+    features: torch.Tensor | None = None,
+    pose_delta: torch.Tensor | None = None,
+    render_features: bool = False,
+    settings: RenderSettings = RenderSettings(),
+) -> RenderOutput:
+    """Render isotropic Gaussians.
+
+    Args:
+        means: [N, 3] world positions.
+        log_scales: [N] (or [N, 1]) log standard deviation in world units.
+        opacity_logits: [N] (or [N, 1]) pre-sigmoid opacity.
+        colors: [N, 3] RGB (already activated; the map stores RGB directly).
+        camera: intrinsics, size and world_to_cam.
+        features: [N, F] semantic features, required when ``render_features``.
+        pose_delta: [6] twist [rho, theta] applied on the left of world_to_cam in torch,
+            so the pose gets gradients on every backend.
+        render_features: produce ``features`` output (and its backward).
+        settings: rasterization constants and the backend.
+    """
+    from gsffkit.engine.render.backends import dispatch
+
+    return dispatch(means, log_scales, opacity_logits, colors, camera, features=features,
+                    pose_delta=pose_delta, render_features=render_features, settings=settings)
