@@ -1,0 +1,47 @@
+"""`gsffkit info` (what the workspace holds) and `gsffkit check` (verify a store)."""
+
+from __future__ import annotations
+
+import click
+
+from gsffkit.cli._common import CliContext, pass_ctx, progress
+
+
+@click.command()
+@pass_ctx
+def info(ctx: CliContext):
+    """List sequences (and runs) in the workspace and what they hold."""
+    from gsffkit import pipeline
+
+    seqs = pipeline.list_sequences(ctx.ws())
+    if not seqs:
+        click.echo(f"no sequences in {ctx.workspace}; try: gsffkit ingest synthetic/room")
+        return
+    for s in seqs:
+        m = s.manifest.get("info", s.manifest)
+        intr = m.get("intrinsics", {})
+        flags = [k for k, v in (("pose", m.get("has_pose")), ("labels", m.get("has_labels"))) if v]
+        extra = f", {m.get('num_classes')} classes" if m.get("has_labels") else ""
+        bad = f", {m.get('num_invalid_poses')} invalid poses" if m.get("num_invalid_poses") else ""
+        dropped = f", {len(m.get('dropped', []))} dropped" if m.get("dropped") else ""
+        click.echo(f"{s.sequence.key}: {m.get('num_frames')} frames {intr.get('width')}x{intr.get('height')} "
+                   f"[{'+'.join(['rgbd', *flags])}{extra}{bad}{dropped}] {s.size_bytes / 1e6:.1f} MB")
+        for r in ctx.ws().runs(s.sequence):
+            click.echo(f"    run {r.run_id}")
+
+
+@click.command()
+@click.argument("sequence", required=False)
+@pass_ctx
+def check(ctx: CliContext, sequence: str | None):
+    """Re-read a sequence store and verify every message decodes and counts match the manifest."""
+    from gsffkit import pipeline
+
+    with progress("check", ctx.quiet) as cb:
+        ref, result = pipeline.check(sequence, workspace=ctx.ws(), progress=cb)
+    if result.ok:
+        click.echo(f"{ref.key}: ok, {result.frames} frames")
+        return
+    for problem in result.problems:
+        click.echo(f"{ref.key}: {problem}", err=True)
+    raise click.exceptions.Exit(2)

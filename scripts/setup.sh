@@ -1,0 +1,22 @@
+#!/usr/bin/env bash
+# Create ./.venv with gsffkit and its test tools on a fresh Debian/Ubuntu x86_64 machine.
+# torch goes in first (the local CPU wheel, 2.13.0) so pip never pulls a multi-GB CUDA build.
+# GPU users: install your own CUDA torch into .venv first (it is kept), or set
+#   GSFFKIT_TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu126"
+# and add the gsplat extra: GSFFKIT_EXTRAS="dev,gpu".
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+  # open3d's wheels link libusb-1.0 (dependencies.md section 1).
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  $SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 \
+    || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libusb-1.0-0; }
+fi
+
+[ -x .venv/bin/python ] || python3 -m venv .venv
+if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
+  # shellcheck disable=SC2086
+  .venv/bin/pip install -q ${GSFFKIT_TORCH:-torch==2.13.0}
+fi
+.venv/bin/pip install -q -e ".[${GSFFKIT_EXTRAS:-dev}]"
