@@ -40,45 +40,53 @@ def project(means: torch.Tensor, log_scales: torch.Tensor, camera: Camera,
     """
     W = camera.world_to_cam
     p = means @ W[:3, :3].transpose(0, 1) + W[:3, 3]
-    x, y, z = p.unbind(-1)
-    in_depth = (z >= settings.near) & (z <= settings.far)
-    # Gaussians outside [near, far] are culled; give them a harmless depth so that nothing
-    # below divides by zero or produces NaN that could leak into gradients through `where`.
-    z_safe = torch.where(in_depth, z, torch.ones_like(z))
-    inv_z = 1.0 / z_safe
     fx, fy, cx, cy = camera.fx, camera.fy, camera.cx, camera.cy
-    xn, yn = x * inv_z, y * inv_z
-    u = fx * xn + cx
-    v = fy * yn + cy
-
-    # gsplat's clamp of the normalised coordinates used in the Jacobian (not in u, v).
     w_img, h_img = float(camera.width), float(camera.height)
+
+    # Pass 1, no grad: which Gaussians survive culling, and their radius.
+    with torch.no_grad():
+        x, y, z = p.unbind(-1)
+        a, b, c = _cov2d(x, y, z, log_scales, fx, fy, cx, cy, w_img, h_img, settings.eps2d)
+        half_diff = 0.5 * (a - c)
+        lam_max = 0.5 * (a + c) + torch.sqrt(half_diff * half_diff + b * b)
+        r = torch.ceil(settings.sigma_extent * torch.sqrt(lam_max))
+        u = fx * x / z + cx
+        v = fy * y / z + cy
+        det = a * c - b * b
+        finite = (torch.isfinite(det) & (det > 0) & torch.isfinite(r)
+                  & torch.isfinite(u) & torch.isfinite(v))
+        in_depth = (z >= settings.near) & (z <= settings.far)
+        r = torch.where(finite, r, torch.zeros_like(r)).clamp(max=RADIUS_CAP)
+        on_screen = (u + r > 0) & (u - r < w_img) & (v + r > 0) & (v - r < h_img)
+        keep = in_depth & finite & on_screen
+        radius = torch.where(keep, r, torch.zeros_like(r)).to(torch.int64)
+
+    # Pass 2, differentiable: culled Gaussians get harmless stand-in values through `where`,
+    # so that nothing overflows or divides by zero and their gradients are exactly zero.
+    x, y, z = p.unbind(-1)
+    xs = torch.where(keep, x, torch.zeros_like(x))
+    ys = torch.where(keep, y, torch.zeros_like(y))
+    zs = torch.where(keep, z, torch.ones_like(z))
+    ls = torch.where(keep, log_scales, torch.zeros_like(log_scales))
+    a, b, c = _cov2d(xs, ys, zs, ls, fx, fy, cx, cy, w_img, h_img, settings.eps2d)
+    det = a * c - b * b
+    conic = torch.stack([c / det, -b / det, a / det], dim=-1)
+    u = fx * xs / zs + cx
+    v = fy * ys / zs + cy
+    return Projection(z=z, uv=torch.stack([u, v], dim=-1), conic=conic, radius=radius, keep=keep)
+
+
+def _cov2d(x, y, z, log_scales, fx, fy, cx, cy, w_img, h_img, eps2d):
+    """Entries (a, b, c) of cov2d = s^2 J J^T + eps2d I, J with gsplat's clamp."""
     lim_xp = (w_img - cx) / fx + 0.3 * (0.5 * w_img / fx)
     lim_xn = cx / fx + 0.3 * (0.5 * w_img / fx)
     lim_yp = (h_img - cy) / fy + 0.3 * (0.5 * h_img / fy)
     lim_yn = cy / fy + 0.3 * (0.5 * h_img / fy)
-    tx = xn.clamp(-lim_xn, lim_xp)
-    ty = yn.clamp(-lim_yn, lim_yp)
-
-    # cov2d = s^2 J J^T + eps2d I with J = [[fx/z, 0, -fx tx/z], [0, fy/z, -fy ty/z]].
-    s2 = torch.exp(2.0 * log_scales)
-    k = s2 * inv_z * inv_z
-    cov_a = k * (fx * fx) * (1.0 + tx * tx) + settings.eps2d
-    cov_b = k * (fx * fy) * (tx * ty)
-    cov_c = k * (fy * fy) * (1.0 + ty * ty) + settings.eps2d
-    det = cov_a * cov_c - cov_b * cov_b
-    finite = torch.isfinite(det) & (det > 0)
-    det_safe = torch.where(finite, det, torch.ones_like(det))
-    conic = torch.stack([cov_c / det_safe, -cov_b / det_safe, cov_a / det_safe], dim=-1)
-
-    with torch.no_grad():
-        half_diff = 0.5 * (cov_a - cov_c)
-        lam_max = 0.5 * (cov_a + cov_c) + torch.sqrt(half_diff * half_diff + cov_b * cov_b)
-        r = torch.ceil(settings.sigma_extent * torch.sqrt(lam_max))
-        finite = finite & torch.isfinite(r) & torch.isfinite(u) & torch.isfinite(v)
-        r = torch.where(finite, r, torch.zeros_like(r)).clamp(max=RADIUS_CAP)
-        on_screen = ((u + r > 0) & (u - r < w_img) & (v + r > 0) & (v - r < h_img))
-        keep = in_depth & finite & on_screen
-        radius = torch.where(keep, r, torch.zeros_like(r)).to(torch.int64)
-
-    return Projection(z=z, uv=torch.stack([u, v], dim=-1), conic=conic, radius=radius, keep=keep)
+    inv_z = 1.0 / z
+    tx = (x * inv_z).clamp(-lim_xn, lim_xp)
+    ty = (y * inv_z).clamp(-lim_yn, lim_yp)
+    k = torch.exp(2.0 * log_scales) * inv_z * inv_z
+    a = k * (fx * fx) * (1.0 + tx * tx) + eps2d
+    b = k * (fx * fy) * (tx * ty)
+    c = k * (fy * fy) * (1.0 + ty * ty) + eps2d
+    return a, b, c

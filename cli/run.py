@@ -1,0 +1,53 @@
+"""``gsffkit run``: SLAM on an ingested sequence -> a run folder (trajectory, map, metrics)."""
+
+from __future__ import annotations
+
+import click
+
+from gsffkit.cli._common import echo, pass_ctx, progress
+
+
+@click.command("run")
+@click.argument("sequence", required=False)
+@click.option("--priors", type=click.Choice(["gt", "none"]), default="gt", show_default=True,
+              help="Semantic supervision: ground-truth labels or none (no feature pass).")
+@click.option("--preset", type=click.Choice(["paper", "speedup", "cpu"]), default=None,
+              help="Engine preset [default: cpu on CPU, paper on CUDA].")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a config value, e.g. --set mapping.iterations=50 (repeatable).")
+@click.option("--frames", default=None, metavar="A:B[:STRIDE]", help="Frame range over the stored frames.")
+@click.option("--resolution", default=None, metavar="WxH", help="Resize frames, e.g. 320x240.")
+@click.option("--downscale", type=float, default=None, help="Divide width and height by this factor.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--run-id", default=None, help="Run folder name [default: <preset>-<priors>-<time>].")
+@click.option("--resume", is_flag=True, help="Continue an interrupted run (the newest, or --run-id).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing run with the same id.")
+@click.option("--no-eval", is_flag=True, help="Skip the evaluation after the run.")
+@pass_ctx
+def run(ctx, sequence, priors, preset, overrides, frames, resolution, downscale, device, run_id, resume,
+        overwrite, no_eval):
+    """Run the SLAM engine on SEQUENCE (default: the last ingested sequence)."""
+    from gsffkit.runs import RunOptions, parse_resolution, run_sequence
+
+    opts = RunOptions(priors=priors, preset=preset, overrides=tuple(overrides), frames=frames,
+                      resolution=parse_resolution(resolution) if resolution else None, downscale=downscale,
+                      device=device, run_id=run_id, resume=resume, overwrite=overwrite, evaluate=not no_eval)
+    with progress("run", quiet=ctx.quiet) as cb:
+        out = run_sequence(ctx.ws(), sequence, opts, progress=cb)
+    info = out.info
+    echo(f"run {out.run_dir.name}: {len(info.frame_indices)} frames, {len(info.keyframe_indices)} keyframes, "
+         f"{info.num_gaussians} Gaussians, {info.timings_s.get('total', 0.0):.1f} s ({info.fps:.2f} fps), "
+         f"peak memory {info.peak_memory_mb:.0f} MB")
+    for line in _metric_lines(out.metrics):
+        echo(line)
+    echo(f"written to {out.run_dir}")
+
+
+def _metric_lines(metrics) -> list[str]:
+    if metrics is None:
+        return []
+    summary = getattr(metrics, "summary", None)
+    if callable(summary):
+        text = summary()
+        return [text] if isinstance(text, str) else list(text)
+    return [str(metrics)]

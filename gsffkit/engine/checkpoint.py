@@ -1,0 +1,131 @@
+"""Checkpoints of the SLAM loop: written at every keyframe and at the end, read by resume.
+
+    checkpoint/
+        map.safetensors     the GaussianMap (gsffkit.engine.gaussians)
+        state.safetensors   poses [F, 4, 4] float64, keyframe poses [K, 4, 4], keyframe
+                            visibility [K, N] uint8 (aligned with the map), RNG state
+        state.json          position, frame indices, keyframes, window, counters, timings,
+                            the resolved config and the sequence fingerprint
+
+The folder is replaced as a whole (gsffkit.atomic.atomic_dir), so a kill leaves the previous
+checkpoint or the new one. Resuming checks that the config and the observations match the
+ones the checkpoint was written with; the RNG state makes the continuation bit-identical.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from gsffkit.atomic import atomic_dir
+from gsffkit.config import to_dict
+from gsffkit.engine.gaussians import GaussianMap
+from gsffkit.engine.keyframes import Keyframe, KeyframeSet
+from gsffkit.errors import EngineError, where
+
+SCHEMA = 1
+
+
+def exists(folder: str | Path) -> bool:
+    folder = Path(folder)
+    return (folder / "state.json").is_file() and (folder / "map.safetensors").is_file()
+
+
+def _fingerprint(observations: Sequence) -> dict:
+    n = len(observations)
+    first = observations[0] if n else None
+    return {"count": n, "first_index": int(first.index) if first is not None else -1,
+            "size": [int(first.intrinsics.width), int(first.intrinsics.height)] if first is not None else []}
+
+
+def save(folder: str | Path, state, cfg, observations: Sequence) -> None:
+    """Write ``state`` (a :class:`gsffkit.engine.slam.SlamState`) into ``folder``."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    kfs = state.keyframes.keyframes
+    n = len(state.gmap)
+    vis = torch.zeros(len(kfs), n, dtype=torch.uint8)
+    for i, kf in enumerate(kfs):
+        v = kf.visible.detach().to("cpu").reshape(-1)[:n]
+        vis[i, : v.numel()] = v.to(torch.uint8)
+    tensors = {
+        "world_to_cams": torch.stack(state.world_to_cams).double() if state.world_to_cams else torch.zeros(0, 4, 4, dtype=torch.float64),
+        "keyframe_world_to_cams": torch.stack([k.world_to_cam.double().cpu() for k in kfs]) if kfs else torch.zeros(0, 4, 4, dtype=torch.float64),
+        "keyframe_visibility": vis,
+        "visibility_lengths": torch.tensor([min(k.visible.numel(), n) for k in kfs], dtype=torch.int64),
+        "rng_state": state.generator.get_state(),
+    }
+    meta = {
+        "schema": SCHEMA,
+        "position": state.position,
+        "frame_indices": list(state.frame_indices),
+        "keyframe_positions": [k.position for k in kfs],
+        "keyframe_indices": [k.index for k in kfs],
+        "window": list(state.keyframes.window),
+        "scene_radius": state.scene_radius,
+        "frames_since_keyframe": state.frames_since_keyframe,
+        "timings": state.timings,
+        "counts": state.counts,
+        "config": to_dict(cfg),
+        "observations": _fingerprint(observations),
+    }
+    with atomic_dir(folder, overwrite=True, what="checkpoint") as tmp:
+        state.gmap.save(tmp / "map.safetensors")
+        save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
+        (tmp / "state.json").write_text(json.dumps(meta, indent=1))
+
+
+def load(folder: str | Path, cfg, observations: Sequence, device: torch.device | str = "cpu"):
+    """Read a checkpoint back into a :class:`gsffkit.engine.slam.SlamState`."""
+    from safetensors.torch import load_file
+
+    from gsffkit.engine.slam import SlamState
+
+    folder = Path(folder)
+    if not exists(folder):
+        raise EngineError("no checkpoint to resume from" + where(path=folder))
+    meta = json.loads((folder / "state.json").read_text())
+    if meta.get("schema") != SCHEMA:
+        raise EngineError(f"checkpoint schema {meta.get('schema')} is not {SCHEMA}" + where(path=folder))
+    if meta["config"] != to_dict(cfg):
+        diff = _diff(meta["config"], to_dict(cfg))
+        raise EngineError(f"the checkpoint was written with another config ({diff}); resume with the same "
+                          f"preset and --set options" + where(path=folder, param="config"))
+    fp = _fingerprint(observations)
+    if meta["observations"] != fp:
+        raise EngineError(f"the checkpoint was written for other frames ({meta['observations']} vs {fp}); "
+                          f"resume with the same --frames/--resolution" + where(path=folder, param="frames"))
+    device = torch.device(device)
+    t = load_file(str(folder / "state.safetensors"))
+    gmap = GaussianMap.load(folder / "map.safetensors", device=device)
+    g = torch.Generator(device="cpu")
+    g.set_state(t["rng_state"])
+    kfs = []
+    for i, (p, idx) in enumerate(zip(meta["keyframe_positions"], meta["keyframe_indices"], strict=True)):
+        length = int(t["visibility_lengths"][i])
+        vis = t["keyframe_visibility"][i, :length].bool().to(device)
+        kfs.append(Keyframe(int(p), int(idx), t["keyframe_world_to_cams"][i].clone(), vis))
+    return SlamState(
+        position=int(meta["position"]),
+        world_to_cams=[T.clone() for T in t["world_to_cams"]],
+        frame_indices=[int(i) for i in meta["frame_indices"]],
+        keyframes=KeyframeSet(kfs, [int(w) for w in meta["window"]]),
+        gmap=gmap,
+        generator=g,
+        scene_radius=float(meta["scene_radius"]),
+        frames_since_keyframe=int(meta["frames_since_keyframe"]),
+        timings={k: float(v) for k, v in meta["timings"].items()},
+        counts={k: int(v) for k, v in meta["counts"].items()},
+    )
+
+
+def _diff(a, b, prefix: str = "") -> str:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if a.get(k) != b.get(k):
+                return _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+    return f"{prefix.rstrip('.')}: {a!r} != {b!r}"

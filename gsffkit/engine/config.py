@@ -1,0 +1,81 @@
+"""The engine's resolved configuration and its presets.
+
+``SlamConfig`` composes one frozen dataclass per component. Presets:
+
+- ``paper``: the paper's settings (tau 0.95, rho_pc 1/16, N = 128) with MonoGS iteration
+  counts (tracking: Adam, 100 iterations; mapping: 150 iterations per keyframe over the
+  whole window + 2 replay keyframes, single-thread).
+- ``speedup``: the paper's speed-up variant: paper with tau 0.8 and rho_pc 1/64.
+- ``cpu``: what lets a 2-core machine finish in minutes (measured, see
+  benchmarks/results/slam.md): the Gauss-Newton tracker, few mapping iterations on 2 views
+  per iteration, N = 16, the feature pass on one view per iteration. Frame downscaling
+  (e.g. 320x240) is a run option (gsffkit.runs), not part of the engine config.
+
+Every run writes the resolved config (``to_dict``) into its run folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from gsffkit.engine.features import FeatureConfig
+from gsffkit.engine.keyframes import KeyframeConfig
+from gsffkit.engine.mapping import MappingConfig
+from gsffkit.engine.render.api import RenderSettings
+from gsffkit.engine.tracking import TrackingConfig
+from gsffkit.errors import ConfigError
+
+PRESETS = ("paper", "speedup", "cpu")
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """Everything the engine reads. Nested fields are the components' own configs."""
+
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    """Pose tracking (gsffkit.engine.tracking)."""
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """Keyframe rule and window (gsffkit.engine.keyframes)."""
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    """Growth, window optimisation, pruning (gsffkit.engine.mapping)."""
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    """Feature-field optimisation (gsffkit.engine.features)."""
+    render: RenderSettings = field(default_factory=RenderSettings)
+    """Rasterization constants and backend (auto: gsplat on CUDA, compiled cpu, else torch)."""
+    seed: int = 0
+    """Seed of the run's torch.Generator (every random draw of the engine)."""
+    feature_dim: int = 128
+    """N, the per-Gaussian feature size (paper 128); labels decode from the first num_classes."""
+    reuse_tracking_render: bool = True
+    """Use tracking's last render (at the converged pose) for the keyframe rule and growth
+    instead of rendering again (ours; saves one render per frame)."""
+    cache_keyframes: bool = True
+    """Keep every keyframe's images in memory for replay (False: only the window's; replay
+    views are re-read from the observations)."""
+
+
+def preset(name: str) -> SlamConfig:
+    """The named preset (``paper`` | ``speedup`` | ``cpu``)."""
+    base = SlamConfig(
+        tracking=dataclasses.replace(TrackingConfig(), solver="adam", iters=100),
+        keyframes=KeyframeConfig(overlap_tau=0.95),
+        mapping=MappingConfig(rho_pc=1.0 / 16.0, iterations=150, first_iterations=150, views_per_iteration=0),
+        features=FeatureConfig(),
+        feature_dim=128,
+    )
+    if name == "paper":
+        return base
+    if name == "speedup":
+        return dataclasses.replace(base, keyframes=dataclasses.replace(base.keyframes, overlap_tau=0.8),
+                                   mapping=dataclasses.replace(base.mapping, rho_pc=1.0 / 64.0))
+    if name == "cpu":
+        return SlamConfig(
+            tracking=dataclasses.replace(TrackingConfig(), solver="gn"),
+            keyframes=KeyframeConfig(overlap_tau=0.9, window_size=8, replay=2, max_interval=20),
+            mapping=MappingConfig(rho_pc=1.0 / 16.0, iterations=30, first_iterations=100, views_per_iteration=2,
+                                  lr_means=0.002, lr_scales=0.005),
+            features=FeatureConfig(iterations=20, lr=0.05, views_per_iteration=1),
+            feature_dim=16,
+        )
+    raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)} (param=preset)")

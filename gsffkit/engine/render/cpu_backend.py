@@ -1,0 +1,235 @@
+"""Compiled CPU renderer backend: C++ projection, binning, compositing and backward.
+
+The kernels (``csrc/render_cpu.cpp``) implement the math of :mod:`gsffkit.engine.render.api`
+in float32, parallel over 16x16 tiles with OpenMP and vectorised over 8-pixel row halves.
+They are compiled on first use with ``torch.utils.cpp_extension.load`` (ninja) into
+``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/gsffkit/torch_extensions`` and cached there; torch's
+file baton in the build folder serialises concurrent builds across processes, a lock here
+within the process. ``-mavx2 -mfma`` are added only when ``/proc/cpuinfo`` lists them, and the
+build folder name includes the instruction set, so machines sharing a home folder never load a
+library built for another CPU. If there is no compiler or the build fails, :func:`available`
+returns ``(False, reason)`` and the dispatch falls back to the torch backend with one warning.
+
+Numerics: everything is computed in float32 (float64 inputs are cast, outputs cast back to
+the input dtype; use the torch backend for float64 precision). ``settings.tile_size`` is not
+used: the kernel's tile is 16x16 (tiles are only an acceleration structure, the result does
+not depend on them). The feature pass reuses the per-pixel weights of the colour pass; its
+backward reaches only ``features``. ``stats["pairs"]`` counts candidate (Gaussian, pixel)
+pairs, i.e. pixels of each Gaussian's 3-sigma bounding rectangle inside each tile it touches.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import sys
+import threading
+import time
+from pathlib import Path
+
+import torch
+
+from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
+
+log = logging.getLogger(__name__)
+
+_CSRC = Path(__file__).resolve().parent / "csrc"
+_SOURCES = ("bind.cpp", "render_cpu.cpp")
+_LOCK = threading.Lock()
+_STATE: dict[str, object] = {}  # "module" or "error" once the build was tried
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def _isa() -> tuple[str, list[str]]:
+    """(tag, extra compiler flags) for the SIMD level this CPU supports."""
+    flags = _cpu_flags()
+    if {"avx2", "fma"} <= flags:
+        return "avx2", ["-mavx2", "-mfma"]
+    return "base", []
+
+
+def _build_dir(name: str) -> Path:
+    root = os.environ.get("TORCH_EXTENSIONS_DIR")
+    base = Path(root) if root else Path.home() / ".cache" / "gsffkit" / "torch_extensions"
+    tag = f"py{sys.version_info[0]}{sys.version_info[1]}_torch{torch.__version__}".replace("+", "_")
+    path = base / tag / name
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _build():
+    """Compile (or load the cached build of) the extension; raises on any failure."""
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        raise RuntimeError(f"no C++ compiler found (looked for {compiler!r}; set CXX)")
+    from torch.utils import cpp_extension
+
+    tag, isa_flags = _isa()
+    name = f"gsffkit_render_cpu_{tag}"
+    cflags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", *isa_flags]
+    return cpp_extension.load(
+        name=name, sources=[str(_CSRC / s) for s in _SOURCES], extra_cflags=cflags,
+        extra_ldflags=["-fopenmp"], extra_include_paths=[str(_CSRC)],
+        build_directory=str(_build_dir(name)), verbose=False)
+
+
+def extension():
+    """The compiled module (built on first call); raises RuntimeError with the cause if not."""
+    with _LOCK:
+        if not _STATE:
+            t0 = time.perf_counter()
+            try:
+                _STATE["module"] = _build()
+                log.debug("cpu render extension ready in %.1f s", time.perf_counter() - t0)
+            except Exception as exc:  # compiler missing, build error, load error
+                msg = str(exc).strip().splitlines()
+                _STATE["error"] = f"building the C++ extension failed: {msg[-1] if msg else exc!r}"
+        if "error" in _STATE:
+            raise RuntimeError(_STATE["error"])
+        return _STATE["module"]
+
+
+def reset_build_cache() -> None:
+    """Forget the build result (tests; after installing a compiler)."""
+    with _LOCK:
+        _STATE.clear()
+
+
+def available(device: torch.device) -> tuple[bool, str]:
+    """CPU tensors and a working build of the extension (compiled here on first call)."""
+    device = torch.device(device)
+    if device.type != "cpu":
+        return False, f"the cpu backend renders CPU tensors only, got {device.type}"
+    try:
+        extension()
+    except RuntimeError as exc:
+        return False, str(exc)
+    return True, ""
+
+
+def _ptr(t: torch.Tensor | None) -> int:
+    return 0 if t is None else t.data_ptr()
+
+
+class _CpuRender(torch.autograd.Function):
+    """Inputs float32 contiguous CPU tensors; outputs rgb, depth, alpha, feat, vis, touched, radii."""
+
+    @staticmethod
+    def forward(ctx, means, log_scales, opacity_logits, colors, features, w2c, params, info):
+        ext = extension()
+        n = means.shape[0]
+        h, w = params.height, params.width
+        f = features.shape[1] if features is not None else 0
+        rgb = torch.empty(h, w, 3, dtype=torch.float32)
+        depth = torch.empty(h, w, dtype=torch.float32)
+        alpha = torch.empty(h, w, dtype=torch.float32)
+        feat = torch.zeros(h, w, f, dtype=torch.float32)
+        visible = torch.zeros(n, dtype=torch.uint8)
+        touched = torch.zeros(n, dtype=torch.int32)
+        radii = torch.zeros(n, dtype=torch.int32)
+        save_w = bool(features is not None and ctx.needs_input_grad[4])
+        raster = ext.Raster()
+        raster.forward(params, n, f, _ptr(means), _ptr(log_scales), _ptr(opacity_logits),
+                       _ptr(colors), _ptr(features), _ptr(w2c), _ptr(rgb), _ptr(depth),
+                       _ptr(alpha), _ptr(feat) if f else 0, _ptr(visible), _ptr(touched),
+                       _ptr(radii), save_w)
+        info["pairs"] = int(raster.pairs)
+        info["lanes"] = int(raster.lanes)
+        info["tile_pairs"] = int(raster.tile_pairs)
+        info["saved_bytes"] = int(raster.saved_bytes)
+        info["kernel_ms"] = dict(raster.timings_ms)
+        ctx.raster = raster
+        ctx.info = info
+        ctx.n_feat = f
+        ctx.save_for_backward(means, log_scales, w2c)
+        ctx.set_materialize_grads(False)
+        visible = visible.bool()
+        ctx.mark_non_differentiable(visible, touched, radii)
+        return rgb, depth, alpha, feat, visible, touched, radii
+
+    @staticmethod
+    def backward(ctx, g_rgb, g_depth, g_alpha, g_feat, _g_vis, _g_touched, _g_radii):
+        means, log_scales, w2c = ctx.saved_tensors
+        raster = ctx.raster
+        n = means.shape[0]
+        need = ctx.needs_input_grad
+        out = [None] * 8
+        geometry_wanted = any(need[i] for i in (0, 1, 2, 3, 5))
+        if geometry_wanted and any(g is not None for g in (g_rgb, g_depth, g_alpha)):
+            g_rgb = None if g_rgb is None else g_rgb.to(torch.float32).contiguous()
+            g_depth = None if g_depth is None else g_depth.to(torch.float32).contiguous()
+            g_alpha = None if g_alpha is None else g_alpha.to(torch.float32).contiguous()
+            gm = torch.empty(n, 3, dtype=torch.float32)
+            gl = torch.empty(n, dtype=torch.float32)
+            go = torch.empty(n, dtype=torch.float32)
+            gc = torch.empty(n, 3, dtype=torch.float32)
+            gw = torch.empty(4, 4, dtype=torch.float32)
+            raster.backward_geometry(_ptr(means), _ptr(log_scales), _ptr(w2c), _ptr(g_rgb),
+                                     _ptr(g_depth), _ptr(g_alpha), _ptr(gm), _ptr(gl),
+                                     _ptr(go), _ptr(gc), _ptr(gw))
+            out[0], out[1], out[2], out[3], out[5] = gm, gl, go, gc, gw
+        if need[4] and ctx.n_feat:
+            gf = torch.empty(n, ctx.n_feat, dtype=torch.float32)
+            if g_feat is None:
+                gf.zero_()
+            else:
+                g_feat = g_feat.to(torch.float32).contiguous()
+                raster.backward_features(_ptr(g_feat), _ptr(gf))
+            out[4] = gf
+        ctx.info["kernel_ms"] = dict(raster.timings_ms)
+        return tuple(out[i] if need[i] else None for i in range(8))
+
+
+def _params(ext, camera: Camera, settings: RenderSettings):
+    p = ext.Params()
+    p.width, p.height = int(camera.width), int(camera.height)
+    p.fx, p.fy, p.cx, p.cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
+    p.near_plane, p.far_plane = float(settings.near), float(settings.far)
+    p.eps2d, p.sigma = float(settings.eps2d), float(settings.sigma_extent)
+    p.alpha_min, p.alpha_max, p.t_min = (float(settings.alpha_min), float(settings.alpha_max),
+                                         float(settings.t_min))
+    p.set_background(*(float(b) for b in settings.background))
+    p.threads = max(1, torch.get_num_threads())
+    return p
+
+
+def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.Tensor,
+           colors: torch.Tensor, camera: Camera, features: torch.Tensor | None,
+           render_features: bool, settings: RenderSettings) -> RenderOutput:
+    """Render validated, normalised CPU inputs (see :func:`gsffkit.engine.render.api.render`).
+
+    ``camera.world_to_cam`` is the effective pose (pose delta applied by the dispatch); its
+    gradient is returned through autograd, so the pose delta gets one.
+    """
+    t0 = time.perf_counter()
+    ext = extension()
+    dtype = means.dtype
+    f32 = torch.float32
+
+    def prep(t: torch.Tensor) -> torch.Tensor:
+        return t.to(f32).contiguous()
+
+    feats = prep(features) if (render_features and features is not None) else None
+    info: dict = {}
+    rgb, depth, alpha, feat, visible, touched, radii = _CpuRender.apply(
+        prep(means), prep(log_scales.reshape(-1)), prep(opacity_logits.reshape(-1)),
+        prep(colors), feats, prep(camera.world_to_cam), _params(ext, camera, settings), info)
+    if dtype != f32:
+        rgb, depth, alpha, feat = rgb.to(dtype), depth.to(dtype), alpha.to(dtype), feat.to(dtype)
+    # The same dict object: the backward adds its kernel timings to it.
+    stats = info
+    stats.update(backend="cpu", seconds_forward=time.perf_counter() - t0)
+    return RenderOutput(rgb=rgb, depth=depth, alpha=alpha,
+                        features=feat if feats is not None else None, visible=visible,
+                        touched=touched, radii=radii, stats=stats)

@@ -1,0 +1,106 @@
+// Python bindings of the CPU rasterizer. Only pybind11 (no torch headers, so the build takes
+// seconds): the Python side passes data pointers of contiguous float32/int32/uint8 CPU tensors
+// that it keeps alive across the call.
+#include <pybind11/pybind11.h>
+
+#include <cstdint>
+#include <memory>
+
+#include "render_cpu.h"
+
+namespace py = pybind11;
+using gsffcpu::Params;
+using gsffcpu::Raster;
+
+namespace {
+
+template <typename T>
+T* ptr(std::uintptr_t a) {
+  return reinterpret_cast<T*>(a);
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "gsffkit compiled CPU Gaussian rasterizer";
+  m.attr("ABI") = 1;
+  py::class_<Params>(m, "Params")
+      .def(py::init<>())
+      .def_readwrite("width", &Params::width)
+      .def_readwrite("height", &Params::height)
+      .def_readwrite("fx", &Params::fx)
+      .def_readwrite("fy", &Params::fy)
+      .def_readwrite("cx", &Params::cx)
+      .def_readwrite("cy", &Params::cy)
+      .def_readwrite("near_plane", &Params::near_plane)
+      .def_readwrite("far_plane", &Params::far_plane)
+      .def_readwrite("eps2d", &Params::eps2d)
+      .def_readwrite("sigma", &Params::sigma)
+      .def_readwrite("alpha_min", &Params::alpha_min)
+      .def_readwrite("alpha_max", &Params::alpha_max)
+      .def_readwrite("t_min", &Params::t_min)
+      .def_readwrite("threads", &Params::threads)
+      .def("set_background", [](Params& p, float r, float g, float b) {
+        p.bg[0] = r;
+        p.bg[1] = g;
+        p.bg[2] = b;
+      });
+  py::class_<Raster, std::shared_ptr<Raster>>(m, "Raster")
+      .def(py::init<>())
+      .def_readonly("pairs", &Raster::pairs)
+      .def_readonly("lanes", &Raster::lanes)
+      .def_property_readonly("timings_ms",
+                             [](const Raster& r) {
+                               py::dict d;
+                               d["project"] = r.ms_project;
+                               d["bin"] = r.ms_bin;
+                               d["composite"] = r.ms_composite;
+                               d["back_composite"] = r.ms_back_composite;
+                               d["back_project"] = r.ms_back_project;
+                               d["back_features"] = r.ms_back_features;
+                               return d;
+                             })
+      .def_property_readonly("tile_pairs",
+                             [](const Raster& r) { return static_cast<int64_t>(r.tile_g.size()); })
+      .def_property_readonly(
+          "saved_bytes",
+          [](const Raster& r) {
+            return static_cast<int64_t>(r.proj.size() * 4 + r.bbox.size() * 4 +
+                                        r.tile_g.size() * 12 + r.g_eoff.size() * 4 +
+                                        r.e_woff.size() * 8 + r.wbuf.size() * 4 +
+                                        r.t_final.size() * 4 + r.last.size() * 4);
+          })
+      .def(
+          "forward",
+          [](Raster& r, const Params& p, int64_t n, int64_t f, std::uintptr_t means,
+             std::uintptr_t log_scales, std::uintptr_t opacity_logits, std::uintptr_t colors,
+             std::uintptr_t features, std::uintptr_t w2c, std::uintptr_t rgb, std::uintptr_t depth,
+             std::uintptr_t alpha, std::uintptr_t feat, std::uintptr_t visible,
+             std::uintptr_t touched, std::uintptr_t radii, bool save_w) {
+            r.forward(p, n, f, ptr<const float>(means), ptr<const float>(log_scales),
+                      ptr<const float>(opacity_logits), ptr<const float>(colors),
+                      ptr<const float>(features), ptr<const float>(w2c), ptr<float>(rgb),
+                      ptr<float>(depth), ptr<float>(alpha), ptr<float>(feat),
+                      ptr<uint8_t>(visible), ptr<int32_t>(touched), ptr<int32_t>(radii), save_w);
+          },
+          py::call_guard<py::gil_scoped_release>())
+      .def(
+          "backward_geometry",
+          [](Raster& r, std::uintptr_t means, std::uintptr_t log_scales, std::uintptr_t w2c,
+             std::uintptr_t g_rgb, std::uintptr_t g_depth, std::uintptr_t g_alpha,
+             std::uintptr_t g_means, std::uintptr_t g_log_scales, std::uintptr_t g_opacity,
+             std::uintptr_t g_colors, std::uintptr_t g_w2c) {
+            r.backward_geometry(ptr<const float>(means), ptr<const float>(log_scales),
+                                ptr<const float>(w2c), ptr<const float>(g_rgb),
+                                ptr<const float>(g_depth), ptr<const float>(g_alpha),
+                                ptr<float>(g_means), ptr<float>(g_log_scales),
+                                ptr<float>(g_opacity), ptr<float>(g_colors), ptr<float>(g_w2c));
+          },
+          py::call_guard<py::gil_scoped_release>())
+      .def(
+          "backward_features",
+          [](Raster& r, std::uintptr_t g_feat, std::uintptr_t g_features) {
+            r.backward_features(ptr<const float>(g_feat), ptr<float>(g_features));
+          },
+          py::call_guard<py::gil_scoped_release>());
+}

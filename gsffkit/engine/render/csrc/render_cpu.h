@@ -1,0 +1,70 @@
+// Compiled CPU rasterizer for isotropic Gaussians: projection, tile binning, compositing and
+// the hand-written backward. The math is the one spelled out in gsffkit/engine/render/api.py.
+// Plain C++ (no torch headers): the Python side owns every tensor and passes raw pointers.
+#pragma once
+
+#include <cstdint>
+#include <vector>
+
+namespace gsffcpu {
+
+constexpr int kTile = 16;       // internal tile edge (two 8-lane halves per row)
+constexpr int kProj = 16;       // floats per projected Gaussian (one cache line)
+constexpr int kEntryGrad = 10;  // dr dg db dz dopacity du dv da db dc per (Gaussian, tile)
+
+struct Params {
+  int width = 0, height = 0;
+  float fx = 0, fy = 0, cx = 0, cy = 0;
+  float near_plane = 0.01f, far_plane = 100.f, eps2d = 0.3f, sigma = 3.f;
+  float alpha_min = 1.f / 255.f, alpha_max = 0.99f, t_min = 1e-4f;
+  float bg[3] = {0, 0, 0};
+  int threads = 1;
+};
+
+// State of one render call, kept between forward and backward.
+struct Raster {
+  Params p;
+  int64_t n = 0;
+  int64_t f = 0;
+  int ntx = 0, nty = 0;
+  std::vector<float> proj;          // [n, kProj]: u v a b c z opacity r g b
+  std::vector<int32_t> bbox;        // [n, 4]: px0 py0 px1 py1 (inclusive pixel range)
+  std::vector<int32_t> tile_off;    // [tiles + 1]
+  std::vector<int32_t> tile_g;      // [E] Gaussian index, depth-sorted per tile
+  std::vector<int32_t> tile_e;      // [E] entry id (entries numbered per Gaussian)
+  std::vector<int32_t> g_eoff;      // [n + 1] entries of Gaussian g: [g_eoff[g], g_eoff[g+1])
+  std::vector<int32_t> e_tile;      // [E] tile of an entry
+  std::vector<int64_t> e_woff;      // [E + 1] offsets into wbuf (feature backward only)
+  std::vector<float> wbuf;          // blend weight per (entry, pixel of its rect)
+  std::vector<float> t_final;       // [H * W]
+  std::vector<int32_t> last;        // [H * W] last blended tile-list index (or start - 1)
+  int64_t pairs = 0;                // candidate (Gaussian, pixel) pairs: rect areas
+  int64_t lanes = 0;                // lanes evaluated by the SIMD loop (8 per row-half)
+  bool saved_w = false;
+  // Wall times of the last calls in milliseconds: projection, binning, compositing (forward),
+  // compositing backward, projection backward (incl. reduction), feature backward.
+  double ms_project = 0, ms_bin = 0, ms_composite = 0, ms_back_composite = 0,
+         ms_back_project = 0, ms_back_features = 0;
+
+  // Forward. Inputs: means [n,3], log_scales [n], opacity_logits [n], colors [n,3],
+  // features [n,f] or nullptr, w2c [4,4] row major. Outputs: rgb [H,W,3], depth [H,W],
+  // alpha [H,W], feat [H,W,f] (zeroed by the caller) or nullptr, visible [n] uint8 (zeroed),
+  // touched [n] int32 (zeroed), radii [n] int32.
+  void forward(const Params& params, int64_t n_, int64_t f_, const float* means,
+               const float* log_scales, const float* opacity_logits, const float* colors,
+               const float* features, const float* w2c, float* rgb, float* depth, float* alpha,
+               float* feat, uint8_t* visible, int32_t* touched, int32_t* radii, bool save_w);
+
+  // Geometry backward (rgb, depth, alpha upstream; any may be nullptr = zero). Outputs are
+  // overwritten: g_means [n,3], g_log_scales [n], g_opacity_logits [n], g_colors [n,3],
+  // g_w2c [4,4].
+  void backward_geometry(const float* means, const float* log_scales, const float* w2c,
+                         const float* g_rgb, const float* g_depth, const float* g_alpha,
+                         float* g_means, float* g_log_scales, float* g_opacity_logits,
+                         float* g_colors, float* g_w2c);
+
+  // Feature backward: g_features [n,f] overwritten from g_feat [H,W,f].
+  void backward_features(const float* g_feat, float* g_features);
+};
+
+}  // namespace gsffcpu

@@ -1,0 +1,227 @@
+"""Pure-PyTorch renderer backend: vectorised, autograd backward, any device and float dtype.
+
+The reference implementation of :mod:`gsffkit.engine.render.api` and the fallback that always
+works. Steps:
+
+1. :func:`~gsffkit.engine.render.projection.project` (u, v, conic, radius, culling).
+2. Bin Gaussian-tile pairs with tensor ops: a Gaussian goes to every tile its
+   [u - r, u + r] x [v - r, v + r] square overlaps. Pairs are sorted by (tile, depth, index).
+3. Composite tiles in chunks: a padded [tiles, tile_size^2 pixels, K Gaussians] block per chunk
+   (tiles sorted by pair count, so padding stays small), transmittance by cumprod. A Gaussian is
+   blended at a pixel iff it passes the 3-sigma cut-off and the alpha_min skip and the
+   transmittance after it stays >= t_min; skipped Gaussians multiply T by 1, and because T only
+   decreases, "after the first termination nothing blends" is the same mask.
+
+Memory is bounded by ``CHUNK_ELEMENTS`` padded pair slots per chunk (autograd keeps roughly ten
+such tensors per chunk alive for the backward).
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
+from gsffkit.engine.render.projection import project
+
+CHUNK_ELEMENTS = 1 << 22
+"""Padded (tile, pixel, Gaussian) slots composited at once (4M; our measurement: 320x240 with
+30k Gaussians stays under ~1 GB of autograd state in float32)."""
+
+
+def available(device: torch.device) -> tuple[bool, str]:
+    """The torch backend runs wherever torch does."""
+    return True, ""
+
+
+def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.Tensor,
+           colors: torch.Tensor, camera: Camera, features: torch.Tensor | None,
+           render_features: bool, settings: RenderSettings) -> RenderOutput:
+    """Render with validated, normalised inputs (see :func:`gsffkit.engine.render.api.render`).
+
+    ``camera.world_to_cam`` is the effective pose; means [N, 3], log_scales [N],
+    opacity_logits [N], colors [N, 3], features [N, F] or None.
+    """
+    t0 = time.perf_counter()
+    device, dtype = means.device, means.dtype
+    n = means.shape[0]
+    height, width = int(camera.height), int(camera.width)
+    ts = int(settings.tile_size)
+    n_tx, n_ty = -(-width // ts), -(-height // ts)
+    n_tiles = n_tx * n_ty
+    n_pix = ts * ts
+    use_features = render_features and features is not None
+    n_feat = features.shape[1] if use_features else 0
+
+    proj = project(means, log_scales, camera, settings)
+
+    # ---- binning (no grad) -------------------------------------------------------------------
+    with torch.no_grad():
+        idx = torch.nonzero(proj.keep, as_tuple=False).squeeze(1)
+        uv_k = proj.uv[idx].detach()
+        r_k = proj.radius[idx].to(uv_k.dtype)
+        tx0 = torch.floor((uv_k[:, 0] - r_k) / ts).clamp(0, n_tx - 1).to(torch.int64)
+        tx1 = torch.floor((uv_k[:, 0] + r_k) / ts).clamp(0, n_tx - 1).to(torch.int64)
+        ty0 = torch.floor((uv_k[:, 1] - r_k) / ts).clamp(0, n_ty - 1).to(torch.int64)
+        ty1 = torch.floor((uv_k[:, 1] + r_k) / ts).clamp(0, n_ty - 1).to(torch.int64)
+        span_x = tx1 - tx0 + 1
+        per_g = span_x * (ty1 - ty0 + 1)
+        total = int(per_g.sum().item()) if idx.numel() else 0
+        pair_g = torch.repeat_interleave(idx, per_g)
+        first = torch.cumsum(per_g, 0) - per_g
+        local = torch.arange(total, device=device) - torch.repeat_interleave(first, per_g)
+        sx = torch.repeat_interleave(span_x, per_g)
+        pair_tile = ((torch.repeat_interleave(ty0, per_g) + local // sx) * n_tx
+                     + torch.repeat_interleave(tx0, per_g) + local % sx)
+        # Depth order with ties by index: a stable sort of z gives every Gaussian a rank.
+        order = torch.sort(proj.z.detach(), stable=True).indices
+        rank = torch.empty_like(order)
+        rank[order] = torch.arange(n, device=device)
+        key = pair_tile * max(n, 1) + rank[pair_g]
+        perm = torch.sort(key).indices
+        pair_g = pair_g[perm]
+        pair_tile = pair_tile[perm]
+        counts = torch.bincount(pair_tile, minlength=n_tiles)
+        starts = torch.cumsum(counts, 0) - counts
+        tile_order = torch.sort(counts, stable=True).indices
+        counts_sorted = counts[tile_order].tolist()
+
+        # Pixel grid of a tile (local offsets) and each tile's origin.
+        lp = torch.arange(n_pix, device=device)
+        local_x, local_y = lp % ts, lp // ts
+        tile_ids = torch.arange(n_tiles, device=device)
+        origin_x, origin_y = (tile_ids % n_tx) * ts, (tile_ids // n_tx) * ts
+
+    uv, conic, z = proj.uv, proj.conic, proj.z
+    opac = torch.sigmoid(opacity_logits)
+    # Colour and depth are blended with one batched matmul: [N, 4] = (r, g, b, z).
+    values = torch.cat([colors, z[:, None]], dim=1)
+
+    out_cd, out_t, out_f = [], [], []
+    touched = torch.zeros(n, dtype=torch.int64, device=device)
+    visible = torch.zeros(n, dtype=torch.int64, device=device)  # count of pixels with T > 0.5
+    pairs_evaluated = 0
+
+    pos = 0
+    while pos < n_tiles:
+        k_max = counts_sorted[pos]
+        if k_max == 0:
+            # Tiles with no Gaussians: everything stays at the background.
+            end = pos + 1
+            while end < n_tiles and counts_sorted[end] == 0:
+                end += 1
+            m_t = end - pos
+            out_cd.append(torch.zeros(m_t, n_pix, 4, dtype=dtype, device=device))
+            out_t.append(torch.ones(m_t, n_pix, dtype=dtype, device=device))
+            if use_features:
+                out_f.append(torch.zeros(m_t, n_pix, n_feat, dtype=features.dtype, device=device))
+            pos = end
+            continue
+        # Grow the chunk while the padded block stays within budget (tiles ascend in count).
+        end = pos + 1
+        while end < n_tiles and (end + 1 - pos) * n_pix * counts_sorted[end] <= CHUNK_ELEMENTS:
+            end += 1
+        k_max = counts_sorted[end - 1]
+        tiles = tile_order[pos:end]
+        cd, t_final, f_out, n_pairs = _composite_chunk(
+            tiles, k_max, counts, starts, pair_g, origin_x, origin_y, local_x, local_y,
+            width, height, uv, conic, opac, values, features if use_features else None,
+            touched, visible, settings)
+        out_cd.append(cd)
+        out_t.append(t_final)
+        if use_features:
+            out_f.append(f_out)
+        pairs_evaluated += n_pairs
+        pos = end
+
+    inverse = torch.empty_like(tile_order)
+    inverse[tile_order] = torch.arange(n_tiles, device=device)
+    cd = _tiles_to_image(torch.cat(out_cd, 0)[inverse], n_ty, n_tx, ts, height, width)
+    t_img = _tiles_to_image(torch.cat(out_t, 0)[inverse][..., None], n_ty, n_tx, ts,
+                            height, width)[..., 0]
+    # Keep the outputs attached to the inputs even when nothing was blended (empty map, all
+    # culled), so that loss.backward() works and yields zero gradients: a sum over an empty
+    # slice is an exact 0 with a grad_fn (no 0 * x, which would turn inf into NaN).
+    anchor = values[:0].sum() + opac[:0].sum() + conic[:0].sum() + uv[:0].sum()
+    cd = cd + anchor
+    t_img = t_img + anchor
+    bg = torch.tensor(settings.background, dtype=dtype, device=device)
+    rgb = cd[..., :3] + t_img[..., None] * bg
+    feat_img = None
+    if use_features:
+        feat_img = _tiles_to_image(torch.cat(out_f, 0)[inverse], n_ty, n_tx, ts, height, width)
+        feat_img = feat_img + features[:0].sum()
+
+    return RenderOutput(
+        rgb=rgb, depth=cd[..., 3], alpha=1.0 - t_img, features=feat_img,
+        visible=visible > 0, touched=touched.to(torch.int32), radii=proj.radius.to(torch.int32),
+        stats={"backend": "torch", "pairs": pairs_evaluated, "tile_pairs": int(pair_g.numel()),
+               "seconds_forward": time.perf_counter() - t0})
+
+
+def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, local_x,
+                     local_y, width, height, uv, conic, opac, values, features, touched,
+                     visible, settings: RenderSettings):
+    """Composite the tiles ``tiles`` [Tc] whose pair lists have at most ``k_max`` entries.
+
+    Returns colour+depth [Tc, P, 4], final transmittance [Tc, P], features [Tc, P, F] or None
+    and the number of real (Gaussian, in-image pixel) pairs evaluated; updates ``touched``
+    and ``visible`` in place.
+    """
+    device, dtype = uv.device, uv.dtype
+    with torch.no_grad():
+        slot = torch.arange(k_max, device=device)
+        cnt = counts[tiles]
+        valid_slot = slot[None, :] < cnt[:, None]  # [Tc, K]
+        gidx = pair_g[(starts[tiles][:, None] + slot[None, :]).clamp(max=max(pair_g.numel() - 1, 0))]
+        gidx = torch.where(valid_slot, gidx, torch.zeros_like(gidx))
+        px = origin_x[tiles][:, None] + local_x[None, :]  # [Tc, P]
+        py = origin_y[tiles][:, None] + local_y[None, :]
+        in_image = (px < width) & (py < height)
+        qx = px.to(dtype) + 0.5
+        qy = py.to(dtype) + 0.5
+
+    g_uv = uv[gidx]  # [Tc, K, 2]
+    g_con = conic[gidx]  # [Tc, K, 3]
+    dx = qx[:, :, None] - g_uv[:, None, :, 0]  # [Tc, P, K]
+    dy = qy[:, :, None] - g_uv[:, None, :, 1]
+    maha = (g_con[:, None, :, 0] * dx * dx + 2.0 * g_con[:, None, :, 1] * dx * dy
+            + g_con[:, None, :, 2] * dy * dy)
+    alpha = (opac[gidx][:, None, :] * torch.exp(-0.5 * maha)).clamp(max=settings.alpha_max)
+
+    with torch.no_grad():
+        cand = (valid_slot[:, None, :] & in_image[:, :, None]
+                & (maha <= settings.sigma_extent ** 2) & (alpha >= settings.alpha_min))
+        a_c = torch.where(cand, alpha, torch.zeros_like(alpha))
+        t_after = torch.cumprod(1.0 - a_c, dim=-1)
+        blended = cand & (t_after >= settings.t_min)
+        n_pairs = int((cnt * in_image.sum(1)).sum().item())
+
+    a_b = torch.where(blended, alpha, torch.zeros_like(alpha))
+    one_minus = 1.0 - a_b
+    t_incl = torch.cumprod(one_minus, dim=-1)
+    t_before = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], dim=-1)
+    weight = a_b * t_before  # [Tc, P, K]
+    cd = torch.bmm(weight, values[gidx])  # [Tc, P, 4]
+    t_final = t_incl[..., -1]
+    f_out = None
+    if features is not None:
+        f_out = torch.bmm(weight.detach().to(features.dtype), features[gidx])
+
+    with torch.no_grad():
+        # Per (tile, slot) reductions over the pixel axis, then one scatter per Gaussian
+        # (padding slots add 0 to Gaussian 0).
+        flat_g = gidx.reshape(-1)
+        touched.index_add_(0, flat_g, blended.sum(1, dtype=torch.int64).reshape(-1))
+        seen = (blended & (t_before.detach() > 0.5)).any(1).reshape(-1)
+        visible.index_add_(0, flat_g, seen.to(torch.int64))
+    return cd, t_final, f_out, n_pairs
+
+
+def _tiles_to_image(tiles: torch.Tensor, n_ty: int, n_tx: int, ts: int, height: int,
+                    width: int) -> torch.Tensor:
+    """[n_tiles, ts*ts, C] in row-major tile order -> [H, W, C]."""
+    c = tiles.shape[-1]
+    img = tiles.reshape(n_ty, n_tx, ts, ts, c).permute(0, 2, 1, 3, 4).reshape(n_ty * ts, n_tx * ts, c)
+    return img[:height, :width]

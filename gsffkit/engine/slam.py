@@ -1,0 +1,346 @@
+"""The SLAM loop: one deterministic pass over the observations with explicit state.
+
+    for each observation (in order):
+        track            pose of the frame (frame 0: identity; the world is the first camera)
+        keyframe rule    visibility IoU with the last keyframe (eq. 7) + motion/interval guards
+        if keyframe:
+            grow         Gaussians for the unexplained pixels, downsampled at rho_pc
+            map          optimise the window (+ replay) with colour/depth L1 + eq. 8 regulariser
+            prune        transparent / oversized Gaussians
+            features     feature-only pass on the labelled window views (eq. 9), if a prior
+            checkpoint   map + state (+ RNG state) into checkpoint_dir
+
+There are no threads and no globals: everything a frame needs is in :class:`SlamState`, and
+every random draw comes from ``SlamState.generator`` (a torch.Generator seeded with
+``cfg.seed``), which is checkpointed, so an interrupted run resumed from its last checkpoint
+ends bit for bit where the uninterrupted run does. The engine never sees ground truth: it
+takes :class:`gsffkit.structures.Observation` and a :class:`gsffkit.structures.PriorSource`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import resource
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence, Union
+
+import numpy as np
+import torch
+
+from gsffkit.engine import features as feat
+from gsffkit.engine import mapping
+from gsffkit.engine.config import SlamConfig
+from gsffkit.engine.gaussians import GaussianMap
+from gsffkit.engine.keyframes import Keyframe, KeyframeSet, decide
+from gsffkit.errors import EngineError, where
+from gsffkit.structures import Observation, PriorSource
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- events
+@dataclass(frozen=True)
+class FrameTracked:
+    """Sent after each frame's pose is known (and its keyframe decision made)."""
+
+    position: int  # position in the processed sequence
+    index: int  # Observation.index
+    total: int  # frames to process
+    world_to_cam: np.ndarray  # [4, 4] float64
+    is_keyframe: bool
+    num_keyframes: int
+    num_gaussians: int
+    tracking_iterations: int
+    elapsed_s: float  # since the run (or resume) started
+    fps: float  # frames processed in this session / elapsed_s
+
+
+@dataclass(frozen=True)
+class KeyframeAdded:
+    position: int
+    index: int
+    keyframe_id: int
+    reason: str  # "first" | "overlap" | "motion" | "interval"
+    iou: float
+    added: int  # Gaussians added by growth
+
+
+@dataclass(frozen=True)
+class MapUpdated:
+    position: int
+    index: int
+    num_gaussians: int
+    pruned: int
+    mapping_loss: float
+    feature_loss: float
+
+
+SlamEvent = Union[FrameTracked, KeyframeAdded, MapUpdated]
+EventFn = Callable[[SlamEvent], None]
+
+
+# ----------------------------------------------------------------------------- state / result
+@dataclass
+class SlamState:
+    """Everything the loop carries between frames (checkpointed at keyframes)."""
+
+    position: int  # next observation position to process
+    world_to_cams: list[torch.Tensor]  # [4, 4] float64 per processed frame (CPU)
+    frame_indices: list[int]  # Observation.index per processed frame
+    keyframes: KeyframeSet
+    gmap: GaussianMap
+    generator: torch.Generator
+    scene_radius: float = 0.0
+    frames_since_keyframe: int = 0
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    counts: dict[str, int] = field(default_factory=dict)
+    views: dict[int, mapping.View] = field(default_factory=dict)  # keyframe position -> cached view (not saved)
+
+
+@dataclass(frozen=True)
+class SlamResult:
+    world_to_cam: np.ndarray  # [N, 4, 4] float64, one per processed frame
+    frame_indices: tuple[int, ...]  # Observation.index per processed frame
+    keyframe_positions: tuple[int, ...]
+    keyframe_indices: tuple[int, ...]  # Observation.index of each keyframe
+    gmap: GaussianMap
+    timings: dict[str, float]  # tracking, keyframes, growth, mapping, features, checkpoint, total
+    peak_memory_mb: float
+    counts: dict[str, int]
+    num_classes: int  # decoded label channels (0 without a label prior)
+
+
+def new_state(cfg: SlamConfig, device: torch.device | str = "cpu") -> SlamState:
+    g = torch.Generator(device="cpu")
+    g.manual_seed(int(cfg.seed))
+    return SlamState(position=0, world_to_cams=[], frame_indices=[], keyframes=KeyframeSet(),
+                     gmap=GaussianMap.empty(cfg.feature_dim, device=torch.device(device)), generator=g)
+
+
+def _add_time(state: SlamState, stage: str, t0: float) -> float:
+    t = time.perf_counter()
+    state.timings[stage] = state.timings.get(stage, 0.0) + (t - t0)
+    return t
+
+
+def _count(state: SlamState, key: str, n: int = 1) -> None:
+    state.counts[key] = state.counts.get(key, 0) + int(n)
+
+
+# ----------------------------------------------------------------------------- the loop
+def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cfg: SlamConfig, *,
+             callback: EventFn | None = None, checkpoint_dir: str | Path | None = None, resume: bool = False,
+             device: torch.device | str = "cpu") -> SlamResult:
+    """Run the SLAM loop over ``observations`` (random access; keyframes are re-read from it).
+
+    Args:
+        observations: the frames in processing order (a list or a lazy sequence).
+        priors: semantic supervision (kind "labels" / "none"), or None.
+        cfg: the resolved config (presets in :mod:`gsffkit.engine.config`).
+        callback: receives :class:`FrameTracked`, :class:`KeyframeAdded`, :class:`MapUpdated`;
+            an exception raised there stops the run (the last checkpoint stays resumable).
+        checkpoint_dir: where map + state are written at each keyframe (None: no checkpoints).
+        resume: continue from the checkpoint in ``checkpoint_dir`` (fails if there is none,
+            or if it was written with another config or sequence).
+        device: torch device for the map and the images.
+    """
+    from gsffkit.engine import checkpoint as ckpt
+    from gsffkit.engine import tracking
+
+    device = torch.device(device)
+    num_classes = _check_priors(priors, cfg)
+    total = len(observations)
+    if total == 0:
+        raise EngineError("no observations to process" + where(param="frames"))
+    if resume:
+        if checkpoint_dir is None or not ckpt.exists(checkpoint_dir):
+            raise EngineError("nothing to resume: no checkpoint" + where(path=checkpoint_dir))
+        state = ckpt.load(checkpoint_dir, cfg, observations, device)
+        log.info("resuming at frame position %d/%d (%d keyframes, %d Gaussians)", state.position, total,
+                 len(state.keyframes), len(state.gmap))
+    else:
+        state = new_state(cfg, device)
+    t_start = time.perf_counter()
+    start_pos = state.position
+    for pos in range(state.position, total):
+        obs = observations[pos]
+        rgb, depth = _images(obs, device)
+        t0 = time.perf_counter()
+        iters = 0
+        rendered = None
+        if pos == 0:
+            w2c = torch.eye(4, dtype=torch.float64)
+        else:
+            prev = torch.stack(state.world_to_cams)
+            init = tracking.initial_pose(prev, cfg.tracking)
+            try:
+                res = tracking.track(rgb, depth, obs.intrinsics, state.gmap, init.to(device), cfg.tracking,
+                                     cfg.render, frame=int(obs.index))
+                w2c = res.world_to_cam.detach().to("cpu", torch.float64)
+                iters = int(res.iterations)
+                if cfg.reuse_tracking_render and res.render is not None:
+                    rendered = res.render
+            except EngineError as exc:
+                log.warning("tracking failed at frame %d (%s); keeping the initial pose", obs.index, exc)
+                _count(state, "tracking_failures")
+                w2c = init.detach().to("cpu", torch.float64)
+            if not bool(torch.isfinite(w2c).all()):
+                raise EngineError("tracking produced a non-finite pose" + where(frame=obs.index))
+        state.world_to_cams.append(w2c)
+        state.frame_indices.append(int(obs.index))
+        t0 = _add_time(state, "tracking", t0)
+
+        # keyframe rule on the visibility at the tracked pose
+        w2c_dev = w2c.to(device, state.gmap.means.dtype)
+        if rendered is None and len(state.gmap):
+            with torch.no_grad():
+                rendered = mapping.render_map(state.gmap, obs.intrinsics, w2c_dev, cfg.render)
+            _count(state, "renders")
+        visible = rendered.visible if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
+        last = state.keyframes.last
+        valid = depth[depth > 0]
+        median_depth = float(valid.median()) if valid.numel() else 1.0
+        decision = decide(visible, w2c, last.visible if last else None, last.world_to_cam if last else None,
+                          state.frames_since_keyframe + 1, median_depth, cfg.keyframes)
+        t0 = _add_time(state, "keyframes", t0)
+
+        if decision.is_keyframe:
+            _keyframe(state, pos, obs, rgb, depth, w2c, w2c_dev, rendered, decision, priors, num_classes,
+                      observations, cfg, callback, device)
+            state.frames_since_keyframe = 0
+        else:
+            state.frames_since_keyframe += 1
+        state.position = pos + 1
+        _count(state, "frames")
+        if decision.is_keyframe and checkpoint_dir is not None:
+            t0 = time.perf_counter()
+            ckpt.save(checkpoint_dir, state, cfg, observations)
+            _add_time(state, "checkpoint", t0)
+        elapsed = time.perf_counter() - t_start
+        if callback is not None:
+            callback(FrameTracked(pos, obs.index, total, w2c.numpy().copy(), decision.is_keyframe,
+                                  len(state.keyframes), len(state.gmap), iters, elapsed,
+                                  (pos + 1 - start_pos) / max(elapsed, 1e-9)))
+    state.timings["total"] = state.timings.get("total", 0.0) + (time.perf_counter() - t_start)
+    if checkpoint_dir is not None:  # the final map + state (the run folder's checkpoint/)
+        ckpt.save(checkpoint_dir, state, cfg, observations)
+    kfs = state.keyframes.keyframes
+    return SlamResult(
+        world_to_cam=torch.stack(state.world_to_cams).numpy(),
+        frame_indices=tuple(state.frame_indices),
+        keyframe_positions=tuple(k.position for k in kfs),
+        keyframe_indices=tuple(k.index for k in kfs),
+        gmap=state.gmap,
+        timings=dict(state.timings),
+        peak_memory_mb=peak_memory_mb(device),
+        counts=dict(state.counts),
+        num_classes=num_classes,
+    )
+
+
+def _check_priors(priors: PriorSource | None, cfg: SlamConfig) -> int:
+    if priors is None or priors.kind == "none" or not cfg.features.enabled:
+        return 0
+    feat.check_prior(priors.kind, priors.num_classes, cfg.feature_dim)
+    return int(priors.num_classes) if priors.kind == "labels" else 0
+
+
+def _images(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    rgb = torch.as_tensor(np.ascontiguousarray(obs.rgb), dtype=torch.float32, device=device)
+    depth = torch.as_tensor(np.ascontiguousarray(obs.depth), dtype=torch.float32, device=device)
+    if rgb.dim() != 3 or rgb.shape[-1] != 3 or depth.shape != rgb.shape[:2]:
+        raise EngineError(f"observation rgb {tuple(rgb.shape)} / depth {tuple(depth.shape)} are not HxWx3 / HxW"
+                          + where(frame=obs.index, param="rgb"))
+    if (obs.intrinsics.width, obs.intrinsics.height) != (rgb.shape[1], rgb.shape[0]):
+        raise EngineError(f"intrinsics are {obs.intrinsics.width}x{obs.intrinsics.height} but the image is "
+                          f"{rgb.shape[1]}x{rgb.shape[0]}" + where(frame=obs.index, param="intrinsics"))
+    return rgb, depth
+
+
+def keyframe_view(state: SlamState, position: int, observations: Sequence[Observation], priors: PriorSource | None,
+                  world_to_cam: torch.Tensor, device: torch.device, num_classes: int) -> mapping.View:
+    """The cached mapping view of the keyframe at ``position`` (re-read if not cached)."""
+    v = state.views.get(position)
+    if v is None:
+        obs = observations[position]
+        rgb, depth = _images(obs, device)
+        labels = None
+        if num_classes and priors is not None:
+            pf = priors.get(obs.index)
+            if pf is not None and pf.labels is not None:
+                labels = torch.as_tensor(np.asarray(pf.labels), dtype=torch.int64, device=device)
+                if labels.shape != depth.shape:
+                    raise EngineError(f"prior labels {tuple(labels.shape)} do not match the image "
+                                      f"{tuple(depth.shape)}" + where(frame=obs.index, param="priors"))
+        v = mapping.View(rgb, depth, obs.intrinsics, world_to_cam, labels)
+        state.views[position] = v
+    return v
+
+
+def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, w2c, w2c_dev, rendered, decision,
+              priors, num_classes: int, observations, cfg: SlamConfig, callback, device) -> None:
+    t0 = time.perf_counter()
+    first = len(state.keyframes) == 0
+    kid = len(state.keyframes)
+    if first:
+        valid = depth[depth > 0]
+        max_depth = float(valid.max()) if valid.numel() else 0.0
+        state.scene_radius = max_depth / cfg.mapping.scene_radius_depth_ratio
+    rho = cfg.mapping.first_rho_pc if (first and cfg.mapping.first_rho_pc is not None) else cfg.mapping.rho_pc
+    state.gmap, added = mapping.grow(state.gmap, rgb, depth, obs.intrinsics, w2c_dev, rendered, cfg.mapping,
+                                     state.generator, kid, rho)
+    _count(state, "added", added)
+    t0 = _add_time(state, "growth", t0)
+
+    n = len(state.gmap)
+    state.keyframes.add(Keyframe(pos, int(obs.index), w2c, torch.zeros(n, dtype=torch.bool, device=device)),
+                        cfg.keyframes)
+    if callback is not None:
+        callback(KeyframeAdded(pos, int(obs.index), kid, decision.reason, decision.iou, added))
+
+    ids = list(state.keyframes.window) + state.keyframes.replay(cfg.keyframes.replay, state.generator)
+    views = [keyframe_view(state, state.keyframes.keyframes[i].position, observations, priors,
+                           state.keyframes.keyframes[i].world_to_cam.to(device, torch.float32), device, num_classes)
+             for i in ids]
+    iters = cfg.mapping.first_iterations if first else cfg.mapping.iterations
+    state.gmap, mstats = mapping.optimise(state.gmap, views, cfg.mapping, cfg.render, state.generator, iters)
+    _count(state, "mapping_renders", mstats.renders)
+    before = len(state.gmap)
+    state.gmap, keep = mapping.prune(state.gmap, cfg.mapping, state.scene_radius)
+    pruned = before - len(state.gmap)
+    if pruned:
+        state.keyframes.apply_keep(keep)
+    _count(state, "pruned", pruned)
+    # refresh the new keyframe's visibility now that its own Gaussians exist (MonoGS updates
+    # keyframe visibility during mapping)
+    with torch.no_grad():
+        out = mapping.render_map(state.gmap, obs.intrinsics, w2c_dev, cfg.render)
+    state.keyframes.keyframes[kid].visible = out.visible.clone()
+    _count(state, "renders")
+    t0 = _add_time(state, "mapping", t0)
+
+    fstats_loss = float("nan")
+    if num_classes:
+        lviews = [feat.LabelledView(v.intrinsics, v.world_to_cam, v.labels) for v in views if v.labels is not None]
+        state.gmap, fstats = feat.optimise_features(state.gmap, lviews, num_classes, cfg.features, cfg.render,
+                                                    state.generator)
+        fstats_loss = fstats.final_loss
+        _count(state, "feature_renders", fstats.renders)
+        _add_time(state, "features", t0)
+    if not cfg.cache_keyframes:  # keep only the window's views; replay views are re-read
+        keep_pos = {state.keyframes.keyframes[i].position for i in state.keyframes.window}
+        state.views = {p: v for p, v in state.views.items() if p in keep_pos}
+    if callback is not None:
+        callback(MapUpdated(pos, int(obs.index), len(state.gmap), pruned, mstats.final_loss, fstats_loss))
+
+
+def peak_memory_mb(device: torch.device | str) -> float:
+    """Peak memory: torch.cuda.max_memory_allocated on CUDA, the process's max RSS on CPU."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    return rss / 1024.0 if not math.isnan(rss) else 0.0

@@ -1,0 +1,127 @@
+"""Export a run to files: a registry of formats, each a function returning the file contents.
+
+A format function is ``fn(run_dir: Path, name: str) -> bytes | dict[str, bytes]``: ``name`` is
+the output file name; a dict maps file names (relative to the output folder, e.g. the main
+file plus sidecars) to contents. :func:`export` writes every file atomically (temp file beside
+the target, renamed into place only after all files were produced), refuses to overwrite
+existing files unless ``overwrite``, and defaults to the run's ``exports/`` folder.
+
+Other stages add formats with :func:`register` (glTF, mesh, COLMAP, MCAP...); a format whose
+optional modules are missing is listed with the extra to install.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Union
+
+from gsffkit.errors import ExportError, MissingExtraError
+
+log = logging.getLogger(__name__)
+
+Payload = Union[bytes, dict[str, bytes]]
+
+
+@dataclass(frozen=True)
+class ExportFormat:
+    name: str  # CLI name, e.g. "ply-semantic"
+    description: str
+    default_name: str  # file name in exports/ when no --out is given
+    func: Callable[[Path, str], Payload]
+    requires: tuple[str, ...] = ()  # importable modules the format needs
+    extra: str = ""  # pip extra providing them
+
+    def missing(self) -> list[str]:
+        return [m for m in self.requires if importlib.util.find_spec(m) is None]
+
+
+FORMATS: dict[str, ExportFormat] = {}
+
+
+def register(fmt: ExportFormat) -> ExportFormat:
+    FORMATS[fmt.name] = fmt
+    return fmt
+
+
+def available_formats() -> dict[str, str]:
+    """name -> "" when usable, else the install hint."""
+    return {n: ("" if not f.missing() else f"needs {', '.join(f.missing())}: pip install 'gsffkit[{f.extra}]'")
+            for n, f in sorted(FORMATS.items())}
+
+
+def _listing() -> str:
+    return ", ".join(n if not hint else f"{n} ({hint})" for n, hint in available_formats().items())
+
+
+def get_format(name: str) -> ExportFormat:
+    fmt = FORMATS.get(name)
+    if fmt is None:
+        raise ExportError(f"unknown export format '{name}'; available: {_listing()} (param=--format)")
+    miss = fmt.missing()
+    if miss:
+        raise MissingExtraError(f"export format '{name}' needs {', '.join(miss)}: pip install 'gsffkit[{fmt.extra}]'")
+    return fmt
+
+
+def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *, overwrite: bool = False) -> list[Path]:
+    """Export run ``run_dir`` as ``fmt`` to ``out`` (a file path; default
+    ``<run>/exports/<format's default name>``). Returns the written paths, main file first."""
+    run_dir = Path(run_dir)
+    spec = get_format(fmt)
+    if not (run_dir / "run.json").is_file():
+        raise ExportError(f"not a run folder: run.json missing (path={run_dir})")
+    out = Path(out) if out is not None else run_dir / "exports" / spec.default_name
+    if out.is_dir():
+        out = out / spec.default_name
+    payload = spec.func(run_dir, out.name)
+    files = {out.name: payload} if isinstance(payload, (bytes, bytearray)) else dict(payload)
+    targets = {out.parent / rel: data for rel, data in files.items()}
+    existing = [str(p) for p in targets if p.exists()]
+    if existing and not overwrite:
+        raise ExportError(f"output exists (pass --overwrite to replace it) (path={', '.join(existing)})")
+    _write_all(targets)
+    written = sorted(targets, key=lambda p: p.name != out.name)
+    log.info("exported %s: %s", fmt, ", ".join(str(p) for p in written))
+    return written
+
+
+def _write_all(targets: dict[Path, bytes]) -> None:
+    """Stage every file as a temp file beside its target, then rename them all; on any error
+    the temps are removed and no target is touched."""
+    staged: list[tuple[Path, Path]] = []
+    try:
+        for path, data in targets.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            staged.append((Path(tmp), path))
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+        for tmp, path in staged:
+            os.replace(tmp, path)
+    finally:
+        for tmp, _ in staged:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+
+def _register_builtin() -> None:
+    from gsffkit.export import ply, trajectory
+
+    register(ExportFormat("ply", "3DGS PLY (INRIA layout, SH degree 0)", "map.ply", ply.export_ply))
+    register(ExportFormat("ply-semantic", "3DGS PLY coloured by label + label/f_feat_* properties and "
+                          ".features.npy/.labels.npy sidecars", "map-semantic.ply", ply.export_ply_semantic))
+    register(ExportFormat("trajectory-tum", "estimated cam_to_world, TUM text", "trajectory.tum.txt",
+                          trajectory.export_tum))
+    register(ExportFormat("trajectory-kitti", "estimated cam_to_world, KITTI 3x4 rows", "trajectory.kitti.txt",
+                          trajectory.export_kitti))
+
+
+_register_builtin()
+
+__all__ = ["ExportFormat", "FORMATS", "available_formats", "export", "get_format", "register"]

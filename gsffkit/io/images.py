@@ -1,0 +1,156 @@
+"""Image decoding for the dataset readers: one place that turns files into gsffkit arrays.
+
+Every function raises :class:`~gsffkit.errors.DatasetError` naming path, frame and parameter
+when a file is missing, unreadable, truncated, or has the wrong dtype or channel count.
+
+- colour: 8-bit 3-channel (or 4-channel, alpha dropped) -> float32 HxWx3 RGB in [0, 1]
+  (``uint8 / 255``, computed in float32; cv2 decodes BGR, we flip to RGB);
+- depth: 16-bit (or float32) single-channel -> float32 metres (``raw / depth_scale`` in float32),
+  0 where the raw value is 0, listed as invalid (7-Scenes 65535), negative or non-finite;
+- labels: 8/16-bit single-channel -> int32 ids (0 = void).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gsffkit.errors import DatasetError, where
+
+log = logging.getLogger(__name__)
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"  # last 8 bytes of every complete PNG (IEND type + CRC)
+_JPEG_MAGIC = b"\xff\xd8"
+_JPEG_END = b"\xff\xd9"  # EOI marker
+
+# Some encoders pad JPEGs after EOI; look for the marker in this many tail bytes.
+_JPEG_TAIL = 64
+
+
+def read_bytes(path: Path, frame: int | None, param: str) -> np.ndarray:
+    """File content as a uint8 array, or DatasetError if missing/unreadable/truncated."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise DatasetError(f"image file not found{where(path, frame, param)}") from None
+    except OSError as exc:
+        raise DatasetError(f"cannot read image file: {exc.strerror}{where(path, frame, param)}") from None
+    if data.size == 0:
+        raise DatasetError(f"image file is empty{where(path, frame, param)}")
+    head = data[:8].tobytes()
+    if head.startswith(_PNG_MAGIC) and not data[-8:].tobytes() == _PNG_END:
+        raise DatasetError(f"PNG is truncated (no IEND chunk at the end){where(path, frame, param)}")
+    if head.startswith(_JPEG_MAGIC) and _JPEG_END not in data[-_JPEG_TAIL:].tobytes():
+        raise DatasetError(f"JPEG is truncated (no end-of-image marker){where(path, frame, param)}")
+    return data
+
+
+def decode(path: Path, frame: int | None, param: str) -> np.ndarray:
+    """Decode an image file as stored (cv2 IMREAD_UNCHANGED: BGR order, native dtype)."""
+    data = read_bytes(path, frame, param)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DatasetError(f"cannot decode image (corrupt or unsupported format){where(path, frame, param)}")
+    return img
+
+
+def image_size(path: Path, frame: int | None = None, param: str = "rgb") -> tuple[int, int]:
+    """(width, height) of an image file (decodes it; used once per reader, not per frame)."""
+    img = decode(path, frame, param)
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def color_u8(path: Path, frame: int | None, param: str = "rgb") -> np.ndarray:
+    """uint8 HxWx3 RGB as stored (before the float conversion; undistortion works on this)."""
+    img = decode(path, frame, param)
+    if img.dtype != np.uint8:
+        raise DatasetError(f"colour image must be 8-bit, got {img.dtype}{where(path, frame, param)}")
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        ch = 1 if img.ndim == 2 else img.shape[2]
+        raise DatasetError(f"colour image must have 3 channels, got {ch}{where(path, frame, param)}")
+    return np.ascontiguousarray(img[:, :, 2::-1])  # BGR(A) -> RGB
+
+
+def to_float_rgb(rgb_u8: np.ndarray) -> np.ndarray:
+    """uint8 RGB -> float32 in [0, 1] (``x / 255`` in float32)."""
+    return rgb_u8.astype(np.float32) / np.float32(255.0)
+
+
+def read_color(path: Path, frame: int | None, param: str = "rgb") -> np.ndarray:
+    """float32 HxWx3 RGB in [0, 1]."""
+    return to_float_rgb(color_u8(path, frame, param))
+
+
+def depth_raw(path: Path, frame: int | None, param: str = "depth") -> np.ndarray:
+    """Single-channel uint16 or float32 depth as stored."""
+    img = decode(path, frame, param)
+    if img.ndim != 2:
+        raise DatasetError(f"depth image must have 1 channel, got {img.shape[2]}{where(path, frame, param)}")
+    if img.dtype not in (np.uint16, np.float32):
+        raise DatasetError(f"depth image must be 16-bit (or float32), got {img.dtype}{where(path, frame, param)}")
+    return img
+
+
+def depth_to_metres(raw: np.ndarray, depth_scale: float, invalid_values: tuple[int, ...] = ()) -> np.ndarray:
+    """Raw depth -> float32 metres (``raw / depth_scale``); invalid markers, <= 0, NaN/inf -> 0."""
+    d = raw.astype(np.float32) / np.float32(depth_scale)
+    bad = ~np.isfinite(d) | (d < 0)
+    for v in invalid_values:
+        bad |= raw == v
+    if bad.any():
+        d[bad] = 0.0
+    return d
+
+
+def read_depth(path: Path, frame: int | None, depth_scale: float,
+               invalid_values: tuple[int, ...] = (), param: str = "depth") -> np.ndarray:
+    """float32 HxW metres with 0 = invalid."""
+    return depth_to_metres(depth_raw(path, frame, param), depth_scale, invalid_values)
+
+
+def read_labels(path: Path, frame: int | None, param: str = "labels") -> np.ndarray:
+    """int32 HxW class ids as stored (8- or 16-bit single-channel PNG)."""
+    img = decode(path, frame, param)
+    if img.ndim != 2:
+        raise DatasetError(f"label image must have 1 channel, got {img.shape[2]}{where(path, frame, param)}")
+    if img.dtype not in (np.uint8, np.uint16, np.int32):
+        raise DatasetError(f"label image must be 8- or 16-bit, got {img.dtype}{where(path, frame, param)}")
+    return img.astype(np.int32)
+
+
+def resize_linear(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Bilinear resize (cv2 INTER_LINEAR), used for colour."""
+    if img.shape[1] == width and img.shape[0] == height:
+        return img
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
+def resize_nearest(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resize (cv2 INTER_NEAREST), used for labels and depth."""
+    if img.shape[1] == width and img.shape[0] == height:
+        return img
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_NEAREST)
+
+
+def undistort_maps(K: np.ndarray, distortion: tuple[float, ...], width: int, height: int):
+    """cv2 remap tables that undistort an image keeping the same K (MonoGS's choice)."""
+    return cv2.initUndistortRectifyMap(
+        np.asarray(K, np.float64), np.asarray(distortion, np.float64), None,
+        np.asarray(K, np.float64), (int(width), int(height)), cv2.CV_32FC1,
+    )
+
+
+def remap(img: np.ndarray, maps) -> np.ndarray:
+    """Apply undistortion maps (bilinear)."""
+    return cv2.remap(img, maps[0], maps[1], interpolation=cv2.INTER_LINEAR)
+
+
+def crop(img: np.ndarray, edge: int) -> np.ndarray:
+    """Remove ``edge`` pixels from each border."""
+    if edge <= 0:
+        return img
+    return img[edge:-edge, edge:-edge]

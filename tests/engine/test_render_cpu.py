@@ -1,0 +1,230 @@
+"""The compiled cpu render backend against the float64 brute-force oracle and the torch backend.
+
+Tolerances (float32 kernels; the references run in float64):
+- images: atol 2e-6 on rgb/alpha, 2e-6 relative to the depth range on depth, 3e-6 on features;
+  we measured <= 4e-7 / 5e-7 / 9e-7 (float32 rounding of ~50 blended terms per pixel).
+- gradients: |cpu - torch64| <= 1e-4 |torch64| + 3e-5 max|torch64| per tensor; we measured at
+  most 5.6e-6 of the maximum (the pose gradient, a sum over all Gaussians).
+- discrete outputs (radii, touched, visible) must match exactly on these fixed seeds; the
+  oracle's ``min_margin`` says how far the scene is from a cut-off, in float64, and the
+  float32 kernel happens to land on the same side everywhere (checked when the seeds were
+  chosen; a changed scene generator may need a new seed, not a looser test).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+import torch
+
+from gsffkit.engine.render import Camera, RenderSettings, render
+from gsffkit.engine.render import backends, cpu_backend
+from tests.engine.render_reference import make_scene, reference_render
+
+BG = (0.2, 0.4, 0.6)
+CPU = RenderSettings(backend="cpu", background=BG)
+TORCH = RenderSettings(backend="torch", background=BG)
+XI = (0.02, -0.01, 0.03, 0.01, 0.02, -0.015)
+
+# (seed, N, width, height, F): overlapping clusters, border straddlers, behind-camera and
+# beyond-far Gaussians, off-image ones, tiny and huge ones (make_scene mixes them all).
+SCENES = [
+    (1, 50, 40, 30, 128),
+    (2, 300, 64, 48, 16),
+    (3, 2000, 97, 61, 0),
+]
+
+pytestmark = pytest.mark.skipif(not cpu_backend.available(torch.device("cpu"))[0],
+                                reason="cpu backend did not build")
+
+
+def _inputs(scene, dtype=torch.float64):
+    return [t.detach().to(dtype).clone().requires_grad_(True)
+            for t in (scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                      scene.features)]
+
+
+def _render_with_grads(scene, settings, n_feat, dtype=torch.float64, seed=0):
+    """Render with pose delta and a random linear loss on every output; returns out, grads."""
+    args = _inputs(scene, dtype)
+    xi = torch.tensor(XI, dtype=dtype, requires_grad=True)
+    camera = Camera(scene.camera.fx, scene.camera.fy, scene.camera.cx, scene.camera.cy,
+                    scene.camera.width, scene.camera.height, scene.camera.world_to_cam.to(dtype))
+    out = render(*args[:4], camera, features=args[4] if n_feat else None, pose_delta=xi,
+                 render_features=bool(n_feat), settings=settings)
+    g = torch.Generator().manual_seed(seed)
+    loss = ((out.rgb * torch.randn(out.rgb.shape, generator=g, dtype=dtype)).sum()
+            + (out.depth * torch.randn(out.depth.shape, generator=g, dtype=dtype)).sum()
+            + (out.alpha * torch.randn(out.alpha.shape, generator=g, dtype=dtype)).sum())
+    if n_feat:
+        loss = loss + (out.features * torch.randn(out.features.shape, generator=g,
+                                                  dtype=dtype)).sum()
+    loss.backward()
+    grads = {name: a.grad for name, a in zip(("means", "log_scales", "opacity_logits",
+                                              "colors", "features"), args)}
+    grads["pose_delta"] = xi.grad
+    return out, grads
+
+
+def _scene(seed, n, w, h, f):
+    return make_scene(seed, n=n, width=w, height=h, n_features=max(f, 1))
+
+
+@pytest.mark.parametrize("seed,n,w,h,f", SCENES)
+def test_forward_matches_oracle(seed, n, w, h, f):
+    scene = _scene(seed, n, w, h, f)
+    xi = torch.tensor(XI, dtype=torch.float64)
+    out = render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                 scene.camera, features=scene.features if f else None, pose_delta=xi,
+                 render_features=bool(f), settings=CPU)
+    ref = reference_render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                           scene.camera, features=scene.features if f else None, pose_delta=xi,
+                           settings=CPU)
+    assert ref.touched.sum() > 0 and (ref.radii == 0).sum() > 0
+    np.testing.assert_allclose(out.rgb.numpy(), ref.rgb, atol=2e-6, rtol=0)
+    np.testing.assert_allclose(out.alpha.numpy(), ref.alpha, atol=2e-6, rtol=0)
+    np.testing.assert_allclose(out.depth.numpy(), ref.depth, atol=2e-6 * ref.depth.max(), rtol=0)
+    if f:
+        np.testing.assert_allclose(out.features.numpy(), ref.features, atol=3e-6, rtol=0)
+    else:
+        assert out.features is None
+    np.testing.assert_array_equal(out.radii.numpy(), ref.radii)
+    np.testing.assert_array_equal(out.touched.numpy(), ref.touched)
+    np.testing.assert_array_equal(out.visible.numpy(), ref.visible)
+    assert out.rgb.dtype == torch.float64  # float64 in, float64 out (computed in float32)
+    assert out.visible.dtype == torch.bool
+    assert out.touched.dtype == torch.int32 and out.radii.dtype == torch.int32
+    assert out.stats["backend"] == "cpu" and out.stats["pairs"] >= int(ref.touched.sum())
+
+
+def _assert_grad_close(name, got, want):
+    scale = want.abs().max().item()
+    err = (got - want).abs()
+    bound = 1e-4 * want.abs() + 3e-5 * scale
+    worst = (err - bound).max().item()
+    assert worst <= 0, f"{name}: max err {err.max().item():.3e} (scale {scale:.3e})"
+
+
+@pytest.mark.parametrize("seed,n,w,h,f", SCENES)
+def test_gradients_match_torch_backend(seed, n, w, h, f):
+    scene = _scene(seed, n, w, h, f)
+    out_c, g_cpu = _render_with_grads(scene, CPU, f)
+    out_t, g_ref = _render_with_grads(scene, TORCH, f)
+    torch.testing.assert_close(out_c.rgb, out_t.rgb, atol=2e-6, rtol=0)
+    for name in ("means", "log_scales", "opacity_logits", "colors", "pose_delta"):
+        assert g_ref[name].abs().max() > 0, name  # the scene exercises this gradient
+        _assert_grad_close(name, g_cpu[name], g_ref[name])
+    if f:
+        _assert_grad_close("features", g_cpu["features"], g_ref["features"])
+    else:
+        assert g_cpu["features"] is None
+
+
+def test_float32_inputs_match_torch_float32():
+    scene = make_scene(4, n=400, width=50, height=40, n_features=16, dtype=torch.float32)
+    out_c, g_cpu = _render_with_grads(scene, CPU, 16, dtype=torch.float32)
+    out_t, g_ref = _render_with_grads(scene, TORCH, 16, dtype=torch.float32)
+    assert out_c.rgb.dtype == torch.float32
+    for name in ("rgb", "alpha", "features"):
+        torch.testing.assert_close(getattr(out_c, name), getattr(out_t, name), atol=3e-6, rtol=0)
+    assert torch.equal(out_c.touched, out_t.touched) and torch.equal(out_c.radii, out_t.radii)
+    for name, want in g_ref.items():
+        _assert_grad_close(name, g_cpu[name], want)
+
+
+def test_feature_gradient_reaches_only_features():
+    scene = make_scene(2, n=300, width=64, height=48, n_features=16)
+    args = _inputs(scene)
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    out = render(*args[:4], scene.camera, features=args[4], pose_delta=xi, render_features=True,
+                 settings=CPU)
+    out.features.square().sum().backward()
+    assert args[4].grad.abs().max() > 0
+    for a in (*args[:4], xi):
+        assert a.grad is None or not a.grad.any()
+    # and the geometry loss gives no feature gradient
+    args2 = _inputs(scene)
+    out = render(*args2[:4], scene.camera, features=args2[4], render_features=True, settings=CPU)
+    (out.rgb.sum() + out.depth.sum()).backward()
+    assert args2[4].grad is None or not args2[4].grad.any()
+    assert args2[0].grad.abs().max() > 0
+
+
+def test_render_features_false_does_no_feature_work():
+    scene = make_scene(2, n=300, width=64, height=48, n_features=16)
+    poisoned = torch.full_like(scene.features, float("nan"))
+    ref = cpu_backend.render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                             scene.camera, None, False, CPU)
+    out = cpu_backend.render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                             scene.camera, poisoned, False, CPU)
+    assert out.features is None
+    assert torch.equal(out.rgb, ref.rgb) and torch.equal(out.depth, ref.depth)
+
+
+def test_empty_and_fully_culled_scenes():
+    cam = Camera(30.0, 30.0, 16.0, 12.0, 32, 24, torch.eye(4))
+    for means in (torch.zeros(0, 3), torch.tensor([[0.0, 0.0, -1.0], [0.1, 0.0, 200.0]])):
+        n = means.shape[0]
+        means = means.requires_grad_(True)
+        ls = torch.full((n,), -2.0, requires_grad=True)
+        out = render(means, ls, torch.zeros(n), torch.rand(n, 3), cam,
+                     features=torch.rand(n, 8), render_features=True, settings=CPU)
+        bg = torch.tensor(BG).expand(24, 32, 3)
+        assert torch.equal(out.rgb, bg) and not out.alpha.any() and not out.depth.any()
+        assert out.features.shape == (24, 32, 8) and not out.features.any()
+        assert not out.radii.any() and not out.touched.any() and not out.visible.any()
+        (out.rgb.sum() + out.depth.sum()).backward()
+        assert means.grad.shape == (n, 3) and not means.grad.any()
+
+
+def test_thread_count_does_not_change_result():
+    scene = make_scene(3, n=2000, width=97, height=61, n_features=4, dtype=torch.float32)
+    before = torch.get_num_threads()
+    outs = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            outs.append(_render_with_grads(scene, CPU, 4, dtype=torch.float32))
+    finally:
+        torch.set_num_threads(before)
+    (o1, g1), (o2, g2) = outs
+    assert torch.equal(o1.rgb, o2.rgb) and torch.equal(o1.features, o2.features)
+    assert torch.equal(o1.touched, o2.touched)
+    for name in ("means", "log_scales", "opacity_logits", "colors", "features"):
+        assert torch.equal(g1[name], g2[name]), name
+
+
+def test_build_dir_follows_torch_extensions_dir(monkeypatch, tmp_path):
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    path = cpu_backend._build_dir("gsffkit_render_cpu_x")
+    assert path.is_dir() and path.parent.parent == tmp_path and path.name == "gsffkit_render_cpu_x"
+
+
+def test_build_failure_falls_back_to_torch_with_one_warning(monkeypatch, caplog):
+    def broken():
+        raise RuntimeError("c++: command not found")
+
+    scene = make_scene(1, n=50, width=40, height=30)
+    try:
+        monkeypatch.setattr(cpu_backend, "_build", broken)
+        cpu_backend.reset_build_cache()
+        backends.reset_backend_cache()
+        ok, reason = cpu_backend.available(torch.device("cpu"))
+        assert not ok and "command not found" in reason
+        auto = RenderSettings(backend="auto", background=BG)
+        with caplog.at_level(logging.WARNING, logger="gsffkit.engine.render.backends"):
+            outs = [render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                           scene.camera, settings=auto) for _ in range(2)]
+        assert [o.stats["backend"] for o in outs] == ["torch", "torch"]
+        warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+        assert len(warnings) == 1 and "command not found" in warnings[0].getMessage()
+        with pytest.raises(Exception, match="not available"):
+            render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                   scene.camera, settings=CPU)
+    finally:
+        monkeypatch.undo()
+        cpu_backend.reset_build_cache()
+        backends.reset_backend_cache()
+    assert cpu_backend.available(torch.device("cpu"))[0]

@@ -1,0 +1,79 @@
+"""evaluate_run end to end on a hand-built run whose metrics are known in advance."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gsffkit.errors import EvalError
+from gsffkit.eval import AteProtocol, ate, evaluate_run
+from tests.eval import fakerun
+
+
+@pytest.fixture(scope="module")
+def gmap():
+    return fakerun.make_map()
+
+
+def test_exact_trajectory_and_known_image_offsets(tmp_path, gmap):
+    poses = fakerun.gt_poses(8)
+    store = fakerun.make_source(gmap, poses, rgb_offset=0.1, depth_offset=0.02)
+    run = fakerun.make_run(tmp_path, gmap, poses)
+    m = evaluate_run(run, store, every=5, render_settings=fakerun.settings())
+    assert m.ate_rmse_cm == pytest.approx(0.0, abs=1e-9)
+    assert [a.protocol.frames for a in m.ate] == ["all"]  # 2 keyframes < 3: keyframe ATE unavailable
+    assert any(u.name == "ate[keyframes]" for u in m.unavailable)
+    assert m.render.psnr_db == pytest.approx(20.0, abs=1e-3)  # rgb offset 0.1 on every valid pixel
+    assert m.render.depth_l1_cm == pytest.approx(2.0, abs=1e-3)
+    assert [f.index for f in m.render.frames] == [0, 5]
+    assert m.semantic.miou == pytest.approx(1.0) and m.semantic.pixel_accuracy == pytest.approx(1.0)
+    assert m.semantic.classes_used == (1, 2)
+    assert any(u.name == "lpips" for u in m.unavailable)
+    saved = json.loads((run / "metrics.json").read_text())
+    assert saved["ate"][0]["protocol"] == {"frames": "all", "align": "se3", "stat": "rmse",
+                                            "positions": "camera_center"}
+    assert saved["render"]["psnr_db"] == pytest.approx(m.render.psnr_db)
+    md = (run / "report" / "report.md").read_text()
+    assert "ATE RMSE [all]" in md and "LPIPS | unavailable" in md and "mIoU" in md
+    assert json.loads((run / "report" / "report.json").read_text())["config"]["preset"] == "test"
+
+
+def test_perturbed_trajectory_matches_ate_and_keyframes(tmp_path, gmap):
+    poses = fakerun.gt_poses(8)
+    rng = np.random.default_rng(0)
+    est = poses.copy()
+    est[:, :3, 3] += rng.normal(scale=0.01, size=(8, 3))
+    store = fakerun.make_source(gmap, poses, invalid=(3,))
+    run = fakerun.make_run(tmp_path, gmap, est, keyframes=(0, 2, 5, 7))
+    m = evaluate_run(run, store, every=4, render_settings=fakerun.settings())
+    valid = np.ones(8, bool)
+    valid[3] = False
+    want = ate(est, poses, valid=valid)
+    assert m.ate[0].value_m == pytest.approx(want.value_m, rel=1e-12)
+    assert m.ate[0].num_invalid_gt == 1 and m.ate[0].num_used == 7
+    kf = ate(est, poses, keyframes=[0, 2, 5, 7], protocol=AteProtocol(frames="keyframes"))
+    assert m.ate[1].value_m == pytest.approx(kf.value_m, rel=1e-12)
+    assert m.rpe.num_pairs == 5  # pairs (2,3) and (3,4) skipped
+    # wrong poses -> rendered images differ -> finite PSNR below the exact case
+    assert 5 < m.render.psnr_db < 60
+
+
+def test_store_at_higher_resolution_is_resized_like_the_run(tmp_path, gmap):
+    poses = fakerun.gt_poses(6)
+    store = fakerun.make_source(gmap, poses, rgb_offset=0.1, depth_offset=0.02, upsample=2)
+    run = fakerun.make_run(tmp_path, gmap, poses, extra={"downscale": 2})
+    m = evaluate_run(run, store, every=5, render_settings=fakerun.settings())
+    assert m.render.resolution == (fakerun.W, fakerun.H)
+    assert m.render.psnr_db == pytest.approx(20.0, abs=1e-3)
+    assert m.render.depth_l1_cm == pytest.approx(2.0, abs=1e-3)
+    assert m.semantic.miou == pytest.approx(1.0)
+
+
+def test_inconsistent_run_is_rejected(tmp_path, gmap):
+    poses = fakerun.gt_poses(6)
+    run = fakerun.make_run(tmp_path, gmap, poses)
+    store = fakerun.make_source(gmap, poses[:4], with_labels=False)
+    with pytest.raises(EvalError, match="not in the store"):
+        evaluate_run(run, store, render_settings=fakerun.settings(), write=False)

@@ -1,0 +1,81 @@
+"""7-Scenes reader: original and 3DMatch layouts, 65535 invalid depth, real redkitchen frames."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gsffkit.errors import DatasetError
+from gsffkit.io.sevenscenes import SevenScenesReader
+from tests.io.fixtures import expected_depth, expected_rgb, write_7scenes
+
+
+def test_original_layout_round_trip_and_65535_invalid(tmp_path):
+    w = write_7scenes(tmp_path, n=3)
+    r = SevenScenesReader(w.root, **w.options)
+    assert r.info.name == "redkitchen_seq-01" and r.info.extra["layout"] == "original"
+    assert r.info.intrinsics.fx == 585.0 and r.info.depth_scale == 1000.0
+    for i, f in enumerate(r):
+        np.testing.assert_array_equal(f.rgb, expected_rgb(w.rgb[i]))
+        np.testing.assert_array_equal(f.depth, expected_depth(w.depth[i], 1000.0, invalid=(65535,)))
+        np.testing.assert_allclose(f.cam_to_world, w.poses[i], atol=1e-15)
+        assert f.timestamp == pytest.approx(i / 30)
+    assert w.depth[0][1, 1] == 65535 and r[0].depth[1, 1] == 0.0
+    assert r[0].source_name == "seq-01/frame-000000.color.png"
+
+
+def test_3dmatch_layout_reads_camera_intrinsics(tmp_path):
+    w = write_7scenes(tmp_path, n=2, layout="3dmatch")
+    r = SevenScenesReader(w.root, width=16, height=12)
+    i = r.info.intrinsics
+    assert (i.fx, i.fy, i.cx, i.cy) == (12.0, 12.0, 7.5, 5.5) and r.info.extra["layout"] == "3dmatch"
+    np.testing.assert_array_equal(r[1].rgb, expected_rgb(w.rgb[1]))
+
+
+def test_several_sequences_need_seq(tmp_path):
+    w = write_7scenes(tmp_path, n=2, seqs=("seq-01", "seq-02"))
+    with pytest.raises(DatasetError, match=r"several sequences \(seq-01, seq-02\).*param=seq"):
+        SevenScenesReader(w.root, **w.options)
+    assert SevenScenesReader(w.root, seq="2", **w.options).info.extra["sequence"] == "seq-02"
+    with pytest.raises(DatasetError, match=r"no 7-Scenes frames in seq-07"):
+        SevenScenesReader(w.root, seq="seq-07", **w.options)
+
+
+def test_pose_count_mismatch(tmp_path):
+    w = write_7scenes(tmp_path, n=3)
+    (w.root / "seq-01" / "frame-000002.pose.txt").unlink()
+    with pytest.raises(DatasetError, match=r"3 colour files but 2 pose files"):
+        SevenScenesReader(w.root, **w.options)
+
+
+def test_bad_intrinsics_file(tmp_path):
+    w = write_7scenes(tmp_path, n=1, layout="3dmatch")
+    (w.root / "camera-intrinsics.txt").write_text("585 0\n0 585\n")
+    with pytest.raises(DatasetError, match=r"expected a 3x3 or 4x4 matrix, found 4 numbers.*param=intrinsics"):
+        SevenScenesReader(w.root)
+
+
+def test_nan_pose_is_an_error(tmp_path):
+    w = write_7scenes(tmp_path, n=2)
+    (w.root / "seq-01" / "frame-000001.pose.txt").write_text("nan " * 16)
+    with pytest.raises(DatasetError, match=r"NaN/inf.*frame=1, param=pose"):
+        SevenScenesReader(w.root, **w.options)
+
+
+def test_real_redkitchen(shared_data):
+    r = SevenScenesReader(shared_data / "7scenes" / "redkitchen")
+    assert len(r) == 300 and r.info.has_pose and r.info.extra["layout"] == "3dmatch"
+    i = r.info.intrinsics
+    assert (i.fx, i.fy, i.cx, i.cy, i.width, i.height) == (585.0, 585.0, 320.0, 240.0, 640, 480)
+    for rec in r.records:  # every pose was checked rigid (1e-2) by the reader; check tighter here
+        R = rec.cam_to_world[:3, :3]
+        assert np.abs(R.T @ R - np.eye(3)).max() < 1e-3
+    import cv2
+
+    f = r[33]  # this frame has 46 raw 65535 pixels
+    raw = cv2.imread(str(shared_data / "7scenes" / "redkitchen" / "frame-000033.depth.png"), cv2.IMREAD_UNCHANGED)
+    assert (raw == 65535).sum() == 46
+    assert not np.any(f.depth == np.float32(65.535)) and np.all(f.depth[raw == 65535] == 0)
+    valid = f.depth[f.depth > 0]
+    assert 0.8 <= valid.min() and valid.max() <= 3.61
+    assert f.rgb.shape == (480, 640, 3) and f.source_name == "frame-000033.color.jpg"
