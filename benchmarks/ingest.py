@@ -11,7 +11,8 @@ bit-exactly, raw = RawImage rgb8 in zstd chunks, png = CompressedImage PNG):
 
 Every stored frame read back is compared bit for bit with the reader's frame.
 
-    python benchmarks/ingest.py [--data PATH] [--frames 300] [--samples 50] [--modes auto,raw,png]
+    python benchmarks/ingest.py [--data PATH] [--frames 300] [--samples 50]
+                                [--modes auto,raw,png,auto:1048576]
 """
 
 from __future__ import annotations
@@ -105,12 +106,56 @@ def cv2_baseline(files: list[Path], idx: list[int]) -> tuple[float, float]:
     return seq, statistics.median(times) * 1e3
 
 
+def payload_options(files: list[Path], k: int = 20) -> None:
+    """Per-frame payload of the lossless options on ``k`` frames (medians): the mcap writer
+    compresses chunks with zstd level 3 (hard-coded), so other levels are what a patched
+    writer would give."""
+    import cv2
+    import zstandard
+
+    colors = [f for f in files if ".color." in f.name][:k]
+    rows: dict[str, list[tuple[float, float]]] = {}
+
+    def add(name, size, t):
+        rows.setdefault(name, []).append((size, t))
+
+    for c in colors:
+        bgr = cv2.imread(str(c), cv2.IMREAD_COLOR)
+        d = cv2.imread(str(c).replace(".color.jpg", ".depth.png"), cv2.IMREAD_UNCHANGED)
+        rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+        for lvl in (1, 3, 9, 19):
+            for name, arr in (("colour rgb8", rgb), ("depth 16UC1", d)):
+                comp = zstandard.ZstdCompressor(level=lvl).compress(arr.tobytes())
+                t = time.perf_counter()
+                zstandard.decompress(comp)
+                add(f"{name} zstd-{lvl}", len(comp), time.perf_counter() - t)
+        for name, arr in (("colour PNG-3", bgr), ("depth PNG-3", d)):
+            ok, buf = cv2.imencode(".png", arr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+            t = time.perf_counter()
+            cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+            add(name, len(buf), time.perf_counter() - t)
+        raw = c.read_bytes()
+        t = time.perf_counter()
+        cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
+        add("colour source JPEG (kept as is)", len(raw), time.perf_counter() - t)
+        dp = Path(str(c).replace(".color.jpg", ".depth.png"))
+        t = time.perf_counter()
+        cv2.imread(str(dp), cv2.IMREAD_UNCHANGED)
+        add("depth source PNG", dp.stat().st_size, time.perf_counter() - t)
+    print(f"\n| payload option ({len(colors)} frames) | KB/frame (median) | decode ms (median) |")
+    print("|---|---|---|")
+    for name, v in rows.items():
+        print(f"| {name} | {statistics.median(x for x, _ in v) / 1e3:.0f} | "
+              f"{statistics.median(t for _, t in v) * 1e3:.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--samples", type=int, default=50)
-    ap.add_argument("--modes", default="auto,raw,png")
+    ap.add_argument("--modes", default="auto,raw,png,auto:1048576",
+                    help="colour modes, each optionally with :chunk_size in bytes (default 64 KiB)")
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
 
@@ -145,10 +190,12 @@ def main() -> None:
         print("\n| colour mode | ingest frames/s | store MB | KB/frame | size / source | random read ms (median) "
               "| random p90 ms | sequential frames/s | exact |")
         print("|---|---|---|---|---|---|---|---|---|")
-        for mode in args.modes.split(","):
-            out = work / mode
+        for spec in args.modes.split(","):
+            mode, _, chunk = spec.partition(":")
+            cfg = StoreConfig(color=mode, chunk_size=int(chunk)) if chunk else StoreConfig(color=mode)
+            out = work / spec.replace(":", "-")
             t = time.perf_counter()
-            write_store(src, out, config=StoreConfig(color=mode))
+            write_store(src, out, config=cfg)
             ingest = n / (time.perf_counter() - t)
             size = (out / "sequence.mcap").stat().st_size + (out / "manifest.json").stat().st_size
             with SequenceStore(out) as st:
@@ -164,12 +211,13 @@ def main() -> None:
                 exact = all(st[i].rgb.tobytes() == f.rgb.tobytes() and st[i].depth.tobytes() == f.depth.tobytes()
                             and st[i].cam_to_world.tobytes() == f.cam_to_world.tobytes() for i, f in ref.items())
             times.sort()
-            print(f"| {mode} | {ingest:.1f} | {size / 1e6:.1f} | {size / n / 1e3:.0f} | {size / src_bytes:.2f} | "
+            print(f"| {mode}, chunks {cfg.chunk_size >> 10} KiB | {ingest:.1f} | {size / 1e6:.1f} | {size / n / 1e3:.0f} | {size / src_bytes:.2f} | "
                   f"{statistics.median(times) * 1e3:.2f} | {times[int(0.9 * (len(times) - 1))] * 1e3:.2f} | "
                   f"{seq:.0f} | {exact} |")
             shutil.rmtree(out)
     finally:
         shutil.rmtree(work, ignore_errors=True)
+    payload_options(files)
 
 
 if __name__ == "__main__":

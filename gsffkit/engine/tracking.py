@@ -105,8 +105,9 @@ class TrackingConfig:
     keep_best: bool = False
     """adam: return the rendered pose with the lowest loss instead of the last one (SplaTAM keeps
     the min-loss candidate; MonoGS keeps the last: default False)."""
-    gn_renders: int = 3
-    """gn: renders per frame at most (our measurement: 3 reach the adam solver's accuracy)."""
+    gn_renders: int = 4
+    """gn: renders per frame at most (our measurement: each render cuts the error ~10x; 3-4
+    reach the adam solver's accuracy from 2 cm / 1 deg)."""
     gn_iters: int = 10
     """gn: Gauss-Newton iterations per pyramid level and render (our measurement)."""
     gn_levels: int = 3
@@ -124,6 +125,11 @@ class TrackingConfig:
     """gn: Huber threshold in units of the residual scale (our choice)."""
     gn_max_depth_residual: float = 0.1
     """gn: point-to-plane correspondences farther than this (m) are rejected (our choice)."""
+    gn_depth_edge: float = 0.05
+    """gn: model pixels next to a depth jump larger than this fraction of the depth are not
+    used (splats blend across depth edges; our measurement on the synthetic room). 0: off."""
+    gn_edge_dilate: int = 1
+    """gn: pixels by which the depth-edge band is widened (our measurement)."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
 
@@ -371,6 +377,26 @@ def _normals(vert: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, tor
     return n * ok[..., None], ok
 
 
+def _smooth_depth(z: torch.Tensor, valid: torch.Tensor, rel_jump: float, dilate: int) -> torch.Tensor:
+    """[h, w] bool: no 4-neighbour depth differs by more than ``rel_jump`` x depth, with the
+    failing pixels dilated by ``dilate`` pixels. Splatting blends foreground and background
+    over a band of ~1-2 pixels at depth edges (and the un-normalised depth there is a mix),
+    so the model is only trusted away from them. ``rel_jump <= 0`` disables the test."""
+    if rel_jump <= 0:
+        return valid
+    zz = torch.where(valid, z, torch.zeros_like(z))
+    jump = torch.zeros_like(z)
+    jump[:, 1:] = torch.maximum(jump[:, 1:], (zz[:, 1:] - zz[:, :-1]).abs())
+    jump[:, :-1] = torch.maximum(jump[:, :-1], (zz[:, 1:] - zz[:, :-1]).abs())
+    jump[1:] = torch.maximum(jump[1:], (zz[1:] - zz[:-1]).abs())
+    jump[:-1] = torch.maximum(jump[:-1], (zz[1:] - zz[:-1]).abs())
+    bad = (jump > rel_jump * zz.clamp_min(1e-6)) & valid
+    if dilate > 0:
+        k = 2 * dilate + 1
+        bad = F.max_pool2d(bad.to(z.dtype)[None, None], k, stride=1, padding=dilate)[0, 0] > 0.5
+    return valid & ~bad
+
+
 def _build_levels(obs_rgb, obs_depth, edge, out: RenderOutput, K: Intrinsics, cfg: TrackingConfig) -> list[_Level]:
     alpha = out.alpha.detach()
     model_ok = alpha > cfg.alpha_mask
@@ -401,12 +427,13 @@ def _build_levels(obs_rgb, obs_depth, edge, out: RenderOutput, K: Intrinsics, cf
         oz = o_stack[..., 0]
         pts = _backproject(oz, fx, fy, cx, cy)[o_valid]
         mz = torch.where(m_valid, m_stack[..., 0], torch.zeros_like(m_stack[..., 0]))
+        smooth = m_valid & _smooth_depth(mz, m_valid, cfg.gn_depth_edge, cfg.gn_edge_dilate)
         vert = _backproject(mz, fx, fy, cx, cy)
-        normal, geo_ok = _normals(vert, m_valid)
+        normal, geo_ok = _normals(vert, smooth)
         g = m_stack[..., 1]
         gx, gy = image_gradient(g, dark_eps=0.0)
         # Photometric samples need the 3x3 neighbourhood valid (the gradient stencil).
-        mv = m_valid.to(g.dtype)[None, None]
+        mv = smooth.to(g.dtype)[None, None]
         nb_ok = F.max_pool2d(1.0 - mv, 3, stride=1, padding=1) < 0.5
         levels.append(_Level(
             fx=fx, fy=fy, cx=cx, cy=cy, obs_pts=pts, obs_grey=o_stack[..., 1][o_valid],

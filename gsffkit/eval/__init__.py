@@ -68,9 +68,11 @@ class RenderEval:
     frame_set: str
     render_features: bool
     backend: str = ""
+    frames_without_depth: int = 0  # GT depth all invalid: PSNR over all pixels, no depth L1
 
     def to_dict(self) -> dict:
         return {
+            "frames_without_depth": self.frames_without_depth,
             "psnr_db": self.psnr_db, "ssim": self.ssim, "depth_l1_cm": self.depth_l1_cm,
             "render_fps": self.render_fps, "num_frames": len(self.frames), "resolution": list(self.resolution),
             "frame_set": self.frame_set, "render_features": self.render_features, "backend": self.backend,
@@ -174,11 +176,6 @@ def evaluate_run(run_dir: str | Path, store=None, *, every: int = 5, render_sett
     """Evaluate run folder ``run_dir`` against ``store`` (a FrameSource with ground truth;
     default: the store the run read, ``RunInfo.store_path``). Writes ``metrics.json`` and
     ``report/`` (report.md + report.json) atomically unless ``write`` is False."""
-    import torch
-
-    from gsffkit.engine.gaussians import GaussianMap
-    from gsffkit.geometry import invert_se3
-    from gsffkit.log import report
     from gsffkit.runinfo import RunPaths, read_run_info
     from gsffkit.trajectory import read_tum
 
@@ -195,8 +192,25 @@ def evaluate_run(run_dir: str | Path, store=None, *, every: int = 5, render_sett
                         f" (path={paths.trajectory})")
     if not frame_idx:
         raise EvalError(f"run processed no frame (path={paths.info})")
-    if store is None:
+    opened = store is None
+    if opened:
         store = _open_store(info)
+    try:
+        return _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, progress, write,
+                         t_start)
+    finally:
+        if opened and hasattr(store, "close"):
+            store.close()
+
+
+def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, progress, write, t_start):
+    import torch
+
+    from gsffkit.engine.gaussians import GaussianMap
+    from gsffkit.geometry import invert_se3
+    from gsffkit.log import report
+
+    frame_idx = list(info.frame_indices)
     n_store = len(store)
     bad = [i for i in frame_idx if not 0 <= i < n_store]
     if bad:
@@ -301,6 +315,7 @@ def evaluate_run(run_dir: str | Path, store=None, *, every: int = 5, render_sett
             frames=tuple(rows), resolution=tuple(size),
             frame_set=f"every {every}th processed frame from position 0 ({len(rows)} of {len(frame_idx)}), keyframes included",
             render_features=semantic, backend=backend,
+            frames_without_depth=sum(not math.isfinite(r.depth_l1_cm) for r in rows),
         )
         if acc is not None:
             try:

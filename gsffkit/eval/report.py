@@ -21,6 +21,11 @@ def _fmt(v, nd: int = 3) -> str:
     return str(v)
 
 
+def _cell(text) -> str:
+    """Escape a markdown table cell (formulas such as |D_hat - D| contain pipes)."""
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
 def _flat(d, prefix: str = "", depth: int = 0, out=None, max_items: int = 60):
     out = [] if out is None else out
     if isinstance(d, dict):
@@ -73,7 +78,7 @@ def render_markdown(m, info, config: dict | None) -> str:
                  ("peak memory", f"{info.peak_memory_mb:.0f} MB"), ("gsffkit", info.version or "n/a")):
         lines.append(f"| {k} | {v} |")
     lines += ["", "## Metrics", "", "| metric | value | protocol |", "|---|---|---|"]
-    lines += [f"| {a} | {b} | {c} |" for a, b, c in metrics_table(m)]
+    lines += [f"| {_cell(a)} | {_cell(b)} | {_cell(c)} |" for a, b, c in metrics_table(m)]
     if m.semantic and m.semantic.per_class_iou:
         names = m.semantic.class_names
         lines += ["", "### Per-class IoU (global confusion matrix)", "", "| id | class | IoU % |", "|---|---|---|"]
@@ -86,7 +91,7 @@ def render_markdown(m, info, config: dict | None) -> str:
         lines.append(f"| evaluation | {m.eval_seconds:.2f} |")
     if config:
         lines += ["", "## Configuration (summary)", "", "| key | value |", "|---|---|"]
-        lines += [f"| {k} | {v} |" for k, v in _flat(config)]
+        lines += [f"| {_cell(k)} | {_cell(v)} |" for k, v in _flat(config)]
     return "\n".join(lines) + "\n"
 
 

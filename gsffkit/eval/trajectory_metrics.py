@@ -43,9 +43,9 @@ class AteProtocol:
     """Default camera centres (evo, MonoGS); "w2c_t" is SplaTAM's world_to_cam translation."""
 
     def describe(self) -> str:
-        return (f"ATE {self.stat.upper()} over {self.frames} frames, {self.align.upper()} Umeyama"
-                f" alignment, positions={self.positions}") if self.align != "none" else (
-                f"ATE {self.stat.upper()} over {self.frames} frames, no alignment, positions={self.positions}")
+        frames = "all processed frames" if self.frames == "all" else "keyframes only"
+        align = "no alignment" if self.align == "none" else f"{self.align.upper()} Umeyama alignment"
+        return f"ATE {self.stat.upper()} over {frames}, {align}, positions={self.positions}"
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,8 @@ import numpy as np
 from gsffkit.errors import DatasetError, where
 from gsffkit.io import images
 from gsffkit.io.associate import nearest
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, intrinsics_from_K, load_json,
-                             natural_key, override_intrinsics, parse_options, read_matrix, read_pose_file,
+from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, check_intrinsics, intrinsics_from_K,
+                             load_json, natural_key, parse_options, read_matrix, read_pose_file,
                              require_dir, require_file)
 from gsffkit.structures import Intrinsics
 from gsffkit.trajectory import read_tum
@@ -190,7 +190,7 @@ class FolderReader(SequenceReader):
             have["height"] = have["height"] or h
         base = Intrinsics(have["fx"], have["fy"], have["cx"], have["cy"], int(have["width"]), int(have["height"]),
                           tuple(opts.distortion or ()))
-        intr = override_intrinsics(base, _NoOverride(), ipath or root)
+        intr = check_intrinsics(base, ipath or root)
 
         # poses
         poses, pose_src = self._poses(opts, root, stems, ts if use_stem else None, calib)
@@ -259,7 +259,3 @@ class FolderReader(SequenceReader):
                                f"pair by order){where(src, param='poses')}")
         return list(traj.cam_to_world), str(src)
 
-
-@dataclass(frozen=True)
-class _NoOverride:
-    """Nothing to override (the folder reader merged options and the file already)."""

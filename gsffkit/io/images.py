@@ -97,12 +97,13 @@ def depth_raw(path: Path, frame: int | None, param: str = "depth") -> np.ndarray
 
 def depth_to_metres(raw: np.ndarray, depth_scale: float, invalid_values: tuple[int, ...] = ()) -> np.ndarray:
     """Raw depth -> float32 metres (``raw / depth_scale``); invalid markers, <= 0, NaN/inf -> 0."""
-    d = raw.astype(np.float32) / np.float32(depth_scale)
-    bad = ~np.isfinite(d) | (d < 0)
+    d = raw.astype(np.float32)
+    d /= np.float32(depth_scale)
+    if raw.dtype.kind == "f":  # float depth may hold NaN/inf/negatives; integer depth cannot
+        d[~(d > 0) | ~np.isfinite(d)] = 0.0
     for v in invalid_values:
-        bad |= raw == v
-    if bad.any():
-        d[bad] = 0.0
+        if v != 0:  # raw 0 is already 0 m
+            d[raw == v] = 0.0
     return d
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -237,16 +238,24 @@ def _family_format(ds: str, path: Path) -> str:
 def fingerprint(source: Any) -> str:
     """sha256 hex over the sorted (relative path, size, mtime_ns) of the files ``source`` reads.
 
-    Uses ``source.files()`` when the reader offers it, else every file under
-    ``source.info.source_path``. Cheap: ``stat`` only, no file contents.
+    Uses ``source.fingerprint()`` if the source defines one, else ``source.files()`` when the
+    reader offers it, else every file under an existing ``source.info.source_path``. Cheap:
+    ``stat`` only, no file contents. A source with no files on disk (generated data) hashes
+    its ``SequenceInfo`` instead.
     """
-    root = Path(getattr(source, "root", None) or source.info.source_path)
+    own = getattr(source, "fingerprint", None)
+    if callable(own):
+        return str(own())
+    root = Path(getattr(source, "root", None) or source.info.source_path or ".")
     if hasattr(source, "files"):
         files = list(source.files())
-    elif root.is_file():
+    elif source.info.source_path and root.is_file():
         files = [root]
-    else:
+    elif source.info.source_path and root.is_dir():
         files = [Path(d) / f for d, _, fs in os.walk(root) for f in fs]
+    else:
+        blob = json.dumps(source.info.to_dict(), sort_keys=True, default=str).encode()
+        return hashlib.sha256(b"info\n" + blob).hexdigest()
     rows = set()
     for f in files:
         f = Path(f)

@@ -336,6 +336,7 @@ class _FrameWriter:
         self.color_encodings: dict[str, int] = {}
         self.depth_encodings: dict[str, int] = {}
         self.label_encodings: dict[str, int] = {}
+        self._warned = False
 
     def _color(self, pos: int, frame: Frame, lt: int, path: Path) -> tuple[Any, dict]:
         RawImage, CompressedImage = self.classes[0], self.classes[1]
@@ -347,9 +348,16 @@ class _FrameWriter:
         else:
             codes = _exact_codes(rgb, 255.0, 255)
             u8, how = (codes if codes is not None else (None, None))
-        if self.color_schema is None:
-            want_comp = self.cfg.color in ("png", "source") or (
-                self.cfg.color == "auto" and u8 is not None and _encoded_of(self.source, pos) is not None)
+        enc = _encoded_of(self.source, pos) if self.cfg.color in ("auto", "source") and u8 is not None else None
+        if enc is not None and not (enc.format in ("jpeg", "png")
+                                    and np.array_equal(_decode_compressed(enc.data, path, pos), u8)):
+            if not self._warned:
+                log.warning("frame %d: the source's %s bytes do not decode to the frame's pixels "
+                            "(undistorted/cropped colour?); encoding the pixels instead", pos, enc.format)
+                self._warned = True
+            enc = None
+        if self.color_schema is None:  # fixed by frame 0
+            want_comp = self.cfg.color in ("png", "source") or (self.cfg.color == "auto" and enc is not None)
             self.color_schema = "compressed" if want_comp else "raw"
         meta: dict[str, Any] = {"recon": how}
         if u8 is None:
@@ -363,26 +371,19 @@ class _FrameWriter:
         if self.color_schema == "raw":
             meta["encoding"] = "rgb8"
             return _raw_image(RawImage, u8, "rgb8", lt, CAMERA_FRAME), meta
-        import cv2
+        if enc is None and self.cfg.color == "source":
+            raise StoreError("the source's colour bytes are missing or do not reproduce the frame; "
+                             "use --set store.color=auto" + where(path, pos, "store.color"))
+        if enc is not None:
+            data, fmt = enc.data, enc.format
+        else:  # lossless fallback inside a CompressedImage topic
+            import cv2
 
-        data, fmt = None, "png"
-        if self.cfg.color in ("auto", "source"):
-            enc = _encoded_of(self.source, pos)
-            if enc is not None and enc.format in ("jpeg", "png"):
-                if np.array_equal(_decode_compressed(enc.data, path, pos), u8):
-                    data, fmt = enc.data, enc.format
-                else:
-                    log.warning("frame %d: source %s bytes decode to different pixels here; "
-                                "storing PNG instead", pos, enc.format)
-            if data is None and self.cfg.color == "source":
-                raise StoreError("source colour bytes missing or not reproducible; use "
-                                 "--set store.color=auto" + where(path, pos, "store.color"))
-        if data is None:
             ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(u8), cv2.COLOR_RGB2BGR),
                                    [cv2.IMWRITE_PNG_COMPRESSION, int(self.cfg.png_level)])
             if not ok:  # pragma: no cover - cv2 failure
                 raise StoreError("PNG encoding failed" + where(path, pos, "rgb"))
-            data = buf.tobytes()
+            data, fmt = buf.tobytes(), "png"
         msg = CompressedImage(frame_id=CAMERA_FRAME, data=data, format=fmt)
         _stamp(msg.timestamp, lt)
         meta["encoding"] = fmt
@@ -621,7 +622,7 @@ class _Decoder:
                 u8 = _decode_compressed(CompressedImage.FromString(msgs[TOPIC_COLOR]).data, self.path, i)
             else:
                 u8 = _raw_array(RawImage.FromString(msgs[TOPIC_COLOR]), "colour", self.path, i)
-            if "crc32" in cm and zlib.crc32(u8.data if u8.flags.c_contiguous else u8.tobytes()) != cm["crc32"]:
+            if cm["encoding"] in ("jpeg", "png") and zlib.crc32(u8.data if u8.flags.c_contiguous else u8.tobytes()) != cm["crc32"]:
                 raise StoreError(
                     f"decoded colour differs from the ingested pixels ({cm['encoding']} decoder "
                     f"changed? ingested with {self.manifest.get('color_decoder')}); re-ingest with "
@@ -720,6 +721,13 @@ class SequenceStore:
         if f is not None and not f.closed:
             f.close()
 
+    def __getstate__(self) -> dict:
+        """Pickles as its folder (spawned workers reopen the store)."""
+        return {"folder": str(self.folder)}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["folder"])
+
     def __repr__(self) -> str:
         return f"SequenceStore({str(self.folder)!r}, frames={len(self)})"
 
@@ -733,10 +741,9 @@ class SequenceStore:
     def _check_open(self) -> None:
         if self.closed:
             raise StoreError("sequence store is closed" + where(self.folder))
-        if self._pid != os.getpid():  # forked (e.g. a DataLoader worker): the offset is shared
-            summary = self._reader.get_summary()
+        if self._pid != os.getpid():  # forked (e.g. a DataLoader worker): own handle, own offset
+            self._f.close()  # closes the child's copy of the descriptor only
             self._open_file()
-            self._reader._summary = summary
 
     def __getitem__(self, index: int) -> Frame:
         self._check_open()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -67,17 +69,25 @@ def test_matches_reference_float32():
     assert (out.visible.numpy() != ref.visible).sum() <= 1
 
 
-def test_tile_size_does_not_change_the_result():
-    scene = make_scene(6, n=150, width=45, height=29)  # not a multiple of any tile size
-    outs = [_render_scene(scene, settings=RenderSettings(backend="torch", tile_size=t))
-            for t in (8, 16, 32)]
-    for other in outs[1:]:
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_tile_size_does_not_change_the_result(monkeypatch, dtype):
+    scene = make_scene(6, n=150, width=45, height=29, dtype=dtype)  # no tile size divides it
+    default = _render_scene(scene)  # the backend's own COMPOSITE_TILE
+    monkeypatch.setattr(torch_backend, "COMPOSITE_TILE", None)  # honour settings.tile_size
+    outs = {t: _render_scene(scene, settings=dataclasses.replace(TORCH, tile_size=t))
+            for t in (1, 3, 8, 16, 32)}
+    # float32: the exponent is expanded around each tile's centre, so rounding differs by
+    # tile size at the 1e-7 level; float64 agrees to rounding.
+    atol = 1e-12 if dtype == torch.float64 else 2e-6
+    for t, other in outs.items():
         for name in ("rgb", "depth", "alpha", "features"):
-            torch.testing.assert_close(getattr(other, name), getattr(outs[0], name),
-                                       atol=1e-12, rtol=0)
-        for name in ("visible", "touched", "radii"):
-            assert torch.equal(getattr(other, name), getattr(outs[0], name))
-    assert outs[0].stats["tile_pairs"] > outs[2].stats["tile_pairs"]  # more, smaller tiles
+            torch.testing.assert_close(getattr(other, name), getattr(default, name),
+                                       atol=atol, rtol=0, msg=f"{name}, tile {t}")
+        if dtype == torch.float64:
+            for name in ("visible", "touched", "radii"):
+                assert torch.equal(getattr(other, name), getattr(default, name)), (name, t)
+    assert outs[1].stats["tile_pairs"] > outs[8].stats["tile_pairs"] > outs[32].stats["tile_pairs"]
+    assert outs[1].stats["pairs"] < outs[8].stats["pairs"] < outs[32].stats["pairs"]
 
 
 def test_small_chunks_give_the_same_result(monkeypatch):

@@ -81,6 +81,7 @@ def test_missing_results_folder(tmp_path):
         ReplicaReader(tmp_path / "room0")
 
 
+@pytest.mark.realdata
 def test_real_office0(shared_data):
     r = ReplicaReader(shared_data / "replica" / "office0")
     assert len(r) == 4  # traj.txt has 2000 lines; the images decide

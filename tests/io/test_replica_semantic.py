@@ -124,3 +124,10 @@ def test_label_size_mismatch(tmp_path):
 def test_no_layout(tmp_path):
     with pytest.raises(DatasetError, match=r"no Replica semantic layout found"):
         ReplicaSemanticReader(tmp_path)
+
+
+def test_opengl_poses_option_flips_y_and_z_axes(tmp_path):
+    w = write_replica_semantic(tmp_path, n=1)
+    f = ReplicaSemanticReader(w.root, opengl_poses=True, **w.options)[0]
+    np.testing.assert_array_equal(f.cam_to_world[:, 0], w.poses[0][:, 0])
+    np.testing.assert_array_equal(f.cam_to_world[:, 1:3], -w.poses[0][:, 1:3])

@@ -62,6 +62,7 @@ def test_nan_pose_is_an_error(tmp_path):
         SevenScenesReader(w.root, **w.options)
 
 
+@pytest.mark.realdata
 def test_real_redkitchen(shared_data):
     r = SevenScenesReader(shared_data / "7scenes" / "redkitchen")
     assert len(r) == 300 and r.info.has_pose and r.info.extra["layout"] == "3dmatch"

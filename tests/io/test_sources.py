@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import pytest
@@ -36,6 +37,7 @@ def test_auto_detects_each_layout(tmp_path, writer, fmt, cls):
     src = open_source(w.root, **w.options)
     assert isinstance(src, cls) and isinstance(src, FrameSource) and src.info.dataset == fmt
     assert src[0].rgb.ndim == 3
+    json.dumps(src.info.to_dict())  # the manifest stores it: must be plain JSON
 
 
 def test_unknown_format(tmp_path):
@@ -120,7 +122,19 @@ def test_fingerprint_is_cheap_stable_and_sensitive(tmp_path):
     assert fingerprint(open_source(w.root, **w.options)) == b
 
 
+@pytest.mark.realdata
 def test_real_data_specs(shared_data):
     assert resolve_dataset_spec("7scenes/redkitchen", shared_data)[:2] == ("7scenes", "redkitchen")
     ds, name, path = resolve_dataset_spec("replica/office0", shared_data)
     assert (ds, name) == ("replica", "office0") and len(open_source(path, ds)) == 4
+
+
+def test_fingerprint_of_generated_source_hashes_its_info():
+    class Generated:
+        def __init__(self, n):
+            from gsffkit.structures import Intrinsics, SequenceInfo
+
+            self.info = SequenceInfo("synthetic", "room", n, Intrinsics(1, 1, 0, 0, 2, 2), True, False, 1.0,
+                                     source_path="synthetic/room")
+
+    assert fingerprint(Generated(3)) == fingerprint(Generated(3)) != fingerprint(Generated(4))

@@ -394,3 +394,80 @@ def test_real_redkitchen_frames_round_trip(tmp_path, shared_data):
     m = json.loads((tmp_path / "s" / MANIFEST_NAME).read_text())
     assert m["topics"][TOPIC_COLOR]["encodings"] == {"jpeg": 3}
     assert m["topics"][TOPIC_DEPTH]["encodings"] == {"16UC1": 3}
+
+
+def test_invalid_pose_with_inf_matrix_round_trips(tmp_path):
+    """ScanNet-style invalid pose: the inf matrix comes back as is, with no pose message."""
+    src = ArraySource(3)
+    bad = np.full((4, 4), np.inf)
+    bad[3] = [0, 0, 0, 1]
+    src.frames[1] = replace(src.frames[1], cam_to_world=bad, pose_valid=False)
+    src.frames[3:] = []
+    src.info = replace(src.info, num_frames=3)
+    write_store(src, tmp_path / "s")
+    with SequenceStore(tmp_path / "s") as st:
+        f = st[1]
+        assert not f.pose_valid and f.cam_to_world.tobytes() == bad.tobytes()
+        assert st.manifest["invalid_pose_frames"] == [1]
+        assert st.info.num_invalid_poses == 1
+    assert check_store(tmp_path / "s").messages[TOPIC_POSE] == 2
+
+
+def test_forked_child_reads_with_its_own_handle(tmp_path, src):
+    import multiprocessing as mp
+    import pickle
+
+    write_store(src, tmp_path / "s")
+    st = SequenceStore(tmp_path / "s")
+    st[0]
+    ctx = mp.get_context("fork")
+    recv, send = ctx.Pipe(duplex=False)
+    # fork: the child inherits the open store (not pickled) and must not share the file offset
+    proc = ctx.Process(target=_child_read, args=(st, 4, send))
+    proc.start()
+    child = recv.recv()
+    proc.join(30)
+    assert st[5].rgb.tobytes() == src.frames[5].rgb.tobytes()  # parent still reads right
+    assert child == src.frames[4].rgb.tobytes()
+    clone = pickle.loads(pickle.dumps(st))  # spawn-style workers reopen from the folder
+    assert_frames_equal(clone[2], src.frames[2])
+    clone.close()
+    st.close()
+
+
+def _child_read(st, i, conn):
+    conn.send(st[i].rgb.tobytes())
+    conn.close()
+
+
+def test_source_bytes_that_do_not_reproduce_are_not_kept(tmp_path):
+    """A reader that undistorts colour but offers the original JPEG: auto falls back to rgb8."""
+    src = ArraySource(3, jpeg=True)
+    src._jpeg = src._jpeg[1:] + src._jpeg[:1]  # bytes of another frame: pixels differ
+    write_store(src, tmp_path / "s")
+    m = json.loads((tmp_path / "s" / MANIFEST_NAME).read_text())
+    assert m["topics"][TOPIC_COLOR]["schema"] == "foxglove.RawImage"
+    assert m["topics"][TOPIC_COLOR]["encodings"] == {"rgb8": 3}
+    with SequenceStore(tmp_path / "s") as st:
+        assert_frames_equal(src.frames[1], st[1])
+    with pytest.raises(StoreError, match=r"do not reproduce.*param=store\.color"):
+        write_store(src, tmp_path / "x", config=StoreConfig(color="source"))
+    assert not (tmp_path / "x").exists()
+
+
+def test_jpeg_decoder_change_is_detected(tmp_path, monkeypatch):
+    import gsffkit.io.store as store_mod
+
+    src = ArraySource(2, jpeg=True)
+    write_store(src, tmp_path / "s")
+    real = store_mod._decode_compressed
+
+    def other_decoder(data, path, frame):
+        out = real(data, path, frame).copy()
+        out[0, 0, 0] ^= 1  # a decoder that rounds one pixel differently
+        return out
+
+    monkeypatch.setattr(store_mod, "_decode_compressed", other_decoder)
+    with SequenceStore(tmp_path / "s") as st:
+        with pytest.raises(StoreError, match=r"decoded colour differs.*frame=1"):
+            st[1]

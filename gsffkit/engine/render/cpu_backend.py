@@ -77,7 +77,7 @@ def _build():
 
     tag, isa_flags = _isa()
     name = f"gsffkit_render_cpu_{tag}"
-    cflags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", *isa_flags]
+    cflags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi", *isa_flags]
     return cpp_extension.load(
         name=name, sources=[str(_CSRC / s) for s in _SOURCES], extra_cflags=cflags,
         extra_ldflags=["-fopenmp"], extra_include_paths=[str(_CSRC)],

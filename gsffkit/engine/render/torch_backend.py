@@ -18,12 +18,19 @@ such tensors per chunk alive for the backward).
 
 from __future__ import annotations
 
+import math
 import time
 
 import torch
 
 from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
 from gsffkit.engine.render.projection import project
+
+COMPOSITE_TILE: int | None = 4
+"""Tile edge this backend bins and composites with, whatever ``settings.tile_size`` says (the
+result does not depend on it; None: use settings.tile_size). Our measurement, 320x240 with 30k
+SLAM-sized Gaussians on one CPU thread: 4 px is 2.3x faster than 16 px (a 16x16 tile makes
+every pair evaluate 256 pixels; below 4 px the pair sort dominates)."""
 
 CHUNK_ELEMENTS = 1 << 22
 """Padded (tile, pixel, Gaussian) slots composited at once (4M; our measurement: 320x240 with
@@ -47,7 +54,7 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
     device, dtype = means.device, means.dtype
     n = means.shape[0]
     height, width = int(camera.height), int(camera.width)
-    ts = int(settings.tile_size)
+    ts = int(settings.tile_size if COMPOSITE_TILE is None else COMPOSITE_TILE)
     n_tx, n_ty = -(-width // ts), -(-height // ts)
     n_tiles = n_tx * n_ty
     n_pix = ts * ts
@@ -87,14 +94,18 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
         tile_order = torch.sort(counts, stable=True).indices
         counts_sorted = counts[tile_order].tolist()
 
-        # Pixel grid of a tile (local offsets) and each tile's origin.
+        # Pixel grid of a tile: integer offsets, and the monomials of the pixel centres in
+        # tile-centred coordinates; each tile's centre in image coordinates.
         lp = torch.arange(n_pix, device=device)
-        local_x, local_y = lp % ts, lp // ts
+        pix_x, pix_y = lp % ts, lp // ts
+        qx = pix_x.to(dtype) + 0.5 - 0.5 * ts
+        qy = pix_y.to(dtype) + 0.5 - 0.5 * ts
+        phi = torch.stack([qx * qx, qx * qy, qy * qy, qx, qy, torch.ones_like(qx)], dim=1)
         tile_ids = torch.arange(n_tiles, device=device)
         origin_x, origin_y = (tile_ids % n_tx) * ts, (tile_ids // n_tx) * ts
 
     uv, conic, z = proj.uv, proj.conic, proj.z
-    opac = torch.sigmoid(opacity_logits)
+    log_opac = torch.nn.functional.logsigmoid(opacity_logits)
     # Colour and depth are blended with one batched matmul: [N, 4] = (r, g, b, z).
     values = torch.cat([colors, z[:, None]], dim=1)
 
@@ -125,8 +136,8 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
         k_max = counts_sorted[end - 1]
         tiles = tile_order[pos:end]
         cd, t_final, f_out, n_pairs = _composite_chunk(
-            tiles, k_max, counts, starts, pair_g, origin_x, origin_y, local_x, local_y,
-            width, height, uv, conic, opac, values, features if use_features else None,
+            tiles, k_max, counts, starts, pair_g, origin_x, origin_y, phi, pix_x, pix_y,
+            width, height, uv, conic, log_opac, values, features if use_features else None,
             touched, visible, settings)
         out_cd.append(cd)
         out_t.append(t_final)
@@ -143,7 +154,7 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
     # Keep the outputs attached to the inputs even when nothing was blended (empty map, all
     # culled), so that loss.backward() works and yields zero gradients: a sum over an empty
     # slice is an exact 0 with a grad_fn (no 0 * x, which would turn inf into NaN).
-    anchor = values[:0].sum() + opac[:0].sum() + conic[:0].sum() + uv[:0].sum()
+    anchor = values[:0].sum() + log_opac[:0].sum() + conic[:0].sum() + uv[:0].sum()
     cd = cd + anchor
     t_img = t_img + anchor
     bg = torch.tensor(settings.background, dtype=dtype, device=device)
@@ -160,14 +171,18 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
                "seconds_forward": time.perf_counter() - t0})
 
 
-def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, local_x,
-                     local_y, width, height, uv, conic, opac, values, features, touched,
+def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, phi, pix_x,
+                     pix_y, width, height, uv, conic, log_opac, values, features, touched,
                      visible, settings: RenderSettings):
     """Composite the tiles ``tiles`` [Tc] whose pair lists have at most ``k_max`` entries.
 
-    Returns colour+depth [Tc, P, 4], final transmittance [Tc, P], features [Tc, P, F] or None
-    and the number of real (Gaussian, in-image pixel) pairs evaluated; updates ``touched``
-    and ``visible`` in place.
+    The exponent e = log(opacity) - m/2 of every (tile, pixel, slot) is one batched matmul of
+    the pixel monomials ``phi`` [P, 6] (tile-centred coordinates, so the expansion of the
+    quadratic form stays well conditioned) with per-slot coefficients [Tc, 6, K]. The 3-sigma
+    cut-off and the alpha_min skip are then one comparison with a per-slot threshold
+    (m <= s^2 and sigmoid * exp(-m/2) >= alpha_min). Returns colour+depth [Tc, P, 4], final
+    transmittance [Tc, P], features [Tc, P, F] or None and the number of real (Gaussian,
+    in-image pixel) pairs evaluated; updates ``touched`` and ``visible`` in place.
     """
     device, dtype = uv.device, uv.dtype
     with torch.no_grad():
@@ -176,33 +191,47 @@ def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, l
         valid_slot = slot[None, :] < cnt[:, None]  # [Tc, K]
         gidx = pair_g[(starts[tiles][:, None] + slot[None, :]).clamp(max=max(pair_g.numel() - 1, 0))]
         gidx = torch.where(valid_slot, gidx, torch.zeros_like(gidx))
-        px = origin_x[tiles][:, None] + local_x[None, :]  # [Tc, P]
-        py = origin_y[tiles][:, None] + local_y[None, :]
-        in_image = (px < width) & (py < height)
-        qx = px.to(dtype) + 0.5
-        qy = py.to(dtype) + 0.5
-
-    g_uv = uv[gidx]  # [Tc, K, 2]
-    g_con = conic[gidx]  # [Tc, K, 3]
-    dx = qx[:, :, None] - g_uv[:, None, :, 0]  # [Tc, P, K]
-    dy = qy[:, :, None] - g_uv[:, None, :, 1]
-    maha = (g_con[:, None, :, 0] * dx * dx + 2.0 * g_con[:, None, :, 1] * dx * dy
-            + g_con[:, None, :, 2] * dy * dy)
-    alpha = (opac[gidx][:, None, :] * torch.exp(-0.5 * maha)).clamp(max=settings.alpha_max)
-
-    with torch.no_grad():
-        cand = (valid_slot[:, None, :] & in_image[:, :, None]
-                & (maha <= settings.sigma_extent ** 2) & (alpha >= settings.alpha_min))
-        a_c = torch.where(cand, alpha, torch.zeros_like(alpha))
-        t_after = torch.cumprod(1.0 - a_c, dim=-1)
-        blended = cand & (t_after >= settings.t_min)
+        in_image = (((origin_x[tiles][:, None] + pix_x[None, :]) < width)
+                    & ((origin_y[tiles][:, None] + pix_y[None, :]) < height))  # [Tc, P]
+        half = 0.5 * pix_x.numel() ** 0.5
+        centre_x = origin_x[tiles].to(dtype) + half
+        centre_y = origin_y[tiles].to(dtype) + half
         n_pairs = int((cnt * in_image.sum(1)).sum().item())
 
-    a_b = torch.where(blended, alpha, torch.zeros_like(alpha))
-    one_minus = 1.0 - a_b
-    t_incl = torch.cumprod(one_minus, dim=-1)
+    u = uv[gidx, 0] - centre_x[:, None]  # [Tc, K], tile-centred
+    v = uv[gidx, 1] - centre_y[:, None]
+    g_con = conic[gidx]
+    ca, cb, cc = g_con[..., 0], g_con[..., 1], g_con[..., 2]
+    lo = log_opac[gidx]
+    au_bv = ca * u + cb * v
+    bu_cv = cb * u + cc * v
+    coef = torch.stack([-0.5 * ca, -cb, -0.5 * cc, au_bv, bu_cv,
+                        lo - 0.5 * (u * au_bv + v * bu_cv)], dim=1)  # [Tc, 6, K]
+    e = torch.matmul(phi, coef)  # [Tc, P, K] = log(opacity) - m / 2
+    alpha = torch.exp(e).clamp(max=settings.alpha_max)
+
+    with torch.no_grad():
+        thr = (lo - 0.5 * settings.sigma_extent ** 2).clamp(
+            min=math.log(settings.alpha_min) if settings.alpha_min > 0 else -math.inf)
+        thr = torch.where(valid_slot, thr, torch.full_like(thr, math.inf))
+        cand = e >= thr[:, None, :]
+        if not bool(in_image.all()):
+            cand &= in_image[:, :, None]
+
+    a_c = torch.where(cand, alpha, torch.zeros_like(alpha))
+    t_incl = torch.cumprod(1.0 - a_c, dim=-1)
+    blended = cand
+    with torch.no_grad():
+        stopped = bool((t_incl[..., -1] < settings.t_min).any()) if k_max else False
+        if stopped:
+            # Some pixel hits t_min: the Gaussian that would take T below it and everything
+            # after it are not blended (T is monotone, so this is a mask on T after each slot).
+            blended = cand & (t_incl >= settings.t_min)
+    if stopped:
+        a_c = torch.where(blended, alpha, torch.zeros_like(alpha))
+        t_incl = torch.cumprod(1.0 - a_c, dim=-1)
     t_before = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], dim=-1)
-    weight = a_b * t_before  # [Tc, P, K]
+    weight = a_c * t_before  # [Tc, P, K]
     cd = torch.bmm(weight, values[gidx])  # [Tc, P, 4]
     t_final = t_incl[..., -1]
     f_out = None
@@ -214,7 +243,7 @@ def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, l
         # (padding slots add 0 to Gaussian 0).
         flat_g = gidx.reshape(-1)
         touched.index_add_(0, flat_g, blended.sum(1, dtype=torch.int64).reshape(-1))
-        seen = (blended & (t_before.detach() > 0.5)).any(1).reshape(-1)
+        seen = (blended & (t_before > 0.5)).any(1).reshape(-1)
         visible.index_add_(0, flat_g, seen.to(torch.int64))
     return cd, t_final, f_out, n_pairs
 

@@ -24,24 +24,67 @@ namespace {
 constexpr int kLanes = 8;
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
-// exp(x) for x <= 0 (Cephes expf polynomial, ~1 ulp), written so the compiler vectorises it.
-inline float exp_neg(float x) {
-  x = x < -87.f ? -87.f : x;
-  const float magic = 12582912.f;  // 1.5 * 2^23: round to nearest integer
-  float n = (x * 1.44269504088896341f + magic) - magic;
-  float r = x - n * 0.693359375f;
+// 8-lane vectors (GCC/Clang vector extensions): one AVX2 register, or two SSE registers on
+// CPUs without AVX2. Forward, feature pass and backward evaluate alpha with eval_lanes(), so
+// their skip decisions agree bit for bit.
+typedef float v8f __attribute__((vector_size(32)));
+typedef int32_t v8i __attribute__((vector_size(32)));
+
+inline v8f splat(float a) { return v8f{a, a, a, a, a, a, a, a}; }
+inline v8i splati(int32_t a) { return v8i{a, a, a, a, a, a, a, a}; }
+inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
+inline v8f vload(const float* p) { v8f r; std::memcpy(&r, p, sizeof(r)); return r; }
+inline v8i vloadi(const int32_t* p) { v8i r; std::memcpy(&r, p, sizeof(r)); return r; }
+inline void vstore(float* p, v8f a) { std::memcpy(p, &a, sizeof(a)); }
+inline void vstorei(int32_t* p, v8i a) { std::memcpy(p, &a, sizeof(a)); }
+inline int32_t hsum(v8i a) { return a[0] + a[1] + a[2] + a[3] + a[4] + a[5] + a[6] + a[7]; }
+inline float hsumf(v8f a) {
+  return ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
+}
+
+// exp(x) for x <= 0 (Cephes expf polynomial, ~1 ulp).
+inline v8f vexp_neg(v8f x) {
+  x = x < splat(-87.f) ? splat(-87.f) : x;
+  const v8f magic = splat(12582912.f);  // 1.5 * 2^23: round to nearest integer
+  const v8f n = (x * 1.44269504088896341f + magic) - magic;
+  v8f r = x - n * 0.693359375f;
   r = r - n * -2.12194440e-4f;
-  float p = 1.9875691500E-4f;
+  v8f p = splat(1.9875691500E-4f);
   p = p * r + 1.3981999507E-3f;
   p = p * r + 8.3334519073E-3f;
   p = p * r + 4.1665795894E-2f;
   p = p * r + 1.6666665459E-1f;
   p = p * r + 5.0000001201E-1f;
   p = p * (r * r) + r + 1.f;
-  int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-  float scale;
-  std::memcpy(&scale, &bits, sizeof(scale));
-  return p * scale;
+  const v8i bits = (__builtin_convertvector(n, v8i) + 127) << 23;
+  return p * (v8f)bits;  // same-size vector cast: a bit cast
+}
+
+const v8f kLaneF = {0.f, 1.f, 2.f, 3.f, 4.f, 5.f, 6.f, 7.f};
+const v8i kLaneI = {0, 1, 2, 3, 4, 5, 6, 7};
+
+// Per-Gaussian constants of the lane loop.
+struct GaussLanes {
+  float u, ca, cb2, amin, amax, s2cut, op;
+};
+
+struct LaneEval {
+  v8f dx, G, raw, al;
+  v8i ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
+};
+
+// Pixels xb..xb+7 of a row (tile-local), pixel x-origin x0, dy and the row terms given.
+inline LaneEval eval_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int rx1, float bdy,
+                           float cdy) {
+  LaneEval e;
+  const v8i xi = splati(xb) + kLaneI;
+  e.dx = (splat(static_cast<float>(x0 + xb)) + kLaneF) + 0.5f - gl.u;
+  const v8f m = gl.ca * e.dx * e.dx + bdy * e.dx + cdy;
+  e.G = vexp_neg(-0.5f * vmin(m, splat(200.f)));
+  e.raw = gl.op * e.G;
+  e.al = vmin(splat(gl.amax), e.raw);
+  e.ok = (xi >= rx0) & (xi <= rx1) & (m <= gl.s2cut) & (e.al >= gl.amin);
+  return e;
 }
 
 double now_ms() {
@@ -256,6 +299,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   // ---- compositing -----------------------------------------------------------------------
   double t2 = now_ms();
   ms_bin = t2 - t1;
+  e_count.assign(E, 0);
+  e_vis.assign(E, 0);
   t_final.assign(static_cast<size_t>(W) * H, 1.f);
   last.assign(static_cast<size_t>(W) * H, -1);
   const float s2cut = p.sigma * p.sigma;
@@ -265,15 +310,15 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   for (int t = 0; t < ntiles; ++t) {
     const Tile tl = tile_of(t, ntx, W, H);
     alignas(64) float T[kTile * kTile], Cr[kTile * kTile], Cg[kTile * kTile],
-        Cb[kTile * kTile], Cd[kTile * kTile], act[kTile * kTile], wl[kTile * kTile];
-    alignas(64) int32_t lst[kTile * kTile];
+        Cb[kTile * kTile], Cd[kTile * kTile], wl[kTile * kTile];
+    alignas(64) int32_t lst[kTile * kTile], act[kTile * kTile];
     const int32_t s = tile_off[t], e_end = tile_off[t + 1];
     int nact = 0;
     for (int j = 0; j < kTile * kTile; ++j) {
       const bool inside = (j % kTile) < tl.w && (j / kTile) < tl.h;
       T[j] = 1.f;
       Cr[j] = Cg[j] = Cb[j] = Cd[j] = 0.f;
-      act[j] = inside ? 1.f : 0.f;
+      act[j] = inside ? -1 : 0;
       lst[j] = s - 1;
       wl[j] = 0.f;
       nact += inside;
@@ -284,49 +329,42 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       const float u = P[0], v = P[1], ca = P[2], cb2 = 2.f * P[3], cc = P[4], z = P[5];
       const float op = P[6], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
-      int cnt = 0, vis = 0, stops = 0;
+      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op};
+      v8i vcnt = splati(0), vvis = splati(0), vstop = splati(0);
+      const v8i kv = splati(k);
       for (int y = rc.y0; y <= rc.y1; ++y) {
         const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
         const float cdy = cc * dy * dy;
         const float bdy = cb2 * dy;
         for (int h = rc.x0 / kLanes; h <= rc.x1 / kLanes; ++h) {
           const int base = y * kTile + h * kLanes;
-          const int xb = h * kLanes;
           lane_sum += kLanes;
-#pragma omp simd reduction(+ : cnt, vis, stops)
-          for (int j = 0; j < kLanes; ++j) {
-            const int x = xb + j;
-            const int idx = base + j;
-            const float dx = static_cast<float>(tl.x0 + x) + 0.5f - u;
-            const float m = ca * dx * dx + bdy * dx + cdy;
-            const float G = exp_neg(-0.5f * std::min(m, 200.f));
-            const float al = std::min(amax, op * G);
-            const bool ok = act[idx] > 0.f && x >= rc.x0 && x <= rc.x1 && m <= s2cut &&
-                            al >= amin;
-            const float Tc = T[idx];
-            const float Tn = Tc * (1.f - al);
-            const bool stop = ok && Tn < tmin;
-            const bool blend = ok && !stop;
-            const float w = blend ? al * Tc : 0.f;
-            Cr[idx] += w * cr;
-            Cg[idx] += w * cg;
-            Cb[idx] += w * cbl;
-            Cd[idx] += w * z;
-            wl[idx] = w;
-            T[idx] = blend ? Tn : Tc;
-            act[idx] = stop ? 0.f : act[idx];
-            lst[idx] = blend ? k : lst[idx];
-            cnt += blend ? 1 : 0;
-            vis += (blend && Tc > 0.5f) ? 1 : 0;
-            stops += stop ? 1 : 0;
-          }
+          const LaneEval e = eval_lanes(gl, tl.x0, h * kLanes, rc.x0, rc.x1, bdy, cdy);
+          const v8f Tc = vload(T + base);
+          const v8i a = vloadi(act + base);
+          const v8i ok = e.ok & a;
+          const v8f Tn = Tc * (1.f - e.al);
+          const v8i stop = ok & (Tn < tmin);
+          const v8i blend = ok & ~stop;
+          const v8f w = blend ? e.al * Tc : splat(0.f);
+          vstore(Cr + base, vload(Cr + base) + w * cr);
+          vstore(Cg + base, vload(Cg + base) + w * cg);
+          vstore(Cb + base, vload(Cb + base) + w * cbl);
+          vstore(Cd + base, vload(Cd + base) + w * z);
+          vstore(wl + base, w);
+          vstore(T + base, blend ? Tn : Tc);
+          vstorei(act + base, a & ~stop);
+          vstorei(lst + base, blend ? kv : vloadi(lst + base));
+          vcnt -= blend;
+          vvis -= blend & (Tc > 0.5f);
+          vstop -= stop;
         }
       }
+      const int cnt = hsum(vcnt), vis = hsum(vvis), stops = hsum(vstop);
       nact -= stops;
+      e_count[tile_e[k]] = cnt;
+      e_vis[tile_e[k]] = vis > 0 ? 1 : 0;
       if (cnt > 0) {
-#pragma omp atomic
-        touched[g] += cnt;
-        if (vis > 0) visible[g] = 1;  // every writer stores 1
         if (f > 0) {
           const float* fg = features + static_cast<size_t>(g) * f;
           float* wdst = saved_w ? wbuf.data() + e_woff[tile_e[k]] : nullptr;
@@ -357,6 +395,18 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       }
   }
   lanes = lane_sum;
+  // Per-Gaussian counts from the per-entry ones (no atomics in the tile loop).
+#pragma omp parallel for schedule(static) num_threads(nth)
+  for (int64_t i = 0; i < n; ++i) {
+    int32_t c = 0;
+    uint8_t vis = 0;
+    for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
+      c += e_count[e];
+      vis |= e_vis[e];
+    }
+    touched[i] = c;
+    visible[i] = vis;
+  }
   ms_composite = now_ms() - t2;
 }
 
@@ -401,67 +451,67 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
       GT[j] = Gr[j] * bg0 + Gg[j] * bg1 + Gb[j] * bg2 - (inside && g_alpha ? g_alpha[o] : 0.f);
     }
     for (int32_t k = kmax; k >= s; --k) {
+      if (e_count[tile_e[k]] == 0) continue;  // blended nowhere in this tile: zero gradient
       const int32_t g = tile_g[k];
       const float* P = proj.data() + static_cast<size_t>(g) * kProj;
       const float u = P[0], v = P[1], ca = P[2], cb = P[3], cb2 = 2.f * P[3], cc = P[4];
       const float z = P[5], op = P[6], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
-      float sr = 0, sg = 0, sb = 0, sz = 0, so = 0, su = 0, sv = 0, sa = 0, sbb = 0, sc = 0;
+      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op};
+      const v8f zero = splat(0.f);
+      v8f sr = zero, sg = zero, sb = zero, sz = zero, so = zero, su = zero, sv = zero,
+          sa = zero, sbb = zero, sc = zero;
+      const v8i kv = splati(k);
       for (int y = rc.y0; y <= rc.y1; ++y) {
         const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
         const float cdy = cc * dy * dy;
         const float bdy = cb2 * dy;
         for (int h = rc.x0 / kLanes; h <= rc.x1 / kLanes; ++h) {
           const int base = y * kTile + h * kLanes;
-          const int xb = h * kLanes;
-#pragma omp simd reduction(+ : sr, sg, sb, sz, so, su, sv, sa, sbb, sc)
-          for (int j = 0; j < kLanes; ++j) {
-            const int x = xb + j;
-            const int idx = base + j;
-            const float dx = static_cast<float>(tl.x0 + x) + 0.5f - u;
-            const float m = ca * dx * dx + bdy * dx + cdy;
-            const float G = exp_neg(-0.5f * std::min(m, 200.f));
-            const float raw = op * G;
-            const float al = std::min(amax, raw);
-            const bool ok = k <= lst[idx] && x >= rc.x0 && x <= rc.x1 && m <= s2cut &&
-                            al >= amin;
-            const float om = 1.f - al;
-            const float Tb = T[idx] / om;
-            const float w = al * Tb;
-            const float dal = Tb * ((cr - Ar[idx]) * Gr[idx] + (cg - Ag[idx]) * Gg[idx] +
-                                    (cbl - Ab[idx]) * Gb[idx] + (z - Ad[idx]) * Gd[idx]) -
-                              Tf[idx] / om * GT[idx];
-            const float dl = (ok && raw <= amax) ? dal : 0.f;
-            const float dm = dl * (-0.5f * raw);
-            sr += ok ? w * Gr[idx] : 0.f;
-            sg += ok ? w * Gg[idx] : 0.f;
-            sb += ok ? w * Gb[idx] : 0.f;
-            sz += ok ? w * Gd[idx] : 0.f;
-            so += dl * G;
-            su += dm * (-2.f * (ca * dx + cb * dy));
-            sv += dm * (-2.f * (cb * dx + cc * dy));
-            sa += dm * (dx * dx);
-            sbb += dm * (2.f * dx * dy);
-            sc += dm * (dy * dy);
-            Ar[idx] = ok ? al * cr + om * Ar[idx] : Ar[idx];
-            Ag[idx] = ok ? al * cg + om * Ag[idx] : Ag[idx];
-            Ab[idx] = ok ? al * cbl + om * Ab[idx] : Ab[idx];
-            Ad[idx] = ok ? al * z + om * Ad[idx] : Ad[idx];
-            T[idx] = ok ? Tb : T[idx];
-          }
+          const LaneEval e = eval_lanes(gl, tl.x0, h * kLanes, rc.x0, rc.x1, bdy, cdy);
+          const v8i ok = e.ok & (kv <= vloadi(lst + base));
+          const v8f om = 1.f - e.al;
+          const v8f inv_om = 1.f / om;
+          const v8f Tb = vload(T + base) * inv_om;
+          const v8f w = e.al * Tb;
+          const v8f gr = vload(Gr + base), gg = vload(Gg + base), gbv = vload(Gb + base);
+          const v8f gd = vload(Gd + base);
+          const v8f ar = vload(Ar + base), ag = vload(Ag + base), ab = vload(Ab + base);
+          const v8f ad = vload(Ad + base);
+          const v8f dal = Tb * ((cr - ar) * gr + (cg - ag) * gg + (cbl - ab) * gbv +
+                                (z - ad) * gd) -
+                          vload(Tf + base) * inv_om * vload(GT + base);
+          const v8f dl = (ok & (e.raw <= amax)) ? dal : zero;
+          const v8f dm = dl * (-0.5f * e.raw);
+          const v8f wo = ok ? w : zero;
+          sr += wo * gr;
+          sg += wo * gg;
+          sb += wo * gbv;
+          sz += wo * gd;
+          so += dl * e.G;
+          su += dm * (-2.f * (ca * e.dx + cb * dy));
+          sv += dm * (-2.f * (cb * e.dx + cc * dy));
+          sa += dm * (e.dx * e.dx);
+          sbb += dm * (2.f * e.dx * dy);
+          sc += dm * (dy * dy);
+          vstore(Ar + base, ok ? e.al * cr + om * ar : ar);
+          vstore(Ag + base, ok ? e.al * cg + om * ag : ag);
+          vstore(Ab + base, ok ? e.al * cbl + om * ab : ab);
+          vstore(Ad + base, ok ? e.al * z + om * ad : ad);
+          vstore(T + base, ok ? Tb : vload(T + base));
         }
       }
       float* dst = eg.data() + static_cast<size_t>(tile_e[k]) * kEntryGrad;
-      dst[0] = sr;
-      dst[1] = sg;
-      dst[2] = sb;
-      dst[3] = sz;
-      dst[4] = so;
-      dst[5] = su;
-      dst[6] = sv;
-      dst[7] = sa;
-      dst[8] = sbb;
-      dst[9] = sc;
+      dst[0] = hsumf(sr);
+      dst[1] = hsumf(sg);
+      dst[2] = hsumf(sb);
+      dst[3] = hsumf(sz);
+      dst[4] = hsumf(so);
+      dst[5] = hsumf(su);
+      dst[6] = hsumf(sv);
+      dst[7] = hsumf(sa);
+      dst[8] = hsumf(sbb);
+      dst[9] = hsumf(sc);
     }
   }
 
@@ -550,6 +600,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
     if (!saved_w) continue;
     const int32_t* bb = bbox.data() + 4 * i;
     for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
+      if (e_count[e] == 0) continue;
       const Tile tl = tile_of(e_tile[e], ntx, W, H);
       const Rect rc = rect_in(bb, tl);
       const float* wsrc = wbuf.data() + e_woff[e];

@@ -36,6 +36,8 @@ struct Raster {
   std::vector<int32_t> e_tile;      // [E] tile of an entry
   std::vector<int64_t> e_woff;      // [E + 1] offsets into wbuf (feature backward only)
   std::vector<float> wbuf;          // blend weight per (entry, pixel of its rect)
+  std::vector<int32_t> e_count;     // [E] pixels where the entry's Gaussian was blended
+  std::vector<uint8_t> e_vis;       // [E] blended there with T > 0.5 somewhere
   std::vector<float> t_final;       // [H * W]
   std::vector<int32_t> last;        // [H * W] last blended tile-list index (or start - 1)
   int64_t pairs = 0;                // candidate (Gaussian, pixel) pairs: rect areas
