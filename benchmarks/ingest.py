@@ -12,12 +12,13 @@ bit-exactly, raw = RawImage rgb8 in zstd chunks, png = CompressedImage PNG):
 Every stored frame read back is compared bit for bit with the reader's frame.
 
     python benchmarks/ingest.py [--data PATH] [--frames 300] [--samples 50]
-                                [--modes auto,raw,png,auto:1048576]
+                                [--modes auto,auto:64:3,auto:1024,raw,png]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import shutil
@@ -154,8 +155,8 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--samples", type=int, default=50)
-    ap.add_argument("--modes", default="auto,raw,png,auto:1048576",
-                    help="colour modes, each optionally with :chunk_size in bytes (default 64 KiB)")
+    ap.add_argument("--modes", default="auto,auto:64:3,auto:1024,raw,png",
+                    help="store variants COLOUR[:CHUNK_KIB[:ZSTD_LEVEL]] (defaults: StoreConfig)")
     ap.add_argument("--workdir", type=Path, default=None)
     args = ap.parse_args()
 
@@ -187,12 +188,16 @@ def main() -> None:
 
     work = Path(tempfile.mkdtemp(prefix="gsff-ingest-", dir=args.workdir))
     try:
-        print("\n| colour mode | ingest frames/s | store MB | KB/frame | size / source | random read ms (median) "
+        print("\n| store variant | ingest frames/s | store MB | KB/frame | size / source | random read ms (median) "
               "| random p90 ms | sequential frames/s | exact |")
         print("|---|---|---|---|---|---|---|---|---|")
         for spec in args.modes.split(","):
-            mode, _, chunk = spec.partition(":")
-            cfg = StoreConfig(color=mode, chunk_size=int(chunk)) if chunk else StoreConfig(color=mode)
+            mode, *rest = spec.split(":")
+            cfg = StoreConfig(color=mode)
+            if rest:
+                cfg = dataclasses.replace(cfg, chunk_size=int(rest[0]) << 10)
+            if len(rest) > 1:
+                cfg = dataclasses.replace(cfg, zstd_level=int(rest[1]))
             out = work / spec.replace(":", "-")
             t = time.perf_counter()
             write_store(src, out, config=cfg)
@@ -211,7 +216,7 @@ def main() -> None:
                 exact = all(st[i].rgb.tobytes() == f.rgb.tobytes() and st[i].depth.tobytes() == f.depth.tobytes()
                             and st[i].cam_to_world.tobytes() == f.cam_to_world.tobytes() for i, f in ref.items())
             times.sort()
-            print(f"| {mode}, chunks {cfg.chunk_size >> 10} KiB | {ingest:.1f} | {size / 1e6:.1f} | {size / n / 1e3:.0f} | {size / src_bytes:.2f} | "
+            print(f"| {mode}, chunks {cfg.chunk_size >> 10} KiB, zstd-{cfg.zstd_level} | {ingest:.1f} | {size / 1e6:.1f} | {size / n / 1e3:.0f} | {size / src_bytes:.2f} | "
                   f"{statistics.median(times) * 1e3:.2f} | {times[int(0.9 * (len(times) - 1))] * 1e3:.2f} | "
                   f"{seq:.0f} | {exact} |")
             shutil.rmtree(out)

@@ -5,7 +5,8 @@ Sweep: image 160x120 and 320x240; 10k, 30k, 100k Gaussians; 4, 20, 132 channels 
 room in front of the camera (floor, walls, ceiling, two boxes), with world scales that give a
 screen sigma of 0.7-1.6 px at 320x240 (3-sigma radius of about 3-6 px; half that at 160x120),
 opacities sigmoid(N(1.5, 1)). Each (config, backend) runs in its own subprocess so that the
-peak-memory figure (ru_maxrss after minus before the first render) is that config's alone.
+peak-memory figure (peak RSS, VmHWM reset through /proc/self/clear_refs before the first
+render, minus the RSS then) is that config's alone.
 
 Usage:
     python benchmarks/render.py                      # full sweep, prints a table
@@ -80,8 +81,27 @@ def surface_scene(n: int, width: int, height: int, seed: int = 0):
             torch.tensor(rng.uniform(size=(n, 3)), dtype=f32), camera)
 
 
-def _maxrss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def _status_mb(key: str) -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(key + ":"):
+            return float(line.split()[1]) / 1024.0
+    return math.nan
+
+
+def _reset_peak_rss() -> float:
+    """Reset the kernel's peak-RSS counter (VmHWM, Linux >= 4.0); returns the current RSS."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return _status_mb("VmRSS")
+    except OSError:  # not Linux: fall back to ru_maxrss (can under-report)
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _peak_rss_mb() -> float:
+    value = _status_mb("VmHWM") if Path("/proc/self/status").exists() else math.nan
+    if math.isnan(value):
+        value = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return value
 
 
 def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
@@ -118,8 +138,8 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
                 loss.backward()
         return out
 
-    rss0 = _maxrss_mb()
-    fwd, both = [], []
+    rss0 = _reset_peak_rss()
+    fwd, both, both_cpu = [], [], []
     start = time.perf_counter()
     out = run(False)  # warm-up
     stats = dict(out.stats)
@@ -134,9 +154,10 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
             break
     kernel_ms = None
     for _ in range(reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = run(True)
         both.append(time.perf_counter() - t0)
+        both_cpu.append(time.process_time() - c0)
         for t in (*leaves, fleaf, xi):
             if t is not None:
                 t.grad = None
@@ -146,7 +167,8 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
     return {
         "res": f"{width}x{height}", "n": n, "channels": channels, "backend": backend,
         "fwd_ms": 1e3 * statistics.median(fwd), "fwdbwd_ms": 1e3 * statistics.median(both),
-        "reps": [len(fwd), len(both)], "peak_mb": _maxrss_mb() - rss0,
+        "fwdbwd_cpu_ms": 1e3 * statistics.median(both_cpu),
+        "reps": [len(fwd), len(both)], "peak_mb": _peak_rss_mb() - rss0,
         "pairs": stats.get("pairs"), "lanes": stats.get("lanes"),
         "blended": int(out.touched.sum()), "kernel_ms": kernel_ms,
         "composite_ms": statistics.median(comp) if comp else None,
@@ -248,7 +270,8 @@ def _row_cells(cpu, ref, peak_mm):
     pairs_s = cpu["pairs"] / (comp_ms or cpu["fwd_ms"]) * 1e3
     gflops = cpu["lanes"] * FLOPS_PER_PAIR / (comp_ms * 1e-3) / 1e9 if comp_ms else math.nan
     cells = [cpu["res"], f"{cpu['n'] // 1000}k", str(cpu["channels"]),
-             f"{cpu['fwd_ms']:.1f}", f"{cpu['fwdbwd_ms']:.1f}", f"{cpu['peak_mb']:.0f}",
+             f"{cpu['fwd_ms']:.1f}", f"{cpu['fwdbwd_ms']:.1f}", f"{cpu['fwdbwd_cpu_ms']:.1f}",
+             f"{cpu['peak_mb']:.0f}",
              f"{cpu['pairs'] / 1e6:.2f}", f"{pairs_s / 1e6:.0f}", f"{peak_mm / gflops:.1f}x"]
     if ref:
         cells += [f"{ref['fwd_ms']:.0f}", f"{ref['fwdbwd_ms']:.0f}", f"{ref['peak_mb']:.0f}",
@@ -259,7 +282,8 @@ def _row_cells(cpu, ref, peak_mm):
 
 
 def _table(rows, peak_mm) -> str:
-    head = ["res", "N", "ch", "cpu fwd ms", "cpu fwd+bwd ms", "cpu peak MB", "cand. pairs M",
+    head = ["res", "N", "ch", "cpu fwd ms", "cpu fwd+bwd ms", "cpu fwd+bwd CPU-time ms",
+            "cpu peak MB", "cand. pairs M",
             "pairs/s M (fwd)", "composite vs sgemm", "torch fwd ms", "torch fwd+bwd ms",
             "torch peak MB", "speed-up fwd", "speed-up fwd+bwd"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

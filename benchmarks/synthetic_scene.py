@@ -4,8 +4,8 @@
    (median of --repeats), against a same-run baseline of the bare Open3D raycast of the
    same rays (what any raycast generator must pay).
 2. Trackability: frame-to-frame Open3D RGB-D odometry (hybrid photometric + geometric
-   term) over the sequence, chained from the first ground-truth pose, ATE RMSE after SE(3)
-   Umeyama alignment; baseline: the same odometry on the first frames of real 7-Scenes
+   term) and point-to-plane ICP over the sequence, chained from the first ground-truth
+   pose, ATE RMSE after SE(3) Umeyama alignment; baseline: the same odometry on the first frames of real 7-Scenes
    redkitchen (Kinect v1, resized to 320x240) when ../shared/data is present.
 
     python benchmarks/synthetic_scene.py [--repeats 3] [--frames 100]
@@ -60,7 +60,25 @@ def _odometry(colors, depths, K, gt_c2w, depth_trunc: float):
         est.append(est[-1] @ np.linalg.inv(T))  # T maps source-camera to target-camera points
     seconds = time.perf_counter() - t0
     est = np.stack(est)
-    return _umeyama_ate(est[:, :3, 3], gt_c2w[:, :3, 3]), fails, seconds
+    out = {"rgbd-odometry": (_umeyama_ate(est[:, :3, 3], gt_c2w[:, :3, 3]), fails, seconds)}
+    # geometry only: point-to-plane ICP between consecutive back-projected depth maps
+    clouds = []
+    for d in depths:
+        pc = o3d.geometry.PointCloud.create_from_depth_image(o3d.geometry.Image(np.ascontiguousarray(d)), intr,
+                                                             depth_scale=1.0, depth_trunc=depth_trunc)
+        pc.estimate_normals()
+        clouds.append(pc)
+    est = [gt_c2w[0]]
+    t0 = time.perf_counter()
+    crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=60)
+    p2l = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    for a, b in zip(clouds[:-1], clouds[1:]):
+        r = o3d.pipelines.registration.registration_icp(a, b, 0.05, np.eye(4), p2l, crit)
+        est.append(est[-1] @ np.linalg.inv(r.transformation))
+    seconds = time.perf_counter() - t0
+    est = np.stack(est)
+    out["icp-point-to-plane"] = (_umeyama_ate(est[:, :3, 3], gt_c2w[:, :3, 3]), 0, seconds)
+    return out
 
 
 def bench_generation(repeats: int, frames: int):
@@ -99,7 +117,8 @@ def bench_tracking(src, shared: Path, frames: int):
     colors = [(f.rgb * 255).round().astype(np.uint8) for f in fs]
     depths = [f.depth for f in fs]
     K = src.intrinsics
-    out["synthetic"] = _odometry(colors, depths, (K.fx, K.fy, K.cx, K.cy), src.poses, 6.0)
+    # Open3D puts pixel centres at integers; gsffkit at integer + 0.5 (hence cx - 0.5)
+    out["synthetic"] = _odometry(colors, depths, (K.fx, K.fy, K.cx - 0.5, K.cy - 0.5), src.poses, 6.0)
     kitchen = shared / "7scenes" / "redkitchen"
     if kitchen.is_dir():
         import cv2
@@ -112,7 +131,8 @@ def bench_tracking(src, shared: Path, frames: int):
             cols.append(cv2.resize(c, (320, 240), interpolation=cv2.INTER_AREA))
             deps.append(cv2.resize(d / 1000.0, (320, 240), interpolation=cv2.INTER_NEAREST))
             poses.append(np.loadtxt(kitchen / f"frame-{i:06d}.pose.txt"))
-        out["7scenes"] = _odometry(cols, deps, (585 / 2, 585 / 2, 160.0, 120.0), np.stack(poses), 4.0)
+        # 7-Scenes K (585, 320, 240) at integer pixel centres, halved: c' = (c + 0.5) / 2 - 0.5
+        out["7scenes"] = _odometry(cols, deps, (585 / 2, 585 / 2, 159.75, 119.75), np.stack(poses), 4.0)
     return out
 
 
@@ -128,9 +148,10 @@ def main():
           f"(scene build {g['build']:.2f} s, {1000 * (g['total'] - g['build']) / g['frames']:.1f} ms/frame); "
           f"bare raycast baseline {1000 * g['raycast'] / g['frames']:.1f} ms/frame "
           f"-> full frame / raycast = {(g['total'] - g['build']) / g['raycast']:.1f}x")
-    for name, (ate, fails, sec) in bench_tracking(src, args.shared.resolve(), args.frames).items():
-        print(f"open3d hybrid RGB-D odometry, {name}: ATE RMSE {100 * ate:.2f} cm over {args.frames} frames, "
-              f"{fails} failed pairs, {1000 * sec / (args.frames - 1):.1f} ms/pair")
+    for name, res in bench_tracking(src, args.shared.resolve(), args.frames).items():
+        for method, (ate, fails, sec) in res.items():
+            print(f"open3d {method} (frame to frame, chained), {name}: ATE RMSE {100 * ate:.2f} cm over "
+                  f"{args.frames} frames, {fails} failed pairs, {1000 * sec / (args.frames - 1):.1f} ms/pair")
 
 
 if __name__ == "__main__":

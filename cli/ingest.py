@@ -37,8 +37,12 @@ def _parse_options(items: tuple[str, ...]) -> dict:
 @click.option("--cy", type=float, default=None)
 @click.option("--depth-scale", type=float, default=None, help="Depth units per metre (e.g. 1000 for mm).")
 @click.option("--overwrite", is_flag=True, help="Replace an existing store.")
+@click.option("--set", "store_overrides", multiple=True, metavar="store.KEY=VALUE",
+              help="Store encoding, e.g. --set store.color=raw (decoder-independent colour) or "
+                   "--set store.zstd_level=3 (repeatable).")
 @pass_ctx
-def ingest(ctx: CliContext, dataset: str, fmt: str, name, options, fx, fy, cx, cy, depth_scale, overwrite):
+def ingest(ctx: CliContext, dataset: str, fmt: str, name, options, fx, fy, cx, cy, depth_scale, overwrite,
+           store_overrides):
     """Ingest DATASET (tum/fr1_desk, replica/room0, scannet/scene0000_00, 7scenes/redkitchen,
     synthetic/room, or a path) into the workspace's sequence store."""
     from gsffkit import pipeline
@@ -47,9 +51,11 @@ def ingest(ctx: CliContext, dataset: str, fmt: str, name, options, fx, fy, cx, c
     for key, val in (("fx", fx), ("fy", fy), ("cx", cx), ("cy", cy), ("depth_scale", depth_scale)):
         if val is not None:
             opts[key] = val
-    with progress(f"ingest {dataset}", ctx.quiet) as cb:
+    # a long path as the bar's label would push the frame counts off an 80-column terminal
+    label = dataset if len(dataset) <= 32 else "..." + dataset[-29:]
+    with progress(f"ingest {label}", ctx.quiet) as cb:
         res = pipeline.ingest(dataset, workspace=ctx.ws(), data_root=ctx.data_root, fmt=fmt, name=name,
-                              options=opts, overwrite=overwrite, progress=cb)
+                              options=opts, overwrite=overwrite, progress=cb, store_overrides=store_overrides)
     info = res.info
     click.echo(f"{res.sequence.key}: {info.num_frames} frames {info.intrinsics.width}x{info.intrinsics.height}"
                f"{' +pose' if info.has_pose else ''}{' +labels' if info.has_labels else ''}"

@@ -7,6 +7,7 @@ stage; the stages themselves never call upstream.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gsffkit.errors import DatasetError, WorkspaceError
+from gsffkit.errors import ConfigError, DatasetError, WorkspaceError
 from gsffkit.log import ProgressFn
 from gsffkit.structures import SequenceInfo
 from gsffkit.workspace import SequenceRef, Workspace
@@ -46,45 +47,92 @@ def open_dataset(spec: str, *, data_root: str | Path = "./data", fmt: str = "aut
         return "synthetic", name, open_synthetic(name, **options)
     from gsffkit.io.sources import open_source, resolve_dataset_spec
 
-    dataset, name, path = resolve_dataset_spec(spec, Path(data_root))
+    try:
+        dataset, name, path = resolve_dataset_spec(spec, Path(data_root))
+    except DatasetError:
+        # an explicit path whose layout detection failed (ambiguous, unknown): an explicit
+        # --format decides, as the ambiguity message tells the user to do
+        path = Path(spec).expanduser()
+        if fmt == "auto" or not path.exists():
+            raise
+        dataset, name = fmt, path.resolve().name
+        if fmt in ("tum", "tum-rgbd", "tum_rgbd"):
+            from gsffkit.io.tum import short_name
+
+            name = short_name(name)
+    if Path(path).is_file():  # a recording file (rgbd.bag, rec.mcap): name it without the suffix
+        name = Path(path).stem
     source = open_source(path, fmt, **options)
     return source.info.dataset or dataset, name, source
 
 
 def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Path = "./data",
            fmt: str = "auto", name: str | None = None, options: dict[str, Any] | None = None,
-           overwrite: bool = False, progress: ProgressFn | None = None) -> IngestResult:
+           overwrite: bool = False, progress: ProgressFn | None = None,
+           store_overrides: tuple[str, ...] | list[str] = ()) -> IngestResult:
     """Read a dataset and write its canonical sequence store into the workspace.
 
     The store is written to a temporary folder and renamed at the end, so an error or Ctrl-C
     leaves the workspace as it was; an existing store is kept unless ``overwrite``.
+    ``store_overrides`` are ``store.<StoreConfig field>=value`` strings (CLI ``--set``).
     """
     from gsffkit.io.store import write_store
 
+    store_config = _store_config(store_overrides)
     ws = workspace or Workspace()
     dataset, seq_name, source = open_dataset(spec, data_root=data_root, fmt=fmt, options=options)
-    seq_name = name or seq_name
-    dest = ws.sequence_dir(dataset, seq_name)
-    if dest.exists() and not overwrite:
-        from gsffkit.errors import StoreError
-
-        raise StoreError(f"sequence store already exists; pass --overwrite to replace it (path={dest})")
-    if len(source) == 0:
-        raise DatasetError(f"no frames found (path={getattr(source.info, 'source_path', spec)})")
-    fp = ""
     try:
-        from gsffkit.io.sources import fingerprint
+        seq_name = name or seq_name
+        dest = ws.sequence_dir(dataset, seq_name)
+        if dest.exists() and not overwrite:
+            from gsffkit.errors import StoreError
 
-        fp = fingerprint(source)
-    except (ImportError, AttributeError):  # synthetic sources have no files
+            raise StoreError(f"sequence store already exists; pass --overwrite to replace it (path={dest})")
+        if len(source) == 0:
+            raise DatasetError(f"no frames found (path={getattr(source.info, 'source_path', spec)})")
         fp = ""
-    t0 = time.perf_counter()
-    info = write_store(source, dest, overwrite=overwrite, progress=progress, fingerprint=fp)
-    seconds = time.perf_counter() - t0
+        try:
+            from gsffkit.io.sources import fingerprint
+
+            fp = fingerprint(source)
+        except (ImportError, AttributeError):  # synthetic sources have no files
+            fp = ""
+        # folders this call creates above the store; removed again if the write fails
+        created = [d for d in (dest.parent, dest.parent.parent, ws.root) if not d.exists()]
+        t0 = time.perf_counter()
+        try:
+            info = write_store(source, dest, overwrite=overwrite, progress=progress, fingerprint=fp,
+                               config=store_config)
+        except BaseException:
+            for d in created:
+                with contextlib.suppress(OSError):
+                    d.rmdir()  # only if still empty
+            raise
+        seconds = time.perf_counter() - t0
+    finally:
+        close = getattr(source, "close", None)
+        if callable(close):  # ROS readers keep the recording open
+            close()
     ref = SequenceRef(dataset, seq_name, dest)
     ws.remember_sequence(ref)
     log.info("ingested %s: %d frames in %.1f s -> %s", ref.key, info.num_frames, seconds, dest)
     return IngestResult(ref, info, seconds)
+
+
+def _store_config(overrides: tuple[str, ...] | list[str]):
+    """``store.color=raw``-style strings -> a StoreConfig (the store's errors suggest them)."""
+    from gsffkit.config import apply_overrides
+    from gsffkit.io.store import StoreConfig
+
+    keys = []
+    for item in overrides:
+        if not item.strip().startswith("store."):
+            raise ConfigError(f"ingest --set takes store.<key>=value, got '{item}' (param=--set)")
+        keys.append(item.strip()[len("store."):])
+    try:
+        return apply_overrides(StoreConfig(), keys)
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (param=--set store.*)") from None
 
 
 @dataclass(frozen=True)

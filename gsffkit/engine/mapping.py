@@ -88,6 +88,8 @@ class MappingConfig:
     """Prune Gaussians less opaque than this after a round (SplaTAM / MonoGS init 0.005)."""
     max_scale_fraction: float = 0.1
     """Prune Gaussians larger than this x the scene radius (SplaTAM remove_big 0.1)."""
+    oversize_factor: float = 4.0
+    """...and larger than this x the median scale of the map (our guard, see prune())."""
     scene_radius_depth_ratio: float = 3.0
     """Scene radius = max depth of the first frame / this (SplaTAM 3 Replica, 2 TUM)."""
 
@@ -276,8 +278,11 @@ def prune(gmap: GaussianMap, cfg: MappingConfig, scene_radius: float) -> tuple[G
     opacity = torch.sigmoid(gmap.opacity_logits)
     scale = gmap.log_scales.exp()
     keep = opacity >= cfg.min_opacity
-    if scene_radius > 0 and math.isfinite(scene_radius):
-        keep &= scale <= cfg.max_scale_fraction * scene_radius
+    if scene_radius > 0 and math.isfinite(scene_radius) and scale.numel():
+        # our guard: at low resolutions the initial pixel footprint alone can exceed the
+        # SplaTAM limit, so a Gaussian must also be oversize_factor x the median scale
+        big = (scale > cfg.max_scale_fraction * scene_radius) & (scale > cfg.oversize_factor * scale.median())
+        keep &= ~big
     keep &= torch.isfinite(gmap.means).all(-1) & torch.isfinite(gmap.log_scales) & torch.isfinite(gmap.colors).all(-1)
     if bool(keep.all()):
         return gmap, keep

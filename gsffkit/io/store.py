@@ -25,22 +25,25 @@ topic                  schema                          content
 ``/tf``                ``foxglove.FrameTransform``     world -> camera, so Foxglove animates it
 =====================  ==============================  =============================================
 
-Why these encodings (measured on 7-Scenes redkitchen 640x480, ``benchmarks/ingest.py``):
+Why these encodings (measured on 7-Scenes redkitchen 640x480 by ``benchmarks/ingest.py``;
+numbers in benchmarks/results/ingest.md):
 
 - Colour must come back bit-exact as the reader's float32, which came from uint8. We store
   the uint8 values and the formula that reproduces the float32 (``u8 / 255`` in float32 or
   float64 arithmetic, or a float32 multiply), checked on every frame at write time.
-  ``RawImage`` rgb8 in zstd chunks costs ~0.7 MB/frame and decodes in ~1 ms;
-  PNG costs ~0.47 MB/frame but ~10 ms to decode, which breaks the 10 ms/frame read budget.
-  Neither comes near a JPEG source (~52 KB/frame). So when a source can hand over the
-  original encoded bytes (optional method ``encoded_rgb(index)``, see
-  :class:`EncodedImage`) and decoding those bytes here gives exactly the same uint8 pixels,
-  the store keeps the original JPEG as ``CompressedImage`` (``color="auto"``, the default).
-  Each frame's meta records a CRC32 of the uint8 pixels, so a different JPEG decoder at read
-  time is detected (StoreError) instead of silently changing pixels. ``color="raw"`` is the
-  decoder-independent choice.
-- Depth ``16UC1`` zstd ~92 KB/frame vs the source PNG's 87 KB, ~1 ms to decode; PNG-16 was
-  larger here (105 KB) and 3x slower to decode.
+  ``RawImage`` rgb8 in zstd chunks costs ~0.73 MB/frame and decodes in ~1 ms; PNG ~0.48
+  MB/frame but ~10-25 ms to decode, which breaks the 10 ms/frame read budget. Neither comes
+  near a JPEG source (~52 KB/frame). So when a source can hand over the original encoded bytes
+  (optional method ``encoded_rgb(index)`` returning an :class:`EncodedImage`) and decoding
+  them here gives exactly the frame's uint8 pixels, the store keeps the original JPEG as a
+  ``CompressedImage`` (``color="auto"``, the default). Each frame's meta records a CRC32 of the
+  uint8 pixels, so a different JPEG decoder at read time raises StoreError instead of
+  silently changing pixels. ``color="raw"`` is the decoder-independent choice.
+- Depth ``16UC1``: zstd level 3 (the mcap writer's only level) gives 87 KB/frame against the
+  source PNG's ~73 KB, level 6 gives 75 KB for ~20 ms more per frame at ingest; PNG-16 was
+  larger (107 KB) and 10x slower to decode. So chunks use zstd 6 when colour is compressed.
+- Chunks of 64 KiB with each frame's images written last: every 640x480 chunk holds one
+  frame, so a random read decompresses exactly one frame (about half the time of 1 MiB chunks).
 - Poses are stored as the 16 float64 values of the matrix (JSON repr round-trips doubles),
   because t+quaternion cannot reproduce a slightly non-orthonormal matrix; ``/gt/pose`` and
   ``/tf`` carry t+q (wxyz -> protobuf x,y,z,w) for viewing and for cross-checks.
@@ -52,12 +55,14 @@ frame's log time); ``iter`` reads the file once in order.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
 import logging
 import math
 import os
+import threading
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,6 +138,13 @@ class StoreConfig:
     # last, so at 640x480 every chunk holds one frame's messages only and a random read
     # decompresses exactly one frame (7.1 ms vs 12.0 ms per read with 1 MiB; same file size).
     chunk_size: int = 64 << 10
+    # None (default, our measurement) = 6 when colour is stored compressed (JPEG/PNG: the
+    # chunks are then mostly depth) and 3 for raw colour; or a level 1..22. The mcap writer
+    # always uses zstd's default 3; other levels go through :func:`_zstd_level`. On 7-Scenes
+    # depth, 3 gives 87 KB/frame (source PNG ~73 KB) and 6 gives 75 KB for ~20 ms more per frame
+    # at ingest, decoding as fast; on raw rgb8, 6 saves <2 % and halves ingest speed.
+    # 19 would give ~62 KB of depth but costs ~0.5 s per frame.
+    zstd_level: int | None = None
     # 3 (default, cv2's own default): zlib level for colour frames stored as PNG.
     png_level: int = 3
 
@@ -143,6 +155,9 @@ class StoreConfig:
         if self.compression not in _COMPRESSIONS:
             raise StoreError(f"unknown compression {self.compression!r}, expected one of "
                              f"{_COMPRESSIONS}" + where(param="store.compression"))
+        if self.zstd_level is not None and not 1 <= self.zstd_level <= 22:
+            raise StoreError(f"zstd_level must be in 1..22, got {self.zstd_level}"
+                             + where(param="store.zstd_level"))
         if self.chunk_size < 1024:
             raise StoreError(f"chunk_size must be >= 1024, got {self.chunk_size}"
                              + where(param="store.chunk_size"))
@@ -317,12 +332,73 @@ def _sha256(path: Path) -> str:
 
 
 # --------------------------------------------------------------------------- writer
-class _FrameWriter:
-    """Encodes frames into an open mcap-protobuf Writer (one per store)."""
+_ZSTD_LOCK = threading.Lock()
 
-    def __init__(self, writer: Any, raw_writer: Any, info: SequenceInfo, cfg: StoreConfig, source: Any):
-        self.w = writer
-        self.raw = raw_writer  # the underlying mcap.writer.Writer, for the JSON channel
+
+class _LeveledZstd:
+    """Stands in for the ``zstandard`` module inside ``mcap.writer``, which compresses each
+    chunk with ``zstandard.compress(data)`` (zstd's default level 3, no option). Stateless
+    (a compressor per chunk), so it is safe for any other writer that runs meanwhile."""
+
+    def __init__(self, level: int):
+        import zstandard
+
+        self._zstd = zstandard
+        self.level = level  # may be changed while writing (set before the first chunk closes)
+
+    def compress(self, data: bytes) -> bytes:
+        return self._zstd.ZstdCompressor(level=self.level).compress(data)
+
+
+@contextlib.contextmanager
+def _zstd_level(level: int) -> Iterator[_LeveledZstd | None]:
+    """Make mcap's writer use zstd ``level`` inside the block (any level decodes the same).
+
+    Yields the stand-in (its ``level`` can be changed) or None when mcap.writer has no
+    ``zstandard`` attribute to replace (then chunks get zstd's default level)."""
+    import mcap.writer as mcap_writer
+
+    if getattr(mcap_writer, "zstandard", None) is None:
+        yield None
+        return
+    with _ZSTD_LOCK:
+        original = mcap_writer.zstandard
+        shim = _LeveledZstd(level)
+        mcap_writer.zstandard = shim
+        try:
+            yield shim
+        finally:
+            mcap_writer.zstandard = original
+
+
+class _ProtobufChannels:
+    """One protobuf channel per topic on an mcap Writer (schemas via mcap-protobuf-support)."""
+
+    def __init__(self, writer: Any):
+        from mcap_protobuf.schema import register_schema
+
+        self._register_schema = register_schema
+        self.writer = writer
+        self.channels: dict[str, int] = {}
+
+    def write_message(self, topic: str, msg: Any, log_time: int, publish_time: int, sequence: int) -> None:
+        cid = self.channels.get(topic)
+        if cid is None:
+            sid = self._register_schema(self.writer, type(msg))
+            cid = self.channels[topic] = self.writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=sid)
+        self.writer.add_message(channel_id=cid, log_time=log_time, publish_time=publish_time,
+                                data=msg.SerializeToString(), sequence=sequence)
+
+
+class _FrameWriter:
+    """Encodes frames into an open mcap Writer (one per store)."""
+
+    def __init__(self, raw_writer: Any, info: SequenceInfo, cfg: StoreConfig, source: Any,
+                 zstd: _LeveledZstd | None):
+        self.zstd = zstd
+        self.w = _ProtobufChannels(raw_writer)
+        self.raw = raw_writer
         self.info = info
         self.cfg = cfg
         self.source = source
@@ -359,6 +435,8 @@ class _FrameWriter:
         if self.color_schema is None:  # fixed by frame 0
             want_comp = self.cfg.color in ("png", "source") or (self.cfg.color == "auto" and enc is not None)
             self.color_schema = "compressed" if want_comp else "raw"
+            if self.zstd is not None:
+                self.zstd.level = self.cfg.zstd_level or (6 if want_comp else 3)
         meta: dict[str, Any] = {"recon": how}
         if u8 is None:
             if self.color_schema == "compressed":
@@ -492,14 +570,17 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
     existing store is refused (StoreError) unless ``overwrite``. Returns the stored
     SequenceInfo (frame count and invalid-pose count as observed while writing).
     """
-    from mcap.writer import CompressionType
-    from mcap_protobuf.writer import Writer
+    from mcap.writer import CompressionType, Writer
 
     cfg = config or StoreConfig()
     folder = Path(folder)
     if folder.exists() and not overwrite:
         raise StoreError("sequence store already exists (pass --overwrite to replace it)"
                          + where(folder, param="overwrite"))
+    if folder.exists() and not (folder.is_dir() and ((folder / MANIFEST_NAME).is_file()
+                                                     or not any(folder.iterdir()))):
+        raise StoreError("refusing to overwrite a folder that is not a sequence store (no "
+                         "manifest.json)" + where(folder, param="overwrite"))
     info: SequenceInfo = source.info
     n = len(source)
     if info.num_frames != n:
@@ -510,14 +591,16 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
     with atomic_dir(folder, overwrite=overwrite, what="sequence store") as tmp:
         mcap_path = tmp / MCAP_NAME
         rows: list[dict] = []
-        with open(mcap_path, "wb") as f:
-            writer = Writer(f, chunk_size=cfg.chunk_size, compression=compression, profile="")
-            raw = writer._writer  # mcap-protobuf-support exposes no public handle for extra channels
-            fw = _FrameWriter(writer, raw, info, cfg, source)
+        with open(mcap_path, "wb") as f, _zstd_level(cfg.zstd_level or 3) as zstd:
+            writer = Writer(f, chunk_size=cfg.chunk_size, compression=compression)
+            writer.start(profile="", library=f"gsffkit {__version__}")
+            fw = _FrameWriter(writer, info, cfg, source, zstd)
             last_lt = -1
             report(progress, "ingest", 0, n)
             for pos in range(n):
                 frame = source[pos]
+                if not math.isfinite(float(frame.timestamp)):
+                    raise StoreError(f"timestamp {frame.timestamp} is not finite" + where(folder, pos, "timestamp"))
                 lt = max(int(round(float(frame.timestamp) * 1e9)), 0)
                 lt = max(lt, last_lt + 1)  # strictly increasing even when stamps repeat
                 last_lt = lt
@@ -537,7 +620,8 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
             "gsffkit_version": __version__,
             "info": stored_info.to_dict(),
             "fingerprint": fingerprint,
-            "store_config": dataclasses.asdict(cfg),
+            "store_config": dataclasses.asdict(cfg) | {
+                "zstd_level_used": fw.zstd.level if fw.zstd is not None else 3},
             "color_decoder": f"opencv {cv2.__version__}",
             "invalid_pose_frames": invalid,
             "topics": {

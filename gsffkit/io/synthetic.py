@@ -133,6 +133,10 @@ class SyntheticConfig:
     clearance: float = 0.5
     """Minimum distance from the camera path to any surface in metres (default 0.5; the
     layout is re-drawn until it holds)."""
+    antialias: bool = True
+    """Average 2x2 sub-pixel colour samples where a pixel's neighbourhood changes surface
+    (default True: ~15% of pixels; camera-like edges that a splatting map can reproduce;
+    depth and labels are always the pixel-centre sample)."""
     cache_frames: int = 16
     """Rendered frames kept in an LRU cache (default 16, ~1.5 MB each at 320x240)."""
 
@@ -402,7 +406,7 @@ def _frac(x):
     return x - np.floor(x)
 
 
-def _band(s: np.ndarray, period: float, width: float, edge: float = 0.006) -> np.ndarray:
+def _band(s: np.ndarray, period: float, width: float, edge: float = 0.012) -> np.ndarray:
     """Soft periodic band: 1 inside a ``width``-metre stripe every ``period`` metres, linear
     ramps of ``edge`` metres (the stripe sits mid-period so it never wraps)."""
     w = _frac(s / period) * period
@@ -449,9 +453,9 @@ def _albedo_pattern(p: np.ndarray, n: np.ndarray, cls: np.ndarray, centre: np.nd
     """Brightness factor [N] (around 1) and a tint [N, 3] for hit points ``p`` of class ``cls``."""
     big = _value_noise(p, 0.6, tex.lattices[0]) - 0.5
     mid = _value_noise(p, 0.15, tex.lattices[1]) - 0.5
-    fine = _value_noise(p, 0.04, tex.lattices[2]) - 0.5
+    fine = _value_noise(p, 0.05, tex.lattices[2]) - 0.5
     tint_n = big - 0.5 * mid
-    b = 1.0 + 0.40 * big + 0.26 * mid + 0.10 * fine
+    b = 1.0 + 0.40 * big + 0.26 * mid + 0.06 * fine
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     feat = np.zeros(len(p))
 
@@ -469,9 +473,9 @@ def _albedo_pattern(p: np.ndarray, n: np.ndarray, cls: np.ndarray, centre: np.nd
         xs = x[m] + 0.37 * row
         col = np.floor(xs / 0.8)
         plank = _hash01(row.astype(np.int64), col.astype(np.int64), np.zeros(len(row), np.int64), tex.salt) - 0.5
-        gap = np.maximum(_band(y[m] - 0.07, 0.14, 0.004, 0.003), _band(xs - 0.4, 0.8, 0.004, 0.003))
+        gap = np.maximum(_band(y[m] - 0.07, 0.14, 0.005, 0.006), _band(xs - 0.4, 0.8, 0.005, 0.006))
         grain = _bump(xs * 6.0 + 4.0 * mid[m])
-        feat[m] = 0.30 * plank + 0.10 * grain - 0.45 * gap
+        feat[m] = 0.30 * plank + 0.10 * grain - 0.30 * gap
     m = at("ceiling")
     if m.any():
         grid = np.maximum(_band(x[m] - 0.3, 0.6, 0.012), _band(y[m] - 0.3, 0.6, 0.012))
@@ -481,8 +485,8 @@ def _albedo_pattern(p: np.ndarray, n: np.ndarray, cls: np.ndarray, centre: np.nd
         feat[m] = 0.22 * _bump(y[m] * 9.0 + x[m] * 3.0 + 5.0 * mid[m]) - 0.11
     m = at("bed")
     if m.any():
-        chk = (np.floor(x[m] / 0.12) + np.floor(y[m] / 0.12) + np.floor(z[m] / 0.12)) % 2.0
-        feat[m] = 0.22 * chk - 0.11
+        sq = [2.0 * _band(c[m], 0.24, 0.12) - 1.0 for c in (x, y, z)]
+        feat[m] = 0.11 * sq[0] * sq[1] * sq[2]  # soft 3D checker (quilt)
     m = at("cabinet")
     if m.any():
         feat[m] = -0.35 * np.maximum(_band(z[m] - 0.11, 0.22, 0.008), _band(y[m], 0.24, 0.008))
@@ -491,16 +495,16 @@ def _albedo_pattern(p: np.ndarray, n: np.ndarray, cls: np.ndarray, centre: np.nd
         feat[m] = -0.18 * np.maximum(_band(x[m] - 0.2, 0.40, 0.01), _band(z[m] - 0.2, 0.40, 0.01))
     m = at("monitor") | at("picture")
     if m.any():
-        feat[m] = 0.9 * mid[m] + 0.5 * fine[m]
+        feat[m] = 0.8 * mid[m] + 0.25 * fine[m]
     m = at("lamp") | at("trash_bin")
     if m.any():
         feat[m] = 0.20 * _band(z[m], 0.05, 0.02) - 0.10
     m = at("ball")
     if m.any():
         d = p[m] - centre[m]
-        sx = np.clip(d[:, 0] / 0.006, -1.0, 1.0)
-        sy = np.clip(d[:, 1] / 0.006, -1.0, 1.0)
-        sz = np.clip(d[:, 2] / 0.006, -1.0, 1.0)
+        sx = np.clip(d[:, 0] / 0.012, -1.0, 1.0)
+        sy = np.clip(d[:, 1] / 0.012, -1.0, 1.0)
+        sz = np.clip(d[:, 2] / 0.012, -1.0, 1.0)
         feat[m] = 0.30 * sx * sy * sz
     m = at("rug")
     if m.any():
@@ -695,7 +699,7 @@ class SyntheticSource:
         sc.add_triangles(mesh)
         self._scene = sc
         dist = sc.compute_distance(o3d.core.Tensor(samples.astype(np.float32))).numpy()
-        if float(dist.min()) < cfg.clearance:  # the AABB test below makes this unreachable
+        if float(dist.min()) < cfg.clearance:  # guaranteed by the AABB test; kept as a check
             raise DatasetError(f"synthetic scene: camera path comes {dist.min():.3f} m from a surface"
                                f"{where(path='synthetic/' + cfg.name, param='clearance')}")
         self.min_clearance = float(dist.min())
@@ -755,7 +759,8 @@ class SyntheticSource:
         n = np.cross(self._vertices[self._triangles[:, 1]] - v0, self._vertices[self._triangles[:, 2]] - v0)
         self._tri_normal = n / np.linalg.norm(n, axis=1, keepdims=True)
         self._tri_table = np.ascontiguousarray(np.concatenate(
-            [self._tri_normal, v0, self._tri_centre, self._tri_smooth[:, None], self._tri_class[:, None]], 1))
+            [self._tri_normal, v0, self._tri_centre, self._tri_smooth[:, None], self._tri_class[:, None],
+             self._tri_object[:, None]], 1))
         self.objects: tuple[SceneObject, ...] = tuple(objects)
 
     # -- FrameSource ------------------------------------------------------------------------
@@ -824,29 +829,24 @@ class SyntheticSource:
             rng = np.random.default_rng(scene_seed(self.config.name, self.config.seed) + [i, 1])
         return self._render(self._poses[i], self.intrinsics, rng)
 
-    def _render(self, T: np.ndarray, K: Intrinsics, noise_rng) -> SyntheticView:
+    def _trace(self, o: np.ndarray, d: np.ndarray):
+        """Cast rays from ``o`` along ``d`` [N, 3] (camera z of d = 1). Returns (idx of rays
+        that hit, depth t [M] float64, colour [M, 3] float32 unquantised, class [M],
+        object [M], shading normal [M, 3])."""
         import open3d as o3d
 
-        W_img, H_img = K.width, K.height
-        R = T[:3, :3]
-        u = (np.arange(W_img, dtype=np.float64) + 0.5 - K.cx) / K.fx
-        v = (np.arange(H_img, dtype=np.float64) + 0.5 - K.cy) / K.fy
-        # world direction of each pixel centre, scaled so its camera z is 1 (so t = depth);
-        # broadcasting, not a BLAS matmul (which thrashes threads on a busy 2-core machine)
-        d = (R[:, 0] * u[None, :, None] + R[:, 1] * v[:, None, None] + R[:, 2]).reshape(-1, 3)
-        o = T[:3, 3]
         rays = np.empty((len(d), 6), dtype=np.float32)
         rays[:, :3] = o
         rays[:, 3:] = d
         hit = self._scene.cast_rays(o3d.core.Tensor(rays))
         prim = hit["primitive_ids"].numpy()
-        ok = prim != o3d.t.geometry.RaycastingScene.INVALID_ID
-        idx = np.nonzero(ok)[0]
+        idx = np.nonzero(prim != o3d.t.geometry.RaycastingScene.INVALID_ID)[0]
         tri = prim[idx].astype(np.int64)
-        tab = np.take(self._tri_table, tri, axis=0)  # one gather: normal, v0, centre, smooth, class
+        tab = np.take(self._tri_table, tri, axis=0)  # one gather: normal, v0, centre, smooth, class, object
         n, v0, c = tab[:, 0:3], tab[:, 3:6], tab[:, 6:9]
         sm = tab[:, 9]
         cls = tab[:, 10].astype(np.int64)
+        obj = tab[:, 11].astype(np.int64)
         dd = d[idx]
         nd = np.einsum("ij,ij->i", n, dd)
         t_embree = hit["t_hit"].numpy()[idx].astype(np.float64)
@@ -871,10 +871,52 @@ class SyntheticSource:
         ns[flip] = -ns[flip]
         # texture in float32 (IEEE-exact ops only, so still deterministic; 1.7x faster)
         col = _shade(p.astype(np.float32), ns.astype(np.float32), cls, c.astype(np.float32), self._tex)
+        return idx, t, col, cls, obj, n
+
+    def _render(self, T: np.ndarray, K: Intrinsics, noise_rng) -> SyntheticView:
+        W_img, H_img = K.width, K.height
+        R, o = T[:3, :3], T[:3, 3]
+
+        def directions(du: float, dv: float, rows=None, cols=None):
+            # world direction through pixel (u + du, v + dv), scaled so its camera z is 1
+            # (t = depth); broadcasting, not a BLAS matmul (which thrashes threads when busy)
+            if rows is None:
+                u = (np.arange(W_img, dtype=np.float64) + du - K.cx) / K.fx
+                v = (np.arange(H_img, dtype=np.float64) + dv - K.cy) / K.fy
+                return (R[:, 0] * u[None, :, None] + R[:, 1] * v[:, None, None] + R[:, 2]).reshape(-1, 3)
+            u = (cols + du - K.cx) / K.fx
+            v = (rows + dv - K.cy) / K.fy
+            return R[:, 0] * u[:, None] + R[:, 1] * v[:, None] + R[:, 2]
 
         npx = W_img * H_img
-        rgb = np.zeros((npx, 3), dtype=np.float32)
-        rgb[idx] = (np.round(col * 255.0) / 255.0).astype(np.float32)
+        idx, t, col, cls, obj, n = self._trace(o, directions(0.5, 0.5))
+        colour = np.zeros((npx, 3), dtype=np.float32)
+        colour[idx] = col
+        if self.config.antialias and len(idx):
+            # 2x2 supersampling of the colour where the centre samples change surface (object or
+            # face) within the 3x3 neighbourhood: a camera integrates over the pixel, and a
+            # splatting map renders such edges as mixtures. Depth and labels stay centre samples.
+            key = np.full(npx, -1, dtype=np.int64)
+            key[idx] = obj
+            nrm = np.zeros((npx, 3))
+            nrm[idx] = n
+            key2, nrm2 = key.reshape(H_img, W_img), nrm.reshape(H_img, W_img, 3)
+            edge = np.zeros((H_img, W_img), dtype=bool)
+            for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+                a = (slice(0, H_img - dy), slice(max(0, -dx), W_img - max(0, dx)))
+                b = (slice(dy, H_img), slice(max(0, dx), W_img - max(0, -dx)))
+                diff = (key2[a] != key2[b]) | (np.einsum("ijk,ijk->ij", nrm2[a], nrm2[b]) < 0.999)
+                edge[a] |= diff
+                edge[b] |= diff
+            rows, cols = np.nonzero(edge)
+            if len(rows):
+                flat = rows * W_img + cols
+                acc = np.zeros((len(rows), 3), dtype=np.float32)
+                for du, dv in ((0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75)):
+                    sidx, _, scol, *_ = self._trace(o, directions(du, dv, rows.astype(np.float64), cols.astype(np.float64)))
+                    acc[sidx] += scol  # a sub-ray that misses adds black (void)
+                colour[flat] = acc * np.float32(0.25)
+        rgb = np.round(colour * 255.0) / np.float32(255.0)
         z = t
         if noise_rng is not None:
             z = z + noise_rng.normal(0.0, self.config.depth_noise_std, size=len(z))
@@ -883,7 +925,8 @@ class SyntheticSource:
         depth[idx] = (q / DEPTH_SCALE).astype(np.float32)
         labels = np.zeros(npx, dtype=np.int32)
         labels[idx] = cls
-        return SyntheticView(rgb.reshape(H_img, W_img, 3), depth.reshape(H_img, W_img), labels.reshape(H_img, W_img))
+        return SyntheticView(rgb.astype(np.float32).reshape(H_img, W_img, 3), depth.reshape(H_img, W_img),
+                             labels.reshape(H_img, W_img))
 
     def __repr__(self) -> str:
         c = self.config

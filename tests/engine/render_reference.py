@@ -14,9 +14,11 @@ Usage (inputs may be torch tensors or arrays; outputs are NumPy arrays)::
                            features=None, pose_delta=None, settings=RenderSettings())
     ref.rgb [H, W, 3], ref.depth [H, W], ref.alpha [H, W], ref.features [H, W, F] or None,
     ref.visible [N] bool, ref.touched [N] int, ref.radii [N] int,
-    ref.min_margin: smallest distance of any evaluated quantity to a discontinuity of the
-    math (3-sigma cut-off, alpha skip/clamp, t_min stop, Jacobian clamp, near/far), in the
-    units of that quantity; gradient tests pick scenes where it is comfortably positive.
+    ref.margins: per discontinuity of the math (3-sigma cut-off, alpha skip/clamp, t_min stop
+    (relative), Jacobian clamp, near/far) the smallest distance of any evaluated quantity to
+    it; ref.min_margin is their minimum. Exact comparisons of discrete outputs and gradient
+    checks pick scenes where these are comfortably positive. ref.stopped_pixels counts the
+    pixels where compositing stopped at t_min.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ class ReferenceOutput:
     touched: np.ndarray
     radii: np.ndarray
     min_margin: float
+    margins: dict  # per discontinuity: depth, clamp, cutoff, alpha_min, alpha_max, t_min
+    stopped_pixels: int  # pixels where compositing stopped at t_min
 
 
 def _np(x) -> np.ndarray:
@@ -81,7 +85,7 @@ def reference_render(means, log_scales, opacity_logits, colors, camera, features
     fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
     width, height = int(camera.width), int(camera.height)
     s = settings
-    margins = [math.inf]
+    margins = {k: [math.inf] for k in ("depth", "clamp", "cutoff", "alpha_min", "alpha_max", "t_min")}
 
     # ---- projection, one Gaussian at a time ----------------------------------------------------
     lim_xp = (width - cx) / fx + 0.3 * (0.5 * width / fx)
@@ -92,13 +96,13 @@ def reference_render(means, log_scales, opacity_logits, colors, camera, features
     live = []  # (z, index, u, v, conic a, b, c)
     for i in range(n):
         x, y, z = W[:3, :3] @ means[i] + W[:3, 3]
-        margins.append(min(abs(z - s.near), abs(z - s.far)))
+        margins["depth"].append(min(abs(z - s.near), abs(z - s.far)))
         if z < s.near or z > s.far:
             continue
         u = fx * x / z + cx
         v = fy * y / z + cy
         xn, yn = x / z, y / z
-        margins.extend([abs(xn - lim_xp), abs(xn + lim_xn), abs(yn - lim_yp), abs(yn + lim_yn)])
+        margins["clamp"].extend([abs(xn - lim_xp), abs(xn + lim_xn), abs(yn - lim_yp), abs(yn + lim_yn)])
         tx = min(max(xn, -lim_xn), lim_xp)
         ty = min(max(yn, -lim_yn), lim_yp)
         J = np.array([[fx / z, 0.0, -fx * tx / z], [0.0, fy / z, -fy * ty / z]])
@@ -134,11 +138,14 @@ def reference_render(means, log_scales, opacity_logits, colors, camera, features
         stop_now = cand & (T * (1.0 - alpha) < s.t_min)
         blend = cand & ~stop_now
         # Margins to each discontinuity, over the pixels where it matters.
+        # (t_min: relative to t_min, the others absolute in their own units.)
         if live_px.any():
-            margins.append(float(np.abs(m[live_px] - s.sigma_extent ** 2).min()))
-            margins.append(float(np.abs(raw[live_px & inside] - s.alpha_min).min(initial=math.inf)))
-            margins.append(float(np.abs(raw[live_px & inside] - s.alpha_max).min(initial=math.inf)))
-            margins.append(float(np.abs(T * (1.0 - alpha) - s.t_min)[cand].min(initial=math.inf)))
+            margins["cutoff"].append(float(np.abs(m[live_px] - s.sigma_extent ** 2).min()))
+            near = live_px & inside
+            margins["alpha_min"].append(float(np.abs(raw[near] - s.alpha_min).min(initial=math.inf)))
+            margins["alpha_max"].append(float(np.abs(raw[near] - s.alpha_max).min(initial=math.inf)))
+            margins["t_min"].append(float((np.abs(T * (1.0 - alpha) - s.t_min) / s.t_min)[cand]
+                                          .min(initial=math.inf)))
         stopped |= stop_now
         w = np.where(blend, alpha * T, 0.0)
         C += w[..., None] * colors[i]
@@ -149,8 +156,10 @@ def reference_render(means, log_scales, opacity_logits, colors, camera, features
         visible[i] = bool((blend & (T > 0.5)).any())
         T = np.where(blend, T * (1.0 - alpha), T)
     rgb = C + T[..., None] * np.asarray(s.background, dtype=np.float64)
+    per_kind = {k: float(min(v)) for k, v in margins.items()}
     return ReferenceOutput(rgb=rgb, depth=D, alpha=1.0 - T, features=F, visible=visible,
-                           touched=touched, radii=radii, min_margin=float(min(margins)))
+                           touched=touched, radii=radii, min_margin=min(per_kind.values()),
+                           margins=per_kind, stopped_pixels=int(stopped.sum()))
 
 
 @dataclass
@@ -194,9 +203,9 @@ def make_scene(seed: int, n: int = 120, width: int = 40, height: int = 30, n_fea
             u, v = g.uniform(0, width), g.uniform(0, height)
             z = g.choice([-g.uniform(0.1, 3.0), 0.0, 200.0])
             ls = g.uniform(-3.0, -1.0)
-        elif kind == 3:  # outside the frustum
-            u, v = g.choice([-40.0, width + 40.0]), g.uniform(-40, height + 40)
-            ls = -3.0
+        elif kind == 3:  # outside the frustum: small ones are culled, big ones reach in
+            u, v = g.choice([-0.5 * width, 1.5 * width]), g.uniform(-0.5 * height, 1.5 * height)
+            ls = g.choice([-3.0, g.uniform(-1.5, -0.5)])
         elif kind == 4:  # tiny
             u, v = g.uniform(0, width), g.uniform(0, height)
             ls = g.uniform(-9.0, -6.0)

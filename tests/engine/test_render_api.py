@@ -12,6 +12,16 @@ from gsffkit.engine.render import Camera, RenderOutput, RenderSettings, render
 from gsffkit.engine.render import backends
 from gsffkit.errors import RenderError
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny renders are dominated by thread-pool hand-offs, which stall badly when the CPU is
+    shared (measured: 200 ms vs 8 ms per tiny forward+backward with 2 threads under load)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 TORCH = RenderSettings(backend="torch")
 
 
@@ -91,6 +101,15 @@ def test_column_shaped_scales_and_opacities_are_accepted():
     kw["opacity_logits"] = kw["opacity_logits"][:, None]
     col = render(camera=_camera(), settings=TORCH, **kw)
     assert torch.equal(flat.rgb, col.rgb) and torch.equal(flat.touched, col.touched)
+
+
+def test_numpy_scalars_in_the_camera_are_accepted():
+    import numpy as np
+
+    cam = _camera(width=np.int64(16), height=np.int32(12), fx=np.float32(20.0))
+    ref = render(camera=_camera(), settings=TORCH, **_inputs())
+    out = render(camera=cam, settings=TORCH, **_inputs())
+    assert torch.equal(out.rgb, ref.rgb)
 
 
 def test_pose_dtype_follows_means():

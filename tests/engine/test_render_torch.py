@@ -13,6 +13,16 @@ from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.engine.render import torch_backend
 from tests.engine.render_reference import make_scene, reference_render
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Tiny renders are dominated by thread-pool hand-offs, which stall badly when the CPU is
+    shared (measured: 200 ms vs 8 ms per tiny forward+backward with 2 threads under load)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 TORCH = RenderSettings(backend="torch", background=(0.2, 0.4, 0.6))
 # float64 tolerance: the backend and the oracle evaluate the same formulas in a different
 # order (batched matmul and cumprod against a per-Gaussian loop); we measured differences of
@@ -74,11 +84,13 @@ def test_tile_size_does_not_change_the_result(monkeypatch, dtype):
     scene = make_scene(6, n=150, width=45, height=29, dtype=dtype)  # no tile size divides it
     default = _render_scene(scene)  # the backend's own COMPOSITE_TILE
     monkeypatch.setattr(torch_backend, "COMPOSITE_TILE", None)  # honour settings.tile_size
+    # float32: the exponent is a quadratic expanded around each tile's centre, so its rounding
+    # grows with the tile (measured: ~1e-6 up to 8 px, ~2e-5 on features at 16-32 px); the
+    # backend composites at 4 px. float64 agrees to rounding at every size.
+    sizes = (1, 3, 8, 16, 32) if dtype == torch.float64 else (1, 3, 8)
     outs = {t: _render_scene(scene, settings=dataclasses.replace(TORCH, tile_size=t))
-            for t in (1, 3, 8, 16, 32)}
-    # float32: the exponent is expanded around each tile's centre, so rounding differs by
-    # tile size at the 1e-7 level; float64 agrees to rounding.
-    atol = 1e-12 if dtype == torch.float64 else 2e-6
+            for t in sizes}
+    atol = 1e-12 if dtype == torch.float64 else 3e-6
     for t, other in outs.items():
         for name in ("rgb", "depth", "alpha", "features"):
             torch.testing.assert_close(getattr(other, name), getattr(default, name),
@@ -86,8 +98,8 @@ def test_tile_size_does_not_change_the_result(monkeypatch, dtype):
         if dtype == torch.float64:
             for name in ("visible", "touched", "radii"):
                 assert torch.equal(getattr(other, name), getattr(default, name)), (name, t)
-    assert outs[1].stats["tile_pairs"] > outs[8].stats["tile_pairs"] > outs[32].stats["tile_pairs"]
-    assert outs[1].stats["pairs"] < outs[8].stats["pairs"] < outs[32].stats["pairs"]
+    assert outs[1].stats["tile_pairs"] > outs[3].stats["tile_pairs"] > outs[8].stats["tile_pairs"]
+    assert outs[1].stats["pairs"] < outs[3].stats["pairs"] < outs[8].stats["pairs"]
 
 
 def test_small_chunks_give_the_same_result(monkeypatch):
@@ -98,6 +110,29 @@ def test_small_chunks_give_the_same_result(monkeypatch):
     torch.testing.assert_close(chunked.rgb, full.rgb, atol=1e-12, rtol=0)
     torch.testing.assert_close(chunked.features, full.features, atol=1e-12, rtol=0)
     assert torch.equal(chunked.touched, full.touched)
+
+
+def test_checkpointed_chunks_give_the_same_values_and_gradients(monkeypatch):
+    scene = make_scene(10, n=120)
+    params = [t.clone().requires_grad_(True) for t in (scene.means, scene.log_scales,
+                                                      scene.opacity_logits, scene.colors,
+                                                      scene.features)]
+    xi = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+
+    def run():
+        out = render(*params[:4], scene.camera, features=params[4], pose_delta=xi,
+                     render_features=True, settings=TORCH)
+        loss = (out.rgb ** 2).sum() + out.depth.sum() + out.alpha.sum() + (out.features ** 2).sum()
+        return out, torch.autograd.grad(loss, params + [xi])
+
+    plain, g_plain = run()
+    monkeypatch.setattr(torch_backend, "RECOMPUTE_ABOVE", 0)
+    monkeypatch.setattr(torch_backend, "CHUNK_ELEMENTS", 2000)
+    ckpt, g_ckpt = run()
+    torch.testing.assert_close(ckpt.rgb, plain.rgb, atol=1e-12, rtol=0)
+    assert torch.equal(ckpt.touched, plain.touched) and torch.equal(ckpt.visible, plain.visible)
+    for a, b in zip(g_ckpt, g_plain):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=0)
 
 
 def test_pose_delta_equals_left_multiplied_pose():
@@ -216,30 +251,47 @@ def test_extreme_values_give_no_nan():
 
 # ---- gradients -------------------------------------------------------------------------------
 
-def _tiny_scene(seed):
-    """5 Gaussians in a 12x10 image, resampled until every evaluated quantity is at least 1e-3
-    from a discontinuity (3-sigma cut-off, alpha skip and clamp, t_min, Jacobian clamp), so
-    finite differences with eps 1e-6 never cross one."""
+# Safe distances from each discontinuity for finite differences with eps 1e-6: m, alpha and
+# the normalised coordinates move by ~1e-5 at most, T relative to t_min by less.
+SAFE = {"depth": 1e-3, "clamp": 1e-3, "cutoff": 1e-3, "alpha_min": 1e-4, "alpha_max": 1e-4,
+        "t_min": 1e-3}
+
+
+def _tiny_scene(seed, opaque=False):
+    """5 Gaussians in a 12x10 image (``opaque``: 4 wide layers of alpha ~0.9-0.97 in front of
+    them, so that compositing stops at t_min at some pixels), resampled until every evaluated
+    quantity is SAFE from a discontinuity, so that finite differences never cross one."""
     g = np.random.default_rng(seed)
     cam = _camera(12, 10)
-    for _ in range(200):
+    for _ in range(500):
         n = 5
         z = g.uniform(1.5, 3.0, n)
         u, v = g.uniform(1, 11, n), g.uniform(1, 9, n)
+        log_s = g.uniform(-3.2, -2.2, n)
+        logit = g.normal(0.0, 1.0, n)
+        if opaque:
+            z = np.concatenate([g.uniform(0.5, 1.4, 4), z])
+            u = np.concatenate([g.uniform(4, 8, 4), u])
+            v = np.concatenate([g.uniform(3, 7, 4), v])
+            log_s = np.concatenate([g.uniform(-0.5, 0.0, 4), log_s])
+            logit = np.concatenate([g.uniform(2.2, 3.5, 4), logit])
+            n += 4
         means = np.stack([(u - 6) / 30 * z, (v - 5) / 30 * z, z], 1)
-        args = (torch.tensor(means), torch.tensor(g.uniform(-3.2, -2.2, n)),
-                torch.tensor(g.normal(0.0, 1.0, n)), torch.tensor(g.uniform(size=(n, 3))),
-                torch.tensor(g.normal(size=(n, 3))), torch.tensor(g.normal(scale=0.01, size=6)))
+        args = (torch.tensor(means), torch.tensor(log_s), torch.tensor(logit),
+                torch.tensor(g.uniform(size=(n, 3))), torch.tensor(g.normal(size=(n, 3))),
+                torch.tensor(g.normal(scale=0.01, size=6)))
         ref = reference_render(*args[:4], cam, features=args[4], pose_delta=args[5],
                                settings=TORCH)
-        if ref.min_margin > 1e-3 and ref.touched.sum() > 20:
+        safe = all(ref.margins[k] > SAFE[k] for k in SAFE)
+        stops_some = 10 < ref.stopped_pixels < 110 if opaque else ref.stopped_pixels == 0
+        if safe and ref.touched.sum() > 20 and stops_some:
             return cam, [a.requires_grad_(True) for a in args]
     raise RuntimeError("no margin-safe tiny scene found")  # pragma: no cover
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_gradcheck_geometry_colour_and_pose(seed):
-    cam, (means, log_scales, opacity, colors, feats, xi) = _tiny_scene(seed)
+@pytest.mark.parametrize("seed,opaque", [(0, False), (1, True)])
+def test_gradcheck_geometry_colour_and_pose(seed, opaque):
+    cam, (means, log_scales, opacity, colors, feats, xi) = _tiny_scene(seed, opaque)
 
     def f(means, log_scales, opacity, colors, xi):
         out = render(means, log_scales, opacity, colors, cam, pose_delta=xi, settings=TORCH)
@@ -257,6 +309,22 @@ def test_gradcheck_features():
                       render_features=True, settings=TORCH).features
 
     assert torch.autograd.gradcheck(f, (feats,), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_float32_gradients_match_float64():
+    scene64 = make_scene(11, n=100)
+    grads = {}
+    for dtype in (torch.float64, torch.float32):
+        params = [t.to(dtype).clone().requires_grad_(True) for t in (
+            scene64.means, scene64.log_scales, scene64.opacity_logits, scene64.colors)]
+        xi = torch.zeros(6, dtype=dtype, requires_grad=True)
+        cam = dataclasses.replace(scene64.camera, world_to_cam=scene64.camera.world_to_cam.to(dtype))
+        out = render(*params, cam, pose_delta=xi, settings=TORCH)
+        loss = (out.rgb ** 2).sum() + 0.1 * out.depth.sum()
+        grads[dtype] = [g.double() for g in torch.autograd.grad(loss, params + [xi])]
+    for g32, g64 in zip(grads[torch.float32], grads[torch.float64]):
+        # float32 rounding amplified by the chain through conic and cumprod: ~1e-4 relative.
+        torch.testing.assert_close(g32, g64, atol=1e-3 * g64.abs().max().item(), rtol=1e-3)
 
 
 def test_feature_gradients_reach_only_features():

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -182,6 +181,7 @@ def test_jpeg_passthrough_is_exact_and_kept(tmp_path):
     m = json.loads((tmp_path / "s" / MANIFEST_NAME).read_text())
     assert m["topics"][TOPIC_COLOR]["schema"] == "foxglove.CompressedImage"
     assert m["topics"][TOPIC_COLOR]["encodings"] == {"jpeg": 3}
+    assert m["store_config"]["zstd_level_used"] == 6  # chunks are mostly depth
     with SequenceStore(tmp_path / "s") as st:
         for i in range(3):
             assert_frames_equal(src.frames[i], st[i])
@@ -189,6 +189,7 @@ def test_jpeg_passthrough_is_exact_and_kept(tmp_path):
     write_store(src, tmp_path / "r", config=StoreConfig(color="raw"))
     m = json.loads((tmp_path / "r" / MANIFEST_NAME).read_text())
     assert m["topics"][TOPIC_COLOR]["encodings"] == {"rgb8": 3}
+    assert m["store_config"]["zstd_level_used"] == 3
 
 
 def test_png_colour_mode_exact(tmp_path, src):
@@ -471,3 +472,37 @@ def test_jpeg_decoder_change_is_detected(tmp_path, monkeypatch):
     with SequenceStore(tmp_path / "s") as st:
         with pytest.raises(StoreError, match=r"decoded colour differs.*frame=1"):
             st[1]
+
+
+def test_zstd_level_changes_size_not_content(tmp_path):
+    import mcap.writer
+
+    src = ArraySource(4)
+    src.frames = [replace(f, depth=np.zeros((H, W), np.float32) + np.float32(1.0)) for f in src.frames]
+    sizes = {}
+    for level in (1, 19):
+        write_store(src, tmp_path / f"l{level}", config=StoreConfig(zstd_level=level, chunk_size=1 << 20))
+        sizes[level] = (tmp_path / f"l{level}" / MCAP_NAME).stat().st_size
+        with SequenceStore(tmp_path / f"l{level}") as st:
+            assert_frames_equal(src.frames[3], st[3])
+        assert check_store(tmp_path / f"l{level}").ok
+    assert sizes[19] < sizes[1]
+    import zstandard
+
+    assert mcap.writer.zstandard is zstandard  # the level override is scoped to the write
+
+
+def test_overwrite_refuses_a_folder_that_is_not_a_store(tmp_path, src):
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "precious.txt").write_text("keep me")
+    with pytest.raises(StoreError, match="not a sequence store"):
+        write_store(src, tmp_path / "data", overwrite=True)
+    assert (tmp_path / "data" / "precious.txt").read_text() == "keep me"
+
+
+def test_non_finite_timestamp_rejected(tmp_path):
+    src = ArraySource(3)
+    src.frames[1] = replace(src.frames[1], timestamp=float("nan"))
+    with pytest.raises(StoreError, match=r"not finite.*frame=1.*param=timestamp"):
+        write_store(src, tmp_path / "s")
+    assert not (tmp_path / "s").exists()

@@ -20,6 +20,7 @@ import dataclasses
 import importlib
 import logging
 import math
+import numbers
 
 import torch
 
@@ -129,7 +130,8 @@ def _check_settings(settings: RenderSettings) -> None:
     if settings.backend != "auto" and settings.backend not in BACKENDS:
         raise RenderError(f"unknown render backend {settings.backend!r}; choose one of "
                           f"auto, {', '.join(BACKENDS)}{_w('settings.backend')}")
-    if not isinstance(settings.tile_size, int) or settings.tile_size < 1:
+    if (isinstance(settings.tile_size, bool) or not isinstance(settings.tile_size, numbers.Integral)
+            or settings.tile_size < 1):
         raise RenderError(f"tile_size must be a positive int, got {settings.tile_size!r}"
                           f"{_w('settings.tile_size')}")
     if not (0.0 < settings.near < settings.far):
@@ -148,12 +150,13 @@ def _check_camera(camera: Camera, device, dtype) -> torch.Tensor:
         raise RenderError(f"camera must be a Camera, got {type(camera).__name__}{_w('camera')}")
     for name in ("width", "height"):
         value = getattr(camera, name)
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
             raise RenderError(f"camera.{name} must be a positive int, got {value!r}"
                               f"{_w('camera.' + name)}")
     for name in ("fx", "fy", "cx", "cy"):
         value = getattr(camera, name)
-        if not isinstance(value, (int, float)) or not math.isfinite(value):
+        if (isinstance(value, bool) or not isinstance(value, numbers.Real)
+                or not math.isfinite(value)):
             raise RenderError(f"camera.{name} must be a finite number, got {value!r}"
                               f"{_w('camera.' + name)}")
         if name in ("fx", "fy") and value <= 0:

@@ -30,7 +30,15 @@ COMPOSITE_TILE: int | None = 4
 """Tile edge this backend bins and composites with, whatever ``settings.tile_size`` says (the
 result does not depend on it; None: use settings.tile_size). Our measurement, 320x240 with 30k
 SLAM-sized Gaussians on one CPU thread: 4 px is 2.3x faster than 16 px (a 16x16 tile makes
-every pair evaluate 256 pixels; below 4 px the pair sort dominates)."""
+every pair evaluate 256 pixels; below 4 px the pair sort dominates). Small tiles also keep
+the tile-centred expansion of the exponent accurate: float32 rounding ~1e-6 at <= 8 px,
+~1e-5 at 16-32 px."""
+
+RECOMPUTE_ABOVE = 1 << 26
+"""Padded (tile, pixel, Gaussian) slots per render (64M) above which chunks are checkpointed
+(recomputed in the backward, ~1.7x the time) so that memory stays bounded by one chunk. Our
+measurement, float32 on CPU: ~37 bytes of process memory per padded slot without it (640x480,
+100k Gaussians: 35M slots, 1.3 GB), so 64M slots is ~2.4 GB."""
 
 CHUNK_ELEMENTS = 1 << 22
 """Padded (tile, pixel, Gaussian) slots composited at once (4M; our measurement: 320x240 with
@@ -114,6 +122,10 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
     visible = torch.zeros(n, dtype=torch.int64, device=device)  # count of pixels with T > 0.5
     pairs_evaluated = 0
 
+    # Autograd would keep ~10 [Tc, P, K] tensors of every chunk until the backward; above
+    # RECOMPUTE_ABOVE padded slots in all, chunks are checkpointed instead.
+    padded = sum(counts_sorted) * n_pix
+    recompute = padded > RECOMPUTE_ABOVE
     pos = 0
     while pos < n_tiles:
         k_max = counts_sorted[pos]
@@ -138,7 +150,7 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
         cd, t_final, f_out, n_pairs = _composite_chunk(
             tiles, k_max, counts, starts, pair_g, origin_x, origin_y, phi, pix_x, pix_y,
             width, height, uv, conic, log_opac, values, features if use_features else None,
-            touched, visible, settings)
+            touched, visible, settings, recompute)
         out_cd.append(cd)
         out_t.append(t_final)
         if use_features:
@@ -173,16 +185,13 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
 
 def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, phi, pix_x,
                      pix_y, width, height, uv, conic, log_opac, values, features, touched,
-                     visible, settings: RenderSettings):
+                     visible, settings: RenderSettings, recompute: bool):
     """Composite the tiles ``tiles`` [Tc] whose pair lists have at most ``k_max`` entries.
 
-    The exponent e = log(opacity) - m/2 of every (tile, pixel, slot) is one batched matmul of
-    the pixel monomials ``phi`` [P, 6] (tile-centred coordinates, so the expansion of the
-    quadratic form stays well conditioned) with per-slot coefficients [Tc, 6, K]. The 3-sigma
-    cut-off and the alpha_min skip are then one comparison with a per-slot threshold
-    (m <= s^2 and sigmoid * exp(-m/2) >= alpha_min). Returns colour+depth [Tc, P, 4], final
-    transmittance [Tc, P], features [Tc, P, F] or None and the number of real (Gaussian,
-    in-image pixel) pairs evaluated; updates ``touched`` and ``visible`` in place.
+    Returns colour+depth [Tc, P, 4], final transmittance [Tc, P], features [Tc, P, F] or None
+    and the number of real (Gaussian, in-image pixel) pairs evaluated; updates ``touched``
+    and ``visible`` in place. With ``recompute`` the blend is checkpointed: its [Tc, P, K]
+    intermediates are recomputed in the backward instead of kept alive.
     """
     device, dtype = uv.device, uv.dtype
     with torch.no_grad():
@@ -193,13 +202,42 @@ def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, p
         gidx = torch.where(valid_slot, gidx, torch.zeros_like(gidx))
         in_image = (((origin_x[tiles][:, None] + pix_x[None, :]) < width)
                     & ((origin_y[tiles][:, None] + pix_y[None, :]) < height))  # [Tc, P]
-        half = 0.5 * pix_x.numel() ** 0.5
-        centre_x = origin_x[tiles].to(dtype) + half
-        centre_y = origin_y[tiles].to(dtype) + half
         n_pairs = int((cnt * in_image.sum(1)).sum().item())
+        half = 0.5 * pix_x.numel() ** 0.5
+        centre = torch.stack([origin_x[tiles], origin_y[tiles]], 1).to(dtype) + half  # [Tc, 2]
+        crop = None if bool(in_image.all()) else in_image
 
-    u = uv[gidx, 0] - centre_x[:, None]  # [Tc, K], tile-centred
-    v = uv[gidx, 1] - centre_y[:, None]
+    args = (uv, conic, log_opac, values, features)
+    if recompute and torch.is_grad_enabled():
+        from torch.utils.checkpoint import checkpoint
+
+        cd, t_final, f_out, n_blended, seen = checkpoint(
+            _blend, gidx, valid_slot, crop, centre, phi, *args, settings, use_reentrant=False)
+    else:
+        cd, t_final, f_out, n_blended, seen = _blend(gidx, valid_slot, crop, centre, phi, *args,
+                                                     settings)
+    with torch.no_grad():
+        # Per (tile, slot) counts, then one scatter per Gaussian (padding slots add 0 to 0).
+        flat_g = gidx.reshape(-1)
+        touched.index_add_(0, flat_g, n_blended.reshape(-1))
+        visible.index_add_(0, flat_g, seen.reshape(-1).to(torch.int64))
+    return cd, t_final, f_out, n_pairs
+
+
+def _blend(gidx, valid_slot, crop, centre, phi, uv, conic, log_opac, values, features,
+           settings: RenderSettings):
+    """Differentiable core of one chunk; no side effects (it may run twice under checkpoint).
+
+    The exponent e = log(opacity) - m/2 of every (tile, pixel, slot) is one batched matmul of
+    the pixel monomials ``phi`` [P, 6] (tile-centred coordinates, so the expansion of the
+    quadratic form stays well conditioned) with per-slot coefficients [Tc, 6, K]. The 3-sigma
+    cut-off and the alpha_min skip are then one comparison with a per-slot threshold
+    (m <= s^2 and sigmoid * exp(-m/2) >= alpha_min). Returns colour+depth [Tc, P, 4], final
+    T [Tc, P], features [Tc, P, F] or None, blended-pixel counts [Tc, K] and whether the slot
+    was blended with T > 0.5 somewhere [Tc, K].
+    """
+    u = uv[gidx, 0] - centre[:, :1]  # [Tc, K], tile-centred
+    v = uv[gidx, 1] - centre[:, 1:]
     g_con = conic[gidx]
     ca, cb, cc = g_con[..., 0], g_con[..., 1], g_con[..., 2]
     lo = log_opac[gidx]
@@ -214,38 +252,31 @@ def _composite_chunk(tiles, k_max, counts, starts, pair_g, origin_x, origin_y, p
         thr = (lo - 0.5 * settings.sigma_extent ** 2).clamp(
             min=math.log(settings.alpha_min) if settings.alpha_min > 0 else -math.inf)
         thr = torch.where(valid_slot, thr, torch.full_like(thr, math.inf))
-        cand = e >= thr[:, None, :]
-        if not bool(in_image.all()):
-            cand &= in_image[:, :, None]
+        blended = e >= thr[:, None, :]
+        if crop is not None:
+            blended &= crop[:, :, None]
 
-    a_c = torch.where(cand, alpha, torch.zeros_like(alpha))
-    t_incl = torch.cumprod(1.0 - a_c, dim=-1)
-    blended = cand
+    a_b = torch.where(blended, alpha, torch.zeros_like(alpha))
+    t_incl = torch.cumprod(1.0 - a_b, dim=-1)
     with torch.no_grad():
-        stopped = bool((t_incl[..., -1] < settings.t_min).any()) if k_max else False
+        stopped = bool((t_incl[..., -1] < settings.t_min).any()) if t_incl.shape[-1] else False
         if stopped:
             # Some pixel hits t_min: the Gaussian that would take T below it and everything
             # after it are not blended (T is monotone, so this is a mask on T after each slot).
-            blended = cand & (t_incl >= settings.t_min)
+            blended = blended & (t_incl >= settings.t_min)
     if stopped:
-        a_c = torch.where(blended, alpha, torch.zeros_like(alpha))
-        t_incl = torch.cumprod(1.0 - a_c, dim=-1)
+        a_b = torch.where(blended, alpha, torch.zeros_like(alpha))
+        t_incl = torch.cumprod(1.0 - a_b, dim=-1)
     t_before = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], dim=-1)
-    weight = a_c * t_before  # [Tc, P, K]
+    weight = a_b * t_before  # [Tc, P, K]
     cd = torch.bmm(weight, values[gidx])  # [Tc, P, 4]
-    t_final = t_incl[..., -1]
     f_out = None
     if features is not None:
         f_out = torch.bmm(weight.detach().to(features.dtype), features[gidx])
-
     with torch.no_grad():
-        # Per (tile, slot) reductions over the pixel axis, then one scatter per Gaussian
-        # (padding slots add 0 to Gaussian 0).
-        flat_g = gidx.reshape(-1)
-        touched.index_add_(0, flat_g, blended.sum(1, dtype=torch.int64).reshape(-1))
-        seen = (blended & (t_before > 0.5)).any(1).reshape(-1)
-        visible.index_add_(0, flat_g, seen.to(torch.int64))
-    return cd, t_final, f_out, n_pairs
+        n_blended = blended.sum(1, dtype=torch.int64)
+        seen = (blended & (t_before > 0.5)).any(1)
+    return cd, t_incl[..., -1], f_out, n_blended, seen
 
 
 def _tiles_to_image(tiles: torch.Tensor, n_ty: int, n_tx: int, ts: int, height: int,

@@ -22,6 +22,9 @@ namespace gsffcpu {
 namespace {
 
 constexpr int kLanes = 8;
+// Per-Gaussian loops shorter than this run on the calling thread: they take well under a
+// millisecond, and on a busy machine an OpenMP barrier can cost more than that.
+constexpr int64_t kParallelMin = 1 << 17;
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
 // 8-lane vectors (GCC/Clang vector extensions): one AVX2 register, or two SSE registers on
@@ -191,7 +194,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   std::vector<int32_t> ntiles_g(n, 0);
   std::vector<float> zkey(n, 0.f);
   const float wi = static_cast<float>(W), hi = static_cast<float>(H);
-#pragma omp parallel for schedule(static) num_threads(nth)
+#pragma omp parallel for schedule(static) num_threads(nth) if (n >= kParallelMin)
   for (int64_t i = 0; i < n; ++i) {
     radii[i] = 0;
     ProjScalars q = project_one(p, w2c, means + 3 * i, log_scales[i]);
@@ -280,7 +283,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   int64_t area_sum = 0;
   {
     std::vector<int64_t> area(E, 0);
-#pragma omp parallel for schedule(static) num_threads(nth)
+#pragma omp parallel for schedule(static) num_threads(nth) if (E >= kParallelMin)
     for (int64_t k = 0; k < E; ++k) {
       const int32_t g = tile_g[k];
       const Tile tl = tile_of(e_tile[tile_e[k]], ntx, W, H);
@@ -396,7 +399,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   }
   lanes = lane_sum;
   // Per-Gaussian counts from the per-entry ones (no atomics in the tile loop).
-#pragma omp parallel for schedule(static) num_threads(nth)
+#pragma omp parallel for schedule(static) num_threads(nth) if (n >= kParallelMin)
   for (int64_t i = 0; i < n; ++i) {
     int32_t c = 0;
     uint8_t vis = 0;
@@ -519,7 +522,7 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
   double t1 = now_ms();
   ms_back_composite = t1 - t0;
   double gw_total[12] = {0};
-#pragma omp parallel num_threads(nth)
+#pragma omp parallel num_threads(nth) if (n >= kParallelMin)
   {
     double gw[12] = {0};
 #pragma omp for schedule(static)
@@ -593,7 +596,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
   double t0 = now_ms();
   const int W = p.width, H = p.height;
   const int nth = std::max(1, p.threads);
-#pragma omp parallel for schedule(dynamic, 64) num_threads(nth)
+#pragma omp parallel for schedule(dynamic, 64) num_threads(nth) if (n * std::max<int64_t>(f, 1) >= 16 * kParallelMin)
   for (int64_t i = 0; i < n; ++i) {
     float* out = g_features + static_cast<size_t>(i) * f;
     for (int64_t c = 0; c < f; ++c) out[c] = 0.f;

@@ -1,0 +1,104 @@
+"""The gsplat (CUDA) backend against the torch backend on the same GPU: forward and gradients.
+
+The parity tests run only with CUDA (``gpu`` marker, skipped otherwise) and gsplat installed. The scenes use
+opacities below 0.3 so that gsplat's compiled constants (alpha clamp 0.999, no per-pixel
+3-sigma cut-off) give the same result as the api math (see gsplat_backend's docstring):
+at the 3-sigma boundary alpha = o * exp(-4.5) < 1/255, so the alpha_min skip removes the
+same pairs. Tolerances are float32 ones: atol 1e-4 on images, gradients within
+1e-3 |ref| + 1e-4 max|ref| (two different float32 summation orders on the GPU).
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gsffkit.engine.render import Camera, RenderSettings, render
+from tests.engine.render_reference import make_scene
+
+BG = (0.2, 0.4, 0.6)
+XI = (0.02, -0.01, 0.03, 0.01, 0.02, -0.015)
+
+
+@pytest.fixture(scope="module")
+def gsplat_ok():
+    pytest.importorskip("gsplat")
+    from gsffkit.engine.render import gsplat_backend
+
+    ok, reason = gsplat_backend.available(torch.device("cuda"))
+    if not ok:
+        pytest.skip(reason)
+
+
+def _cuda_scene(seed, n, f):
+    scene = make_scene(seed, n=n, width=64, height=48, n_features=f, dtype=torch.float32,
+                       device="cuda")
+    # Low opacities: gsplat and the api agree (module docstring).
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    logits = -3.0 + 0.8 * torch.rand(n, generator=g)
+    return scene, logits.cuda()
+
+
+def _run(scene, logits, backend, f):
+    args = [t.detach().clone().requires_grad_(True)
+            for t in (scene.means, scene.log_scales, logits, scene.colors, scene.features)]
+    xi = torch.tensor(XI, device="cuda", requires_grad=True)
+    cam = scene.camera
+    out = render(*args[:4], Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                                   cam.world_to_cam), features=args[4] if f else None,
+                 pose_delta=xi, render_features=bool(f),
+                 settings=RenderSettings(backend=backend, background=BG))
+    g = torch.Generator(device="cuda").manual_seed(0)
+    loss = ((out.rgb * torch.randn(out.rgb.shape, generator=g, device="cuda")).sum()
+            + (out.depth * torch.randn(out.depth.shape, generator=g, device="cuda")).sum()
+            + (out.alpha * torch.randn(out.alpha.shape, generator=g, device="cuda")).sum())
+    if f:
+        loss = loss + (out.features * torch.randn(out.features.shape, generator=g,
+                                                  device="cuda")).sum()
+    loss.backward()
+    grads = dict(zip(("means", "log_scales", "opacity_logits", "colors", "features"),
+                     (a.grad for a in args)))
+    grads["pose_delta"] = xi.grad
+    return out, grads
+
+
+def _close(got, want):
+    scale = want.abs().max()
+    assert ((got - want).abs() <= 1e-3 * want.abs() + 1e-4 * scale).all()
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("seed,n,f", [(1, 200, 0), (2, 600, 16)])
+def test_gsplat_matches_torch_backend(gsplat_ok, seed, n, f):
+    scene, logits = _cuda_scene(seed, n, max(f, 1))
+    out_g, g_g = _run(scene, logits, "gsplat", f)
+    out_t, g_t = _run(scene, logits, "torch", f)
+    assert out_g.stats["backend"] == "gsplat"
+    for name in ("rgb", "depth", "alpha") + (("features",) if f else ()):
+        torch.testing.assert_close(getattr(out_g, name), getattr(out_t, name), atol=1e-4, rtol=0)
+    for name in ("visible", "touched", "radii"):
+        assert torch.equal(getattr(out_g, name), getattr(out_t, name))
+    for name in ("means", "log_scales", "opacity_logits", "colors", "pose_delta"):
+        _close(g_g[name], g_t[name])
+    if f:
+        _close(g_g["features"], g_t["features"])
+
+
+@pytest.mark.gpu
+def test_gsplat_feature_gradient_reaches_only_features(gsplat_ok):
+    scene, logits = _cuda_scene(3, 300, 8)
+    args = [t.detach().clone().requires_grad_(True)
+            for t in (scene.means, scene.log_scales, logits, scene.colors, scene.features)]
+    out = render(*args[:4], scene.camera, features=args[4], render_features=True,
+                 settings=RenderSettings(backend="gsplat"))
+    out.features.square().sum().backward()
+    assert args[4].grad.abs().max() > 0
+    for a in args[:4]:
+        assert a.grad is None or not a.grad.any()
+
+
+def test_gsplat_not_available_on_cpu():
+    from gsffkit.engine.render import gsplat_backend
+
+    ok, reason = gsplat_backend.available(torch.device("cpu"))
+    assert not ok and "CUDA" in reason
