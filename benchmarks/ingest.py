@@ -83,7 +83,7 @@ def open_reader(path: Path):
 
 
 def cv2_baseline(files: list[Path], idx: list[int]) -> tuple[float, float]:
-    """(sequential fps, median random ms) decoding colour+depth with cv2 and converting."""
+    """(sequential fps, median random ms, median random CPU ms) decoding colour+depth with cv2 and converting."""
     import cv2
 
     colors = [f for f in files if ".color." in f.name]
@@ -99,12 +99,13 @@ def cv2_baseline(files: list[Path], idx: list[int]) -> tuple[float, float]:
     for i in range(len(colors)):
         load(i)
     seq = len(colors) / (time.perf_counter() - t)
-    times = []
+    times, cpu = [], []
     for i in idx:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         load(i)
         times.append(time.perf_counter() - t)
-    return seq, statistics.median(times) * 1e3
+        cpu.append(time.process_time() - c)
+    return seq, statistics.median(times) * 1e3, statistics.median(cpu) * 1e3
 
 
 def payload_options(files: list[Path], k: int = 20) -> None:
@@ -171,8 +172,9 @@ def main() -> None:
     print(f"# ingest benchmark: {args.data.name}, {n} frames {src.info.intrinsics.width}x"
           f"{src.info.intrinsics.height}, {platform.machine()} {os.cpu_count()} cores")
     print(f"source files used: {src_bytes / 1e6:.1f} MB ({src_bytes / n / 1e3:.0f} KB/frame)")
-    seq_fps, rand_ms = cv2_baseline(files, idx)
-    print(f"baseline cv2 folder read: sequential {seq_fps:.0f} frames/s, random median {rand_ms:.2f} ms/frame")
+    seq_fps, rand_ms, rand_cpu = cv2_baseline(files, idx)
+    print(f"baseline cv2 folder read: sequential {seq_fps:.0f} frames/s, random median {rand_ms:.2f} ms/frame "
+          f"(CPU {rand_cpu:.2f} ms)")
     t = time.perf_counter()
     for i in range(n):
         reader[i]
@@ -189,8 +191,8 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="gsff-ingest-", dir=args.workdir))
     try:
         print("\n| store variant | ingest frames/s | store MB | KB/frame | size / source | random read ms (median) "
-              "| random p90 ms | sequential frames/s | exact |")
-        print("|---|---|---|---|---|---|---|---|---|")
+              "| random p90 ms | random CPU ms (median) | sequential frames/s | exact |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for spec in args.modes.split(","):
             mode, *rest = spec.split(":")
             cfg = StoreConfig(color=mode)
@@ -205,20 +207,21 @@ def main() -> None:
             size = (out / "sequence.mcap").stat().st_size + (out / "manifest.json").stat().st_size
             with SequenceStore(out) as st:
                 st[0]  # warm the summary/protobuf classes
-                times = []
+                times, cpu = [], []
                 for i in idx:
-                    t = time.perf_counter()
+                    t, c = time.perf_counter(), time.process_time()
                     st[i]
                     times.append(time.perf_counter() - t)
+                    cpu.append(time.process_time() - c)
                 t = time.perf_counter()
                 count = sum(1 for _ in st)
                 seq = count / (time.perf_counter() - t)
                 exact = all(st[i].rgb.tobytes() == f.rgb.tobytes() and st[i].depth.tobytes() == f.depth.tobytes()
                             and st[i].cam_to_world.tobytes() == f.cam_to_world.tobytes() for i, f in ref.items())
             times.sort()
-            print(f"| {mode}, chunks {cfg.chunk_size >> 10} KiB, zstd-{cfg.zstd_level} | {ingest:.1f} | {size / 1e6:.1f} | {size / n / 1e3:.0f} | {size / src_bytes:.2f} | "
+            print(f"| {mode}, chunks {cfg.chunk_size >> 10} KiB, zstd {cfg.zstd_level or 'auto'} | {ingest:.1f} | {size / 1e6:.1f} | {size / n / 1e3:.0f} | {size / src_bytes:.2f} | "
                   f"{statistics.median(times) * 1e3:.2f} | {times[int(0.9 * (len(times) - 1))] * 1e3:.2f} | "
-                  f"{seq:.0f} | {exact} |")
+                  f"{statistics.median(cpu) * 1e3:.2f} | {seq:.0f} | {exact} |")
             shutil.rmtree(out)
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -83,6 +83,10 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
     dataset, seq_name, source = open_dataset(spec, data_root=data_root, fmt=fmt, options=options)
     try:
         seq_name = name or seq_name
+        if not seq_name or seq_name.startswith(".") or any(c in seq_name for c in "/\\"):
+            # the workspace lists <dataset>/<name> folders only, and skips hidden ones
+            raise ConfigError(f"store name '{seq_name}' must be one folder name: no '/', no leading '.'"
+                              f" (param=--name)")
         dest = ws.sequence_dir(dataset, seq_name)
         if dest.exists() and not overwrite:
             from gsffkit.errors import StoreError

@@ -3,7 +3,7 @@
 ``gsffkit ingest synthetic/<name>`` (or :func:`open_synthetic`) yields an RGB-D sequence with
 exact ground truth (poses, depth, per-pixel class ids). It is the default scene of the demo,
 the tests and the benchmarks, so it is built to be easy to track and map: view-consistent
-texture with gradients at several scales, realistic hand-held motion (~1.4 cm and ~0.8 deg
+texture with gradients at several scales, realistic hand-held motion (~1.5 cm and ~0.7 deg
 per frame at 30 Hz, like TUM fr1_desk), a closed loop that revisits its start, and every
 surface at least ``clearance`` (0.5 m) from the camera path.
 
@@ -55,6 +55,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import time
 import zlib
 from collections import OrderedDict
@@ -105,7 +106,7 @@ class SyntheticConfig:
     height: int = 240
     """Image height in pixels (default 240)."""
     num_frames: int = 100
-    """Number of frames (default 100 = one closed loop of ~1.4 m and ~80 deg at speed 1;
+    """Number of frames (default 100 = one closed loop of ~1.5 m and ~70 deg at speed 1;
     our measurement: long enough for a loop revisit, short enough for a CPU run in minutes)."""
     hfov_deg: float = 65.0
     """Horizontal field of view in degrees (default 65, between TUM's ~63 and Replica's ~90);
@@ -122,8 +123,9 @@ class SyntheticConfig:
     fps: float = 30.0
     """Frame rate for timestamps index/fps (default 30 Hz, like TUM and Kinect)."""
     speed: float = 1.0
-    """Trajectory speed multiplier (default 1.0: mean ~1.4 cm and ~0.8 deg per frame at 30 Hz,
-    TUM fr1_desk's 0.41 m/s and 23 deg/s); 2.0 halves the frames per loop."""
+    """Trajectory speed multiplier (default 1.0: mean 1.5 cm and 0.7 deg per frame, max 2.1 cm
+    and 1.0 deg, our measurement; TUM fr1_desk at 30 Hz: ~1.4 cm and ~0.8 deg); 2.0 halves
+    the frames per loop."""
     room_size: tuple[float, float, float] = (4.0, 3.0, 2.6)
     """Room length (x, viewing direction), width (y) and height (z) in metres (default
     4 x 3 x 2.6, a small bedroom/office)."""
@@ -614,15 +616,16 @@ class SyntheticSource:
     """FrameSource of the procedural room (see the module docstring for the scene).
 
     ``SyntheticSource(SyntheticConfig(...))``, ``SyntheticSource("synthetic/room", width=160)``
-    or :func:`open_synthetic`. Frames are raycast on demand (a few ms each at 320x240) and
-    kept in a small LRU cache; the same index always gives identical arrays.
+    or :func:`open_synthetic`. Frames are raycast on demand (~100 ms of CPU each at 320x240,
+    our measurement) and kept in a small LRU cache; the same index always gives identical
+    arrays, and each call returns fresh copies.
     """
 
-    def __init__(self, config: SyntheticConfig | str | None = None, **options: Any):
+    def __init__(self, config: SyntheticConfig | str | os.PathLike | None = None, **options: Any):
         from gsffkit.config import from_dict, to_dict
 
         if isinstance(config, SyntheticConfig):
-            cfg = dataclasses.replace(config, **options) if options else config
+            cfg = from_dict(SyntheticConfig, {**to_dict(config), **options}) if options else config
         else:
             data = dict(options)
             if config is not None:
@@ -948,9 +951,12 @@ def open_synthetic(name: str = "room", **options: Any) -> SyntheticSource:
 
 
 def detect_synthetic(path) -> bool:
-    """True for specs like ``synthetic/room`` (used by the format registry)."""
-    s = str(path)
-    return s.startswith("synthetic/") or s == "synthetic"
+    """True for specs like ``synthetic/room`` that are not an existing file or folder (used by
+    the format registry)."""
+    from pathlib import Path
+
+    s = str(path).replace("\\", "/")
+    return s.startswith("synthetic/") and len(s) > len("synthetic/") and not Path(path).exists()
 
 
 def _register() -> None:
@@ -959,7 +965,8 @@ def _register() -> None:
     except ImportError:  # the readers' registry is optional for this module
         return
     try:
-        register_format("synthetic", SyntheticSource, detect_synthetic)
+        register_format("synthetic", SyntheticSource, detect_synthetic,
+                        looks_for="synthetic/<name> (the built-in procedural room)")
     except TypeError as exc:  # pragma: no cover - registry signature drift
         log.warning("could not register the synthetic format: %s", exc)
 

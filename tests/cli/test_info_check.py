@@ -47,7 +47,8 @@ def test_info_lists_sequences_counts_flags_and_runs(ws_two, tmp_path):
     r = ok(invoke(ws, root, "info"))
     assert r.stdout.splitlines() == [
         f"folder/capture: 2 frames 16x12 [rgbd] {_mb(seq / 'folder' / 'capture')}",
-        f"replica-semantic/room0: 2 frames 16x12 [rgbd+pose+labels, 101 classes] {_mb(seq / 'replica-semantic' / 'room0')}",
+        f"replica-semantic/room0: 2 frames 16x12 [rgbd+pose+labels, 101 classes] "
+        f"{_mb(seq / 'replica-semantic' / 'room0')}",
         f"scannet/scene0000_00: 3 frames 16x12 [rgbd+pose+labels, 41 classes, 1 invalid poses] "
         f"{_mb(seq / 'scannet' / 'scene0000_00')}",
         f"tum/fr3_office: 4 frames 16x12 [rgbd+pose] {_mb(seq / 'tum' / 'fr3_office')}",
@@ -100,7 +101,8 @@ def test_check_truncated_mcap(ws_two):
     mcap = ws / "sequences" / "scannet" / "scene0000_00" / MCAP_NAME
     size = mcap.stat().st_size
     fx.truncate(mcap, 0.6)
-    lines = _check_fails(ws, root, "scannet/scene0000_00", f"!= manifest {size}", "unreadable", "frames, manifest lists 3")
+    lines = _check_fails(ws, root, "scannet/scene0000_00", f"!= manifest {size}", "unreadable",
+                         "frames, manifest lists 3")
     assert any(str(mcap) in ln for ln in lines)
 
 

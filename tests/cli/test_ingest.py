@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -110,15 +109,6 @@ def assert_store_matches(folder: Path, source: Any) -> None:
 # ----------------------------------------------------------------------------- formats
 
 
-@dataclass
-class Case:
-    """One format: ``make(tmp)`` writes the fixture and returns (ingest args, reader factory,
-    expected ``dataset/name``, independent reference check)."""
-
-    make: Callable[[Path], tuple[list[str], Callable[[], Any], str, Callable[[list], None]]]
-    extra: dict = field(default_factory=dict)
-
-
 def _check_written(w: fx.Written, scale: float, invalid=(), rgb: bool = True, labels: bool = False):
     """Reference check of the stored frames against the raw arrays the fixture wrote."""
 
@@ -168,7 +158,8 @@ def _folder(tmp):
     w = fx.write_folder(tmp, n=3, intrinsics=None)  # intrinsics only from the flags
     flags = ["--format", "folder", "--fx", "20", "--fy", "21", "--cx", "7.5", "--cy", "5.5", "--depth-scale", "1000"]
     kw = dict(fx=20.0, fy=21.0, cx=7.5, cy=5.5, depth_scale=1000.0)
-    return [str(w.root), *flags], lambda: open_source(w.root, "folder", **kw), "folder/capture", _check_written(w, 1000.0)
+    return ([str(w.root), *flags], lambda: open_source(w.root, "folder", **kw), "folder/capture",
+            _check_written(w, 1000.0))
 
 
 def _synthetic(tmp):
@@ -203,7 +194,7 @@ def _ros_check(mm_or_metres, depth16: bool):
     return check
 
 
-def _rosbag1(tmp):
+def _rosbag1(tmp):  # regression: the store used to be named after the file with its suffix (x.bag)
     tr = _ros_writer()
     tmp.mkdir(parents=True, exist_ok=True)
     p = tmp / "rgbd_dataset_freiburg1_xyz.bag"
@@ -219,6 +210,7 @@ def _ros2(tmp):
     return [str(p)], lambda: open_source(p), "ros/rec2", _ros_check(metres, False)
 
 
+# format -> make(tmp): (ingest args, reader factory, expected dataset/name, reference check of the store)
 FORMATS = {"tum": _tum, "replica": _replica, "replica-semantic": _replica_semantic, "scannet": _scannet,
            "7scenes": _sevenscenes, "folder": _folder, "synthetic": _synthetic, "rosbag1": _rosbag1,
            "ros2": _ros2}
@@ -319,6 +311,7 @@ def _link_frames(src: Path, dst: Path, n: int) -> None:
             (dst / p.name).symlink_to(p)
 
 
+@pytest.mark.realdata
 def test_real_7scenes_redkitchen_first_frames(tmp_path, shared_data):
     """Real Kinect JPEG/PNG data through the name resolution, checked against cv2 and the txt files."""
     real = shared_data / "7scenes" / "redkitchen"
@@ -335,7 +328,8 @@ def test_real_7scenes_redkitchen_first_frames(tmp_path, shared_data):
     with SequenceStore(folder) as st:
         K = np.loadtxt(real / "camera-intrinsics.txt")
         intr = st.info.intrinsics
-        assert (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height) == (K[0, 0], K[1, 1], K[0, 2], K[1, 2], 640, 480)
+        assert (intr.fx, intr.fy, intr.cx, intr.cy) == (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        assert (intr.width, intr.height) == (640, 480)
         enc = st.manifest["topics"]["/camera/color"]["encodings"]  # JPEG kept only if the reader offers it
         assert set(enc) <= {"jpeg", "rgb8"} and sum(enc.values()) == n
         import cv2
@@ -353,6 +347,7 @@ def test_real_7scenes_redkitchen_first_frames(tmp_path, shared_data):
     assert full[n - 1].rgb.tobytes() == open_source(root / "7scenes" / "redkitchen", "7scenes")[n - 1].rgb.tobytes()
 
 
+@pytest.mark.realdata
 def test_real_replica_office0(tmp_path, shared_data):
     if not (shared_data / "replica" / "office0").is_dir():
         pytest.skip("replica/office0 not present")
@@ -390,7 +385,8 @@ def test_ambiguous_format(tmp_path):
     (w.root / "traj.txt").write_text("")
     assert_failed(invoke(ws, tmp_path, "ingest", str(w.root), *opt_args(w.options)), ws,
                   "ambiguous", "replica, tum", str(w.root), "param=fmt")
-    ok(invoke(ws, tmp_path, "ingest", str(w.root), "--format", "tum", *opt_args(w.options)))  # the way out
+    # the way out the message suggests (regression: --format used to fail the same way on an explicit path)
+    ok(invoke(ws, tmp_path, "ingest", str(w.root), "--format", "tum", *opt_args(w.options)))
     (ref,) = Workspace(ws).sequences()
     assert ref.key == "tum/fr3_office"
     assert_store_matches(ref.path, open_source(w.root, "tum", **w.options))
@@ -671,3 +667,11 @@ def test_readme_commands_work_on_fixtures(tmp_path, monkeypatch):
         for i, f in enumerate(st):
             np.testing.assert_array_equal(f.rgb, fx.expected_rgb(rgbs[i]))
             np.testing.assert_array_equal(f.depth, fx.expected_depth(depths[i], 1000.0))
+
+
+@pytest.mark.parametrize("bad", ["a/b", ".hidden"])
+def test_store_name_must_be_one_visible_folder(tmp_path, bad):
+    """Regression: --name a/b wrote sequences/7scenes/a/b, which `info` and `check` never list."""
+    w, ws = fx.write_7scenes(tmp_path / "data", n=2), tmp_path / "ws"
+    assert_failed(invoke(ws, tmp_path, "ingest", str(w.root), "--name", bad, *opt_args(w.options)), ws,
+                  f"'{bad}'", "param=--name")

@@ -26,11 +26,12 @@ SMALL = dict(width=80, height=60, num_frames=12)
 
 @pytest.fixture(scope="module")
 def full():
-    """The default scene at the default size, all 100 frames rendered once (timed)."""
-    t0 = time.perf_counter()
+    """The default scene at the default size, all 100 frames rendered once (CPU-timed: the
+    process time of all threads, which a busy shared machine inflates less than wall time)."""
+    t0 = time.process_time()
     src = open_synthetic("room", cache_frames=0)
     frames = [src[i] for i in range(len(src))]
-    return src, frames, time.perf_counter() - t0
+    return src, frames, time.process_time() - t0
 
 
 def _backproject(depth: np.ndarray, K: Intrinsics, cam_to_world: np.ndarray):
@@ -131,15 +132,16 @@ def test_depth_consistent_between_frames(full):
     assert min(ok_frac) > 0.9, ok_frac
 
 
-def test_colour_is_view_independent(full):
+def test_colour_is_view_independent():
     """The same world point seen from another camera (frame i+5's centre, aimed exactly at
-    the point) has the same colour and class as in frame i."""
-    src, frames, _ = full
+    the point) has the same colour and class as in frame i (pixel-centre samples, i.e.
+    without the edge antialiasing, which mixes several points into one pixel)."""
+    src = open_synthetic("room", antialias=False)
     rng = np.random.default_rng(0)
     K1 = Intrinsics(100.0, 100.0, 0.5, 0.5, 1, 1)  # one ray, through the principal point
     diffs, same_label, n = [], 0, 0
     for i in (10, 55):
-        fa, fb = frames[i], frames[i + 5]
+        fa, fb = src[i], src[i + 5]
         X = _backproject(fa.depth, src.intrinsics, fa.cam_to_world)
         centre = fb.cam_to_world[:3, 3]
         for k in rng.choice(len(X), 120, replace=False):
@@ -164,6 +166,24 @@ def test_colour_is_view_independent(full):
     # quantised to 1/255; the back-projected point is off the surface by <= 0.1 mm, which on
     # a 6 mm texture ramp moves the colour by ~1/255
     assert np.median(diffs) <= 1.0 and (diffs <= 2.0).mean() > 0.95, np.percentile(diffs, [50, 95, 100])
+
+
+def test_antialiasing_blends_only_edge_pixels(full):
+    src, frames, _ = full
+    plain = open_synthetic("room", antialias=False)
+    for i in (0, 70):
+        aa, pa = frames[i], plain[i]
+        assert np.array_equal(aa.depth, pa.depth) and np.array_equal(aa.labels, pa.labels)
+        changed = np.abs(aa.rgb - pa.rgb).max(2) > 0
+        # every changed pixel sits on a label or depth edge, or a face edge of an object
+        lab = aa.labels
+        edge = np.zeros_like(changed)
+        edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+        edge[:, :-1] |= lab[:, 1:] != lab[:, :-1]
+        edge[1:] |= lab[1:] != lab[:-1]
+        edge[:-1] |= lab[1:] != lab[:-1]
+        assert edge.any() and changed[edge].mean() > 0.5  # class boundaries get blended
+        assert 0.03 < changed.mean() < 0.35, changed.mean()
 
 
 def test_path_keeps_clearance_from_every_surface():
@@ -202,8 +222,8 @@ def test_every_class_seen_and_texture_has_gradients_and_generation_is_fast(full)
     # measured ~0.011 per pixel; a flat-shaded room without texture gives < 0.001
     assert min(med) > 0.006, med
     assert 0.05 <= min(f.rgb.min() for f in frames) and max(f.rgb.max() for f in frames) <= 0.95
-    # measured ~4-15 s on the shared 2-core machine (loaded by 8 engineers)
-    assert seconds < 25.0, seconds
+    # measured ~10 CPU-s (~100 ms per frame) on the shared 2-core machine
+    assert seconds < 30.0, seconds
 
 
 def test_trajectory_is_smooth_realistic_and_loops():
@@ -311,3 +331,22 @@ def test_config_is_frozen_and_documented():
     for field in dataclasses.fields(SyntheticConfig):
         block = text.split(f"    {field.name}:", 1)[1].split('"""')[1]
         assert "default" in block, field.name
+
+
+def test_registry_and_store_round_trip_are_exact(tmp_path):
+    """Through the format registry and the sequence store (``gsffkit ingest synthetic/room``):
+    what comes back equals what was generated, bit for bit."""
+    sources = pytest.importorskip("gsffkit.io.sources")
+    store = pytest.importorskip("gsffkit.io.store")
+    from gsffkit import pipeline
+    from gsffkit.workspace import Workspace
+
+    assert isinstance(sources.open_source("synthetic/room", "auto", **SMALL), SyntheticSource)
+    res = pipeline.ingest("synthetic/room", workspace=Workspace(tmp_path), options=dict(SMALL, num_frames=3))
+    back = store.open_store(res.sequence.path)
+    ref = open_synthetic("room", **dict(SMALL, num_frames=3))
+    assert back.info.class_names == ref.info.class_names and back.info.depth_scale == 5000.0
+    for i in range(3):
+        a, b = back[i], ref[i]
+        assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.depth, b.depth)
+        assert np.array_equal(a.labels, b.labels) and np.allclose(a.cam_to_world, b.cam_to_world, atol=1e-12)

@@ -29,8 +29,9 @@ from gsffkit.engine.render.projection import project
 COMPOSITE_TILE: int | None = 4
 """Tile edge this backend bins and composites with, whatever ``settings.tile_size`` says (the
 result does not depend on it; None: use settings.tile_size). Our measurement, 320x240 with 30k
-SLAM-sized Gaussians on one CPU thread: 4 px is 2.3x faster than 16 px (a 16x16 tile makes
-every pair evaluate 256 pixels; below 4 px the pair sort dominates). Small tiles also keep
+SLAM-sized Gaussians on one CPU thread (benchmarks/render_torch.py): 4 px takes 0.65x the CPU
+time of 16 px and beats 2 and 8 px (a 16x16 tile makes every pair evaluate 256 pixels; at
+2 px the pair sort dominates). Small tiles also keep
 the tile-centred expansion of the exponent accurate: float32 rounding ~1e-6 at <= 8 px,
 ~1e-5 at 16-32 px."""
 

@@ -1,0 +1,149 @@
+"""Map growth, the global scale regulariser, window optimisation and pruning."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from gsffkit.engine import mapping
+from gsffkit.engine.gaussians import GaussianMap
+from gsffkit.engine.mapping import MappingConfig, View
+from gsffkit.engine.render import RenderSettings
+from gsffkit.structures import Intrinsics
+
+INTR = Intrinsics(40.0, 40.0, 16.0, 12.0, 32, 24)
+SETTINGS = RenderSettings()  # auto: the compiled cpu backend when it builds
+
+
+def plane(depth: float = 2.0) -> tuple[torch.Tensor, torch.Tensor]:
+    H, W = INTR.height, INTR.width
+    u = torch.arange(W, dtype=torch.float32)[None, :].expand(H, W) / W
+    v = torch.arange(H, dtype=torch.float32)[:, None].expand(H, W) / H
+    rgb = torch.stack([u, v, 0.5 * torch.ones_like(u)], -1)
+    return rgb, torch.full((H, W), depth)
+
+
+def gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def test_growth_on_empty_map_backprojects_pixels():
+    rgb, depth = plane(2.0)
+    depth[0, 0] = 0.0  # invalid pixel: never grown
+    cfg = MappingConfig(rho_pc=1.0)
+    gmap, n = mapping.grow(GaussianMap.empty(4), rgb, depth, INTR, torch.eye(4), None, cfg, gen(), 0)
+    assert n == INTR.width * INTR.height - 1 == len(gmap)
+    # pixel (u=5, v=3) -> flat index 3 * 32 + 5 - 1 (pixel 0 skipped)
+    i = 3 * 32 + 5 - 1
+    expected = torch.tensor([(5.5 - 16.0) / 40.0 * 2.0, (3.5 - 12.0) / 40.0 * 2.0, 2.0])
+    torch.testing.assert_close(gmap.means[i], expected)
+    torch.testing.assert_close(gmap.colors[i], rgb[3, 5])
+    assert float(gmap.log_scales[i].exp()) == pytest.approx(2.0 / 40.0)  # footprint z/f, rho 1
+    assert torch.all(gmap.features == 0) and gmap.feature_dim == 4
+    assert torch.all(gmap.opacity_logits == 0) and torch.all(gmap.created_at == 0)
+
+
+def test_growth_respects_camera_pose():
+    rgb, depth = plane(1.0)
+    w2c = torch.eye(4)
+    w2c[:3, 3] = torch.tensor([0.0, 0.0, -1.0])  # camera centre at z = +1 in the world
+    gmap, _ = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, w2c, None, MappingConfig(rho_pc=1.0), gen(), 0)
+    torch.testing.assert_close(gmap.means[:, 2], torch.full((len(gmap),), 2.0))
+
+
+def test_downsampling_keeps_floor_n_rho_and_is_seeded():
+    n = 1000
+    a = mapping.random_subsample(n, 1 / 16, gen(1))
+    b = mapping.random_subsample(n, 1 / 16, gen(1))
+    c = mapping.random_subsample(n, 1 / 16, gen(2))
+    assert len(a) == math.floor(n / 16) and torch.equal(a, b) and not torch.equal(a, c)
+    assert len(set(a.tolist())) == len(a)
+    o1 = mapping.random_subsample(n, 1 / 16, gen(1), "open3d")
+    o2 = mapping.random_subsample(n, 1 / 16, gen(1), "open3d")
+    assert len(o1) == len(a) and torch.equal(o1, o2) and len(set(o1.tolist())) == len(o1)
+
+
+def test_second_growth_on_same_frame_adds_almost_nothing():
+    rgb, depth = plane(2.0)
+    cfg = MappingConfig(rho_pc=1.0)
+    gmap, n1 = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, torch.eye(4), None, cfg, gen(), 0)
+    out = mapping.render_map(gmap, INTR, torch.eye(4), SETTINGS)
+    gmap2, n2 = mapping.grow(gmap, rgb, depth, INTR, torch.eye(4), out, cfg, gen(), 1)
+    assert n1 == 32 * 24 and n2 <= 0.05 * n1  # borders may stay under alpha 0.5
+    assert len(gmap2) == n1 + n2
+
+
+def test_growth_adds_only_where_depth_is_in_front():
+    rgb, depth = plane(2.0)
+    cfg = MappingConfig(rho_pc=1.0)
+    gmap, _ = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, torch.eye(4), None, cfg, gen(), 0)
+    out = mapping.render_map(gmap, INTR, torch.eye(4), SETTINGS)
+    near = depth.clone()
+    near[8:16, 10:20] = 1.0  # an object 1 m in front of the mapped wall
+    mask = mapping.unexplained_mask(near, out, cfg)
+    inner = torch.zeros_like(mask)
+    inner[8:16, 10:20] = True
+    assert torch.all(mask[inner])  # the whole object is unexplained
+    interior = torch.zeros_like(mask)
+    interior[3:-3, 3:-3] = True
+    assert not torch.any(mask[interior & ~inner])  # the wall away from the borders is explained
+
+
+def test_global_scale_reg_hand_computed():
+    s = torch.tensor([0.1, 0.2, 0.6])
+    # mean 0.3; |s - 0.3| = 0.2, 0.1, 0.3 -> mean 0.2
+    assert float(mapping.global_scale_reg(s.log())) == pytest.approx(0.2)
+    assert float(mapping.global_scale_reg(torch.full((5,), -2.0))) == pytest.approx(0.0)
+
+
+def test_global_scale_reg_gradient_pulls_towards_the_mean():
+    ls = torch.tensor([0.1, 0.2, 0.6]).log().requires_grad_(True)
+    mapping.global_scale_reg(ls).backward()
+    g = ls.grad
+    assert g[0] < 0 and g[2] > 0  # the small one grows, the big one shrinks
+
+
+def test_prune_removes_transparent_and_oversized():
+    n = 6
+    gmap = GaussianMap(
+        means=torch.zeros(n, 3), log_scales=torch.full((n,), math.log(0.01)),
+        opacity_logits=torch.zeros(n), colors=torch.zeros(n, 3), features=torch.zeros(n, 2),
+        created_at=torch.arange(n),
+    )
+    gmap.opacity_logits[1] = torch.logit(torch.tensor(0.001))  # below 0.005
+    gmap.log_scales[3] = math.log(0.5)  # > 0.1 * radius 1.0 and > 4 x median
+    gmap.means[4, 0] = float("nan")
+    pruned, keep = mapping.prune(gmap, MappingConfig(), scene_radius=1.0)
+    assert keep.tolist() == [True, False, True, False, False, True]
+    assert pruned.created_at.tolist() == [0, 2, 5]
+
+
+def test_prune_keeps_uniformly_large_low_resolution_maps():
+    n = 4
+    gmap = GaussianMap(torch.zeros(n, 3), torch.full((n,), math.log(0.2)), torch.zeros(n), torch.zeros(n, 3),
+                       torch.zeros(n, 0), torch.arange(n))
+    _, keep = mapping.prune(gmap, MappingConfig(), scene_radius=1.0)
+    assert keep.all()  # all exceed 0.1 x radius but none is oversize relative to the map
+
+
+def test_optimise_fits_colours_of_a_view():
+    rgb, depth = plane(2.0)
+    cfg = MappingConfig(rho_pc=1.0, lr_colors=0.05, lr_means=0.0, lr_scales=0.0, lr_opacity=0.0, lambda_r=0.0)
+    gmap, _ = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, torch.eye(4), None, cfg, gen(), 0)
+    gmap.colors.fill_(0.2)
+    view = View(rgb, depth, INTR, torch.eye(4))
+    before = float(mapping.view_loss(mapping.render_map(gmap, INTR, torch.eye(4), SETTINGS), view, cfg))
+    new, stats = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=30)
+    after = float(mapping.view_loss(mapping.render_map(new, INTR, torch.eye(4), SETTINGS), view, cfg))
+    assert stats.renders == 30 and after < 0.3 * before
+    assert torch.equal(new.means, gmap.means)  # lr 0: untouched
+
+
+def test_choose_views_keeps_current_keyframe():
+    g = gen(0)
+    for _ in range(5):
+        c = mapping._choose_views(6, 2, g)
+        assert c[0] == 0 and len(c) == 2 and 1 <= c[1] < 6
+    assert mapping._choose_views(3, 0, g) == [0, 1, 2]
