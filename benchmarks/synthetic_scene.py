@@ -8,7 +8,7 @@
    pose, ATE RMSE after SE(3) Umeyama alignment; baseline: the same odometry on the first frames of real 7-Scenes
    redkitchen (Kinect v1, resized to 320x240) when ../shared/data is present.
 
-    python benchmarks/synthetic_scene.py [--repeats 3] [--frames 100]
+    python benchmarks/synthetic_scene.py [--repeats 3] [--frames 100] [--skip-tracking]
 """
 
 from __future__ import annotations
@@ -86,29 +86,39 @@ def bench_generation(repeats: int, frames: int):
 
     from gsffkit.io.synthetic import open_synthetic
 
-    total, build, raycast = [], [], []
+    total, build, raycast, cpu, cpu_ray, cpu_noaa = [], [], [], [], [], []
     for _ in range(repeats):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         src = open_synthetic("room", num_frames=frames, cache_frames=0)
         t1 = time.perf_counter()
         for i in range(len(src)):
             src[i]
         t2 = time.perf_counter()
+        cpu.append(time.process_time() - c0)
         build.append(t1 - t0)
         total.append(t2 - t0)
+        c0 = time.process_time()
+        plain = open_synthetic("room", num_frames=frames, cache_frames=0, antialias=False)
+        for i in range(len(plain)):
+            plain[i]
+        cpu_noaa.append(time.process_time() - c0)
         # baseline: the bare raycast of the same pixel-centre rays
         K = src.intrinsics
         u = (np.arange(K.width) + 0.5 - K.cx) / K.fx
         v = (np.arange(K.height) + 0.5 - K.cy) / K.fy
         t3 = time.perf_counter()
+        c0 = time.process_time()
         for T in src.poses:
             R = T[:3, :3]
             d = (R[:, 0] * u[None, :, None] + R[:, 1] * v[:, None, None] + R[:, 2]).reshape(-1, 3)
             rays = np.concatenate([np.broadcast_to(T[:3, 3], d.shape), d], 1).astype(np.float32)
             src._scene.cast_rays(o3d.core.Tensor(rays))
         raycast.append(time.perf_counter() - t3)
-    return src, dict(total=statistics.median(total), build=statistics.median(build),
-                     raycast=statistics.median(raycast), frames=frames)
+        cpu_ray.append(time.process_time() - c0)
+    med = statistics.median
+    return src, dict(total=med(total), build=med(build), raycast=med(raycast), frames=frames,
+                     cpu=med(cpu), cpu_ray=med(cpu_ray), cpu_noaa=med(cpu_noaa))
 
 
 def bench_tracking(src, shared: Path, frames: int):
@@ -140,6 +150,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--skip-tracking", action="store_true", help="generation timings only")
     ap.add_argument("--shared", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
     args = ap.parse_args()
     src, g = bench_generation(args.repeats, args.frames)
@@ -148,6 +159,12 @@ def main():
           f"(scene build {g['build']:.2f} s, {1000 * (g['total'] - g['build']) / g['frames']:.1f} ms/frame); "
           f"bare raycast baseline {1000 * g['raycast'] / g['frames']:.1f} ms/frame "
           f"-> full frame / raycast = {(g['total'] - g['build']) / g['raycast']:.1f}x")
+    print(f"CPU time (all threads): scene + {g['frames']} frames {g['cpu']:.2f} s "
+          f"({1000 * g['cpu'] / g['frames']:.0f} ms/frame); antialias=False {g['cpu_noaa']:.2f} s; "
+          f"bare raycast {1000 * g['cpu_ray'] / g['frames']:.0f} ms/frame -> "
+          f"frame / raycast = {g['cpu'] / g['cpu_ray']:.1f}x, antialias cost {g['cpu'] / g['cpu_noaa']:.2f}x")
+    if args.skip_tracking:
+        return
     for name, res in bench_tracking(src, args.shared.resolve(), args.frames).items():
         for method, (ate, fails, sec) in res.items():
             print(f"open3d {method} (frame to frame, chained), {name}: ATE RMSE {100 * ate:.2f} cm over "

@@ -35,14 +35,13 @@ def _store_for(ctx: CliContext, info, store: Path | None):
               help="Sequence store with the ground truth (default: the one the run read).")
 @click.option("--every", type=click.IntRange(min=1), default=5, show_default=True,
               help="Render metrics on every N-th processed frame.")
-@click.option("--backend", type=click.Choice(["auto", "torch", "cpu", "gsplat"]), default="auto",
-              show_default=True, help="Renderer backend for the render metrics.")
+@click.option("--backend", type=click.Choice(["auto", "torch", "cpu", "gsplat"]), default=None,
+              help="Renderer backend for the render metrics (default: the run's).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @pass_ctx
-def evaluate(ctx: CliContext, run: str | None, store: Path | None, every: int, backend: str, device: str):
+def evaluate(ctx: CliContext, run: str | None, store: Path | None, every: int, backend: str | None, device: str):
     """Evaluate RUN (a run id, dataset/name/run-id or a run folder; default: the last run):
     ATE, RPE, PSNR/SSIM/depth L1, mIoU; writes metrics.json and report/."""
-    from gsffkit.engine.render import RenderSettings
     from gsffkit.eval import evaluate_run
     from gsffkit.eval.report import metrics_table
     from gsffkit.runinfo import RunPaths, read_run_info
@@ -51,7 +50,7 @@ def evaluate(ctx: CliContext, run: str | None, store: Path | None, every: int, b
     info = read_run_info(ref.path)
     src = _store_for(ctx, info, store)
     with progress("eval", ctx.quiet) as cb:
-        m = evaluate_run(ref.path, src, every=every, render_settings=RenderSettings(backend=backend),
+        m = evaluate_run(ref.path, src, every=every, backend=backend,
                          device=None if device == "auto" else device, progress=cb)
     click.echo(f"{info.sequence} / {ref.run_id}")
     for name, value, proto in metrics_table(m):

@@ -52,6 +52,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -235,9 +236,15 @@ def track(rgb, depth, camera_intrinsics: Intrinsics, gmap: GaussianMap, init_wor
 # ----------------------------------------------------------------------------- helpers
 
 
+def _as_tensor(x) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.detach()
+    return torch.from_numpy(np.array(x, copy=True))  # a copy: frames may be read-only arrays
+
+
 def _check_inputs(rgb, depth, K: Intrinsics, gmap: GaussianMap, T0, frame, dev, dt):
-    rgb_t = torch.as_tensor(rgb).to(device=dev, dtype=dt)
-    depth_t = torch.as_tensor(depth).to(device=dev, dtype=dt)
+    rgb_t = _as_tensor(rgb).to(device=dev, dtype=dt)
+    depth_t = _as_tensor(depth).to(device=dev, dtype=dt)
     H, W = int(K.height), int(K.width)
     if tuple(rgb_t.shape) != (H, W, 3):
         raise EngineError(f"rgb has shape {tuple(rgb_t.shape)}, expected ({H}, {W}, 3) from the intrinsics"
@@ -291,8 +298,8 @@ def _track_adam(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, sett
         value = float(loss.total.detach())
         history.append(value)
         last_out, last_T = out, T
-        if value < best[0]:
-            best = (value, T, out)
+        if cfg.keep_best and value < best[0]:
+            best = (value, T, _detached(out))
         opt.zero_grad(set_to_none=False)
         loss.total.backward()
         opt.step()

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from gsffkit.errors import EvalError
+from gsffkit.errors import EvalError, GsffError
 from gsffkit.eval.align import Alignment, umeyama
 from gsffkit.eval.render_metrics import (
     DEPTH_L1_DESCRIPTION, PSNR_DESCRIPTION, SSIM_DESCRIPTION, Unavailable, depth_l1_cm, lpips_unavailable,
@@ -165,6 +165,18 @@ def resize_frame(rgb: np.ndarray, depth: np.ndarray, labels: np.ndarray | None, 
     return rgb, depth, labels, intrinsics.resized(w, h)
 
 
+def _run_render_settings(paths, cls):
+    """The RenderSettings the run used (config.json ``engine.render``), else the defaults."""
+    from gsffkit.config import from_dict
+
+    try:
+        doc = json.loads(paths.config.read_text())
+        return from_dict(cls, doc["engine"]["render"])
+    except (OSError, KeyError, TypeError, ValueError, GsffError) as exc:
+        log.debug("render settings not read from %s (%s); using defaults", paths.config, exc)
+        return cls()
+
+
 def _open_store(info):
     from gsffkit.io.store import SequenceStore  # noqa: PLC0415 (the io stage, only when needed)
 
@@ -172,10 +184,15 @@ def _open_store(info):
 
 
 def evaluate_run(run_dir: str | Path, store=None, *, every: int = 5, render_settings=None,
-                 device: str | None = None, progress=None, write: bool = True) -> RunMetrics:
+                 device: str | None = None, backend: str | None = None, progress=None,
+                 write: bool = True) -> RunMetrics:
     """Evaluate run folder ``run_dir`` against ``store`` (a FrameSource with ground truth;
     default: the store the run read, ``RunInfo.store_path``). Writes ``metrics.json`` and
-    ``report/`` (report.md + report.json) atomically unless ``write`` is False."""
+    ``report/`` (report.md + report.json) atomically unless ``write`` is False.
+
+    ``render_settings`` default: the run's own (config.json ``engine.render``), else
+    RenderSettings(); ``backend`` replaces its backend. ``device`` default: cuda when the run used it and it is available, else cpu.
+    """
     from gsffkit.runinfo import RunPaths, read_run_info
     from gsffkit.trajectory import read_tum
 
@@ -196,14 +213,15 @@ def evaluate_run(run_dir: str | Path, store=None, *, every: int = 5, render_sett
     if opened:
         store = _open_store(info)
     try:
-        return _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, progress, write,
-                         t_start)
+        return _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, backend, progress,
+                         write, t_start)
     finally:
         if opened and hasattr(store, "close"):
             store.close()
 
 
-def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, progress, write, t_start):
+def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, backend, progress, write,
+              t_start):
     import torch
 
     from gsffkit.engine.gaussians import GaussianMap
@@ -254,7 +272,9 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
     else:
         from gsffkit.engine.render import Camera, RenderSettings, render
 
-        settings = render_settings or RenderSettings()
+        settings = render_settings or _run_render_settings(paths, RenderSettings)
+        if backend:
+            settings = dataclasses.replace(settings, backend=backend)
         if device is None:
             device = "cuda" if str(info.device).startswith("cuda") and torch.cuda.is_available() else "cpu"
         gmap = GaussianMap.load(paths.map, device=device)

@@ -37,7 +37,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from gsffkit.errors import DatasetError, where
+from gsffkit.errors import DatasetError, require, where
 from gsffkit.geometry import invert_se3, pose_from_tq, xyzw_to_wxyz
 from gsffkit.io.associate import associate
 from gsffkit.io.base import drops_from_association, override_intrinsics, parse_options
@@ -267,8 +267,7 @@ class RosbagReader:
     dataset = "ros"
 
     def __init__(self, path: str | Path, **options: Any):
-        from rosbags.highlevel import AnyReader
-
+        AnyReader = require("rosbags.highlevel", "ros", "reading ROS recordings").AnyReader
         self.path = Path(path)
         if not self.path.exists():
             raise DatasetError(f"ROS recording does not exist{where(self.path, param='path')}")

@@ -34,7 +34,8 @@ numbers in benchmarks/results/ingest.md):
   ``RawImage`` rgb8 in zstd chunks costs ~0.73 MB/frame and decodes in ~1 ms; PNG ~0.48
   MB/frame but ~10-25 ms to decode, which breaks the 10 ms/frame read budget. Neither comes
   near a JPEG source (~52 KB/frame). So when a source can hand over the original encoded bytes
-  (optional method ``encoded_rgb(index)`` returning an :class:`EncodedImage`) and decoding
+  (optional method ``encoded_rgb(index)`` returning an :class:`EncodedImage`, else a
+  SequenceReader's ``records[index].color`` JPEG/PNG file) and decoding
   them here gives exactly the frame's uint8 pixels, the store keeps the original JPEG as a
   ``CompressedImage`` (``color="auto"``, the default). Each frame's meta records a CRC32 of the
   uint8 pixels, so a different JPEG decoder at read time raises StoreError instead of
@@ -297,16 +298,33 @@ def _decode_compressed(data: bytes, path: Path, frame: int) -> np.ndarray:
     return rgb
 
 
-def _encoded_of(source: Any, i: int) -> EncodedImage | None:
+_IMAGE_SUFFIXES = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
+
+
+def _encoded_of(source: Any, i: int) -> tuple[EncodedImage | None, bool]:
+    """The original colour bytes of frame ``i`` and whether the source offered them itself.
+
+    Sources offer them through ``encoded_rgb(i)``. Failing that, a reader with per-frame
+    ``records`` whose ``color`` is a JPEG/PNG file (gsffkit.io.base.SequenceReader) is used;
+    either way the bytes are kept only if they decode to exactly the frame's pixels.
+    """
     fn = getattr(source, "encoded_rgb", None)
-    if fn is None:
-        return None
-    enc = fn(i)
-    if enc is None:
-        return None
-    if isinstance(enc, tuple):
-        enc = EncodedImage(bytes(enc[0]), str(enc[1]))
-    return EncodedImage(bytes(enc.data), str(enc.format).lower().replace("jpg", "jpeg"))
+    if fn is not None:
+        enc = fn(i)
+        if enc is None:
+            return None, True
+        if isinstance(enc, tuple):
+            enc = EncodedImage(bytes(enc[0]), str(enc[1]))
+        return EncodedImage(bytes(enc.data), str(enc.format).lower().replace("jpg", "jpeg")), True
+    records = getattr(source, "records", None)
+    try:
+        color = Path(records[i].color)
+    except (TypeError, IndexError, AttributeError, KeyError):
+        return None, False
+    fmt = _IMAGE_SUFFIXES.get(color.suffix.lower())
+    if fmt is None or not color.is_file():
+        return None, False
+    return EncodedImage(color.read_bytes(), fmt), False
 
 
 def _json_default(o: Any) -> Any:
@@ -413,6 +431,7 @@ class _FrameWriter:
         self.depth_encodings: dict[str, int] = {}
         self.label_encodings: dict[str, int] = {}
         self._warned = False
+        self._try_source = True
 
     def _color(self, pos: int, frame: Frame, lt: int, path: Path) -> tuple[Any, dict]:
         RawImage, CompressedImage = self.classes[0], self.classes[1]
@@ -424,17 +443,21 @@ class _FrameWriter:
         else:
             codes = _exact_codes(rgb, 255.0, 255)
             u8, how = (codes if codes is not None else (None, None))
-        enc = _encoded_of(self.source, pos) if self.cfg.color in ("auto", "source") and u8 is not None else None
+        enc, offered = (None, False)
+        if self.cfg.color in ("auto", "source") and u8 is not None and self._try_source:
+            enc, offered = _encoded_of(self.source, pos)
         if enc is not None and not (enc.format in ("jpeg", "png")
                                     and np.array_equal(_decode_compressed(enc.data, path, pos), u8)):
             if not self._warned:
-                log.warning("frame %d: the source's %s bytes do not decode to the frame's pixels "
-                            "(undistorted/cropped colour?); encoding the pixels instead", pos, enc.format)
+                log.log(logging.WARNING if offered else logging.DEBUG,
+                        "frame %d: the source's %s bytes do not decode to the frame's pixels "
+                        "(undistorted/cropped colour?); encoding the pixels instead", pos, enc.format)
                 self._warned = True
             enc = None
         if self.color_schema is None:  # fixed by frame 0
             want_comp = self.cfg.color in ("png", "source") or (self.cfg.color == "auto" and enc is not None)
             self.color_schema = "compressed" if want_comp else "raw"
+            self._try_source = want_comp  # raw topic: no need to read source bytes again
             if self.zstd is not None:
                 self.zstd.level = self.cfg.zstd_level or (6 if want_comp else 3)
         meta: dict[str, Any] = {"recon": how}
@@ -975,11 +998,3 @@ def check_store(folder: str | Path, progress: ProgressFn | None = None) -> Store
     ok = not problems and decoded == n
     return StoreCheck(ok, str(folder), n, counts, problems)
 
-
-def source_fingerprint(paths: list[str | Path]) -> str:
-    """A cheap fingerprint of source files: sha256 over (relative name, size, mtime_ns)."""
-    h = hashlib.sha256()
-    for p in sorted(Path(x) for x in paths):
-        st = os.stat(p)
-        h.update(f"{p.name}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()

@@ -27,6 +27,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from gsffkit.engine.render.api import RenderSettings
 
@@ -166,11 +167,11 @@ def reference_render(means, log_scales, opacity_logits, colors, camera, features
 class Scene:
     """Tensors for one test scene (torch; dtype as asked), shared with other backends' tests."""
 
-    means: "torch.Tensor"
-    log_scales: "torch.Tensor"
-    opacity_logits: "torch.Tensor"
-    colors: "torch.Tensor"
-    features: "torch.Tensor"
+    means: torch.Tensor
+    log_scales: torch.Tensor
+    opacity_logits: torch.Tensor
+    colors: torch.Tensor
+    features: torch.Tensor
     camera: object  # gsffkit.engine.render.api.Camera
 
 
@@ -179,8 +180,6 @@ def make_scene(seed: int, n: int = 120, width: int = 40, height: int = 30, n_fea
     """A random scene mixing the hard cases: an overlapping cluster in front of the camera,
     Gaussians straddling the image border, some behind the camera or beyond ``far``, some
     outside the frustum, tiny (sub-pixel) and huge ones, and a non-trivial camera pose."""
-    import torch
-
     from gsffkit.engine.render.api import Camera
 
     dtype = dtype or torch.float64

@@ -365,3 +365,29 @@ def test_cuda_matches_cpu():
     gpu = _render_scene(cuda_scene)
     torch.testing.assert_close(gpu.rgb.cpu(), cpu.rgb, atol=1e-5, rtol=0)
     torch.testing.assert_close(gpu.depth.cpu(), cpu.depth, atol=1e-4, rtol=0)
+
+
+# ---- the oracle itself -----------------------------------------------------------------------
+
+def test_oracle_twist_exponential_matches_lie():
+    from tests.engine.render_reference import twist_matrix_exp
+
+    xi = torch.tensor([0.3, -0.2, 0.5, 0.9, -1.4, 0.7], dtype=torch.float64)
+    np.testing.assert_allclose(twist_matrix_exp(xi), se3_exp(xi).numpy(), atol=1e-12, rtol=0)
+
+
+def test_oracle_single_gaussian_by_hand():
+    cam = _camera(8, 6)  # fx = fy = 30, cx = 4, cy = 3
+    # One Gaussian on the optical axis at z = 2, s = 0.1: cov2d = (0.1 * 30 / 2)^2 + 0.3 = 2.55.
+    means = torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64)
+    ref = reference_render(means, np.log([0.1]), [0.0], [[1.0, 0.5, 0.25]], cam, settings=TORCH)
+    # Pixel (row 3, col 4) has centre (4.5, 3.5): d = (0.5, 0.5), m = 0.5 / 2.55.
+    alpha = 0.5 * np.exp(-0.5 * 0.5 / 2.55)
+    np.testing.assert_allclose(ref.alpha[3, 4], alpha, atol=1e-15)
+    np.testing.assert_allclose(ref.rgb[3, 4], alpha * np.array([1.0, 0.5, 0.25])
+                               + (1 - alpha) * np.array(TORCH.background), atol=1e-15)
+    np.testing.assert_allclose(ref.depth[3, 4], 2.0 * alpha, atol=1e-15)
+    assert ref.radii[0] == int(np.ceil(3 * np.sqrt(2.55)))  # 5
+    # m <= 9 <=> |d|^2 <= 22.95 and alpha >= 1/255 <=> m <= 2 ln(127.5) = 9.70: the cut-off
+    # binds; every pixel of the 8x6 image has |d|^2 <= 3.5^2 + 2.5^2 = 18.5, so all 48 blend.
+    assert ref.touched[0] == 48 and ref.visible[0]

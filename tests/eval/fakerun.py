@@ -120,7 +120,8 @@ def make_source(gmap: GaussianMap, poses: np.ndarray, *, rgb_offset: float = 0.0
 
 
 def make_run(root: Path, gmap: GaussianMap, est_cam_to_world: np.ndarray, *, keyframes=(0, 4),
-             num_classes: int = K, extra: dict | None = None, run_id: str = "r1") -> Path:
+             num_classes: int = K, extra: dict | None = None, run_id: str = "r1",
+             config: dict | None = None) -> Path:
     run = Path(root) / "runs" / "fake" / "plane" / run_id
     paths = RunPaths(run)
     run.mkdir(parents=True)
@@ -131,7 +132,7 @@ def make_run(root: Path, gmap: GaussianMap, est_cam_to_world: np.ndarray, *, key
                    priors="gt", preset="test", backend="torch", timings_s={"total": 1.0},
                    num_gaussians=len(gmap), extra=extra or {"resolution": [W, H]})
     paths.info.write_text(json.dumps(info.to_dict()))
-    paths.config.write_text(json.dumps({"preset": "test", "tracking": {"iters": 3}}))
+    paths.config.write_text(json.dumps(config or {"preset": "test", "tracking": {"iters": 3}}))
     write_tum(paths.trajectory, Trajectory(0.1 * np.arange(n), est_cam_to_world))
     paths.checkpoint.mkdir()
     gmap.save(paths.map)

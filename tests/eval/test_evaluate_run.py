@@ -77,3 +77,15 @@ def test_inconsistent_run_is_rejected(tmp_path, gmap):
     store = fakerun.make_source(gmap, poses[:4], with_labels=False)
     with pytest.raises(EvalError, match="not in the store"):
         evaluate_run(run, store, render_settings=fakerun.settings(), write=False)
+
+
+def test_render_settings_default_to_the_runs_own(tmp_path, gmap):
+    # the run's far plane (1 m) culls the whole plane at 2 m: depth renders as 0 everywhere, so
+    # depth L1 equals the mean GT depth; the defaults (far 100 m) would give ~0
+    poses = fakerun.gt_poses(2)
+    store = fakerun.make_source(gmap, poses)
+    run = fakerun.make_run(tmp_path, gmap, poses, config={"engine": {"render": {"backend": "torch", "far": 1.0}}})
+    m = evaluate_run(run, store, write=False)
+    gt = store[0].depth
+    assert m.render.depth_l1_cm == pytest.approx(100 * gt[gt > 0].mean(), rel=1e-4)
+    assert m.render.backend == "torch"

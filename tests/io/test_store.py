@@ -506,3 +506,42 @@ def test_non_finite_timestamp_rejected(tmp_path):
     with pytest.raises(StoreError, match=r"not finite.*frame=1.*param=timestamp"):
         write_store(src, tmp_path / "s")
     assert not (tmp_path / "s").exists()
+
+
+def test_reader_records_supply_the_original_jpeg(tmp_path):
+    """A SequenceReader-like source (``records[i].color`` paths) gets its JPEG kept, verified."""
+    from types import SimpleNamespace
+
+    base = ArraySource(3, jpeg=True)
+    recs = []
+    for i, data in enumerate(base._jpeg):
+        p = tmp_path / f"c{i}.jpg"
+        p.write_bytes(data)
+        recs.append(SimpleNamespace(color=p))
+
+    class RecordSource:
+        info = base.info
+        records = tuple(recs)
+
+        def __len__(self):
+            return 3
+
+        def __getitem__(self, i):
+            return base.frames[i]
+
+        def __iter__(self):
+            return iter(base.frames)
+
+    write_store(RecordSource(), tmp_path / "s")
+    m = json.loads((tmp_path / "s" / MANIFEST_NAME).read_text())
+    assert m["topics"][TOPIC_COLOR]["encodings"] == {"jpeg": 3}
+    with SequenceStore(tmp_path / "s") as st:
+        assert_frames_equal(base.frames[2], st[2])
+    # colour that was processed after decoding (here: flipped) does not match the file -> rgb8
+    flipped = [replace(f, rgb=np.ascontiguousarray(f.rgb[::-1])) for f in base.frames]
+    RecordSource.__getitem__ = lambda self, i: flipped[i]
+    write_store(RecordSource(), tmp_path / "f")
+    m = json.loads((tmp_path / "f" / MANIFEST_NAME).read_text())
+    assert m["topics"][TOPIC_COLOR]["encodings"] == {"rgb8": 3}
+    with SequenceStore(tmp_path / "f") as st:
+        assert_frames_equal(flipped[1], st[1])

@@ -87,9 +87,20 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
         pair_g = torch.repeat_interleave(idx, per_g)
         first = torch.cumsum(per_g, 0) - per_g
         local = torch.arange(total, device=device) - torch.repeat_interleave(first, per_g)
-        sx = torch.repeat_interleave(span_x, per_g)
-        pair_tile = ((torch.repeat_interleave(ty0, per_g) + local // sx) * n_tx
-                     + torch.repeat_interleave(tx0, per_g) + local % sx)
+        owner = torch.repeat_interleave(torch.arange(idx.numel(), device=device), per_g)
+        sx = span_x[owner]
+        pair_tx = tx0[owner] + local % sx
+        pair_ty = ty0[owner] + local // sx
+        # Drop the square's corner tiles: a pixel centre q with m <= sigma_extent^2 has
+        # |q - (u, v)| <= sigma_extent * sqrt(lambda_max) <= radius, so a tile whose nearest
+        # pixel centre is farther than the radius cannot blend (exact, not a heuristic).
+        gap_x = torch.clamp(torch.maximum(pair_tx * ts + 0.5 - uv_k[owner, 0],
+                                          uv_k[owner, 0] - (pair_tx * ts + ts - 0.5)), min=0.0)
+        gap_y = torch.clamp(torch.maximum(pair_ty * ts + 0.5 - uv_k[owner, 1],
+                                          uv_k[owner, 1] - (pair_ty * ts + ts - 0.5)), min=0.0)
+        near = gap_x * gap_x + gap_y * gap_y <= r_k[owner] * r_k[owner]
+        pair_g = pair_g[near]
+        pair_tile = (pair_ty * n_tx + pair_tx)[near]
         # Depth order with ties by index: a stable sort of z gives every Gaussian a rank.
         order = torch.sort(proj.z.detach(), stable=True).indices
         rank = torch.empty_like(order)

@@ -1,0 +1,144 @@
+"""Tracking solvers side by side: pose error and time per frame, adam vs gn.
+
+Two workloads:
+
+* ``corner``: the hand-built room-corner Gaussian scene of tests/engine/test_tracking.py at
+  80x60 (~8k Gaussians); the observation is the render at the true pose (exact model), the
+  start pose is perturbed by 2 cm and 1 deg in random directions (seeded).
+* ``synthetic``: gsffkit's synthetic room at 80x60. For frame pairs (k, k+gap), gap 1 (the
+  SLAM case, ~1.5 cm) and 3, the map is frame k back-projected (one Gaussian per pixel) with
+  its depth fitted to frame k (2 passes, a stand-in for mapping); frame k+gap is tracked from
+  frame k's pose.
+
+    python benchmarks/tracking.py [--trials 5] [--pairs 4] [--out benchmarks/results/tracking.md]
+
+Prints a Markdown table and writes it (with the command and machine) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gsffkit.engine.render.api import Camera, RenderSettings, render  # noqa: E402
+from gsffkit.engine.tracking import TrackingConfig, track  # noqa: E402
+from gsffkit.structures import Intrinsics  # noqa: E402
+from tests.engine.test_tracking import (_backprojected_map, _fit_depth, corner_scene, perturb,  # noqa: E402
+                                        pose_error, true_pose)
+
+SOLVERS = {
+    "adam (paper/MonoGS, 100 it)": TrackingConfig(solver="adam"),
+    "adam, keep_best (SplaTAM's min-loss pose)": TrackingConfig(solver="adam", keep_best=True),
+    "gn (default)": TrackingConfig(solver="gn"),
+    "gn, depth only": TrackingConfig(solver="gn", gn_use_color=False),
+}
+
+
+def _row(name, errs, secs, renders):
+    t = [e[0] * 1000 for e in errs]
+    r = [e[1] for e in errs]
+    return (f"| {name} | {statistics.median(t):.3f} | {max(t):.3f} | {statistics.median(r):.4f} | "
+            f"{statistics.median(secs):.2f} | {statistics.median(renders):.0f} |")
+
+
+def bench_corner(trials: int, settings: RenderSettings) -> tuple[list[str], str]:
+    K = Intrinsics(60.0, 60.0, 40.0, 30.0, 80, 60)
+    gmap = corner_scene()
+    T = true_pose()
+    out = render(gmap.means, gmap.log_scales, gmap.opacity_logits, gmap.colors, Camera.from_intrinsics(K, T),
+                 settings=settings)
+    rgb, depth = out.rgb.detach(), out.depth.detach()
+    rows = []
+    for name, cfg in SOLVERS.items():
+        errs, secs, renders = [], [], []
+        for seed in range(trials):
+            res = track(rgb, depth, K, gmap, perturb(T, 0.02, 1.0, seed), cfg, settings)
+            errs.append(pose_error(res.world_to_cam, T))
+            secs.append(res.seconds)
+            renders.append(res.renders)
+        rows.append(_row(name, errs, secs, renders))
+        print(rows[-1], flush=True)
+    return rows, f"corner scene, {len(gmap)} Gaussians, 80x60, {trials} perturbations of 2 cm / 1 deg"
+
+
+def bench_synthetic(pairs: int, settings: RenderSettings, gap: int) -> tuple[list[str], str]:
+    from gsffkit.io.synthetic import open_synthetic
+
+    src = open_synthetic("room", width=80, height=60, num_frames=pairs * 5 + gap + 1)
+    ks = [i * 5 for i in range(pairs)]
+    maps = {}
+    motion = []
+    for k in ks:
+        maps[k] = _fit_depth(_backprojected_map(src[k]), src[k])
+        motion.append(pose_error(torch.linalg.inv(torch.from_numpy(src[k].cam_to_world)).float(),
+                                 torch.linalg.inv(torch.from_numpy(src[k + gap].cam_to_world)).float()))
+    rows = []
+    for name, cfg in SOLVERS.items():
+        errs, secs, renders = [], [], []
+        for k in ks:
+            f, g = src[k], src[k + gap]
+            T0 = torch.linalg.inv(torch.from_numpy(f.cam_to_world)).float()
+            Tg = torch.linalg.inv(torch.from_numpy(g.cam_to_world)).float()
+            res = track(g.rgb, g.depth, g.intrinsics, maps[k], T0, cfg, settings, frame=k + gap)
+            errs.append(pose_error(res.world_to_cam, Tg))
+            secs.append(res.seconds)
+            renders.append(res.renders)
+        rows.append(_row(name, errs, secs, renders))
+        print(rows[-1], flush=True)
+    mt = statistics.median(m[0] for m in motion) * 1000
+    mr = statistics.median(m[1] for m in motion)
+    return rows, (f"synthetic room 80x60, frame k -> k+{gap} for k in {ks} (median motion {mt:.1f} mm, "
+                  f"{mr:.2f} deg), map = frame k back-projected + depth fit")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trials", type=int, default=5)
+    ap.add_argument("--pairs", type=int, default=4)
+    ap.add_argument("--backend", default="auto")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "tracking.md"))
+    args = ap.parse_args()
+    settings = RenderSettings(backend=args.backend)
+    probe = render(torch.zeros(1, 3) + torch.tensor([0.0, 0.0, 2.0]), torch.zeros(1) - 3, torch.zeros(1),
+                   torch.ones(1, 3), Camera(10.0, 10.0, 4.0, 4.0, 8, 8, torch.eye(4)), settings=settings)
+    backend = probe.stats.get("backend")
+    header = ("| solver | median trans. err (mm) | max trans. err (mm) | median rot. err (deg) | "
+              "median s/frame | median renders |\n|---|---|---|---|---|---|")
+    t0 = time.perf_counter()
+    sections = []
+    jobs = [(bench_corner, (args.trials,)), (bench_synthetic, (args.pairs, 1)), (bench_synthetic, (args.pairs, 3))]
+    for fn, extra in jobs:
+        print(f"== {fn.__name__} {extra}", flush=True)
+        rows, title = fn(*extra[:1], settings, *extra[1:])
+        sections.append(f"### {title}\n\n{header}\n" + "\n".join(rows))
+    load = os.getloadavg()
+    text = "\n".join([
+        "## Tracking: adam (paper) vs gn (ours)",
+        "",
+        f"Command: `python benchmarks/tracking.py --trials {args.trials} --pairs {args.pairs} --backend {args.backend}`",
+        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads; renderer backend: **{backend}**. Other engineers were using the CPU "
+        f"at the same time (load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}), so times are "
+        "noisy; compare the solvers within this run only. Total run time "
+        f"{time.perf_counter() - t0:.0f} s.",
+        "",
+        *[s + "\n" for s in sections],
+    ])
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""The SLAM loop end to end on the tiny synthetic room (80x60, 15 frames)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gsffkit.config import apply_overrides
+from gsffkit.engine.config import PRESETS, SlamConfig, preset
+from gsffkit.engine.slam import FrameTracked, KeyframeAdded, MapUpdated, run_slam
+from gsffkit.errors import ConfigError, EngineError
+from gsffkit.eval.trajectory_metrics import ate
+from gsffkit.geometry import invert_se3
+from gsffkit.priors import build_priors
+
+# small and fast, still the cpu preset's algorithm (our measurement: ~10 s per run here)
+TEST_OVERRIDES = ["mapping.rho_pc=0.25", "mapping.iterations=15", "mapping.first_iterations=60",
+                  "features.iterations=8", "keyframes.max_interval=8"]
+
+
+def tiny_config(**over) -> SlamConfig:
+    cfg = apply_overrides(preset("cpu"), TEST_OVERRIDES)
+    return apply_overrides(cfg, [f"{k}={v}" for k, v in over.items()])
+
+
+@pytest.fixture(scope="module")
+def room():
+    from gsffkit.io.synthetic import open_synthetic
+
+    src = open_synthetic("room", width=80, height=60, num_frames=15)
+    frames = [src[i] for i in range(len(src))]
+    return src, frames
+
+
+@pytest.fixture(scope="module")
+def first_run(room):
+    src, frames = room
+    events = []
+    res = run_slam([f.observation() for f in frames], build_priors("gt", src), tiny_config(), callback=events.append)
+    return res, events
+
+
+def test_presets_resolve():
+    for name in PRESETS:
+        cfg = preset(name)
+        assert isinstance(cfg, SlamConfig)
+    assert preset("paper").keyframes.overlap_tau == 0.95 and preset("speedup").keyframes.overlap_tau == 0.8
+    assert preset("paper").mapping.rho_pc == 1 / 16 and preset("speedup").mapping.rho_pc == 1 / 64
+    assert preset("paper").feature_dim == 128 and preset("paper").tracking.solver == "adam"
+    assert preset("paper").tracking.iters == 100 and preset("paper").mapping.iterations == 150
+    with pytest.raises(ConfigError, match="unknown preset"):
+        preset("fast")
+
+
+def test_loop_tracks_the_room_below_1cm(room, first_run):
+    _, frames = room
+    res, _ = first_run
+    gt = np.stack([f.cam_to_world for f in frames])
+    est = np.stack([invert_se3(T) for T in res.world_to_cam])
+    np.testing.assert_allclose(res.world_to_cam[0], np.eye(4))  # the world is the first camera
+    a = ate(est, gt)
+    assert a.value_cm < 1.0, a.value_cm
+    assert res.frame_indices == tuple(range(15))
+    assert res.keyframe_indices[0] == 0 and len(res.keyframe_indices) >= 2
+    assert len(res.gmap) > 0 and res.gmap.feature_dim == 16 and res.num_classes == 16
+    assert {"tracking", "mapping", "features", "total"} <= set(res.timings)
+
+
+def test_events_report_progress(first_run):
+    res, events = first_run
+    tracked = [e for e in events if isinstance(e, FrameTracked)]
+    assert [e.position for e in tracked] == list(range(15))
+    assert tracked[-1].num_gaussians == len(res.gmap) and tracked[-1].num_keyframes == len(res.keyframe_indices)
+    assert [e.index for e in events if isinstance(e, KeyframeAdded)] == list(res.keyframe_indices)
+    assert len([e for e in events if isinstance(e, MapUpdated)]) == len(res.keyframe_indices)
+
+
+def test_semantics_are_learned(room, first_run):
+    from gsffkit.engine import features, mapping
+
+    _, frames = room
+    res, _ = first_run
+    f = frames[0]
+    import torch
+
+    out = mapping.render_map(res.gmap, f.intrinsics, torch.as_tensor(res.world_to_cam[0], dtype=torch.float32),
+                             tiny_config().render, render_features=True)
+    pred = features.decode_labels(out.features, res.num_classes).numpy()
+    valid = f.labels > 0
+    assert (pred[valid] == f.labels[valid]).mean() > 0.8
+
+
+def test_two_runs_are_bit_identical(room, first_run):
+    src, frames = room
+    res, _ = first_run
+    again = run_slam([f.observation() for f in frames], build_priors("gt", src), tiny_config())
+    assert np.array_equal(res.world_to_cam, again.world_to_cam)
+    assert res.keyframe_indices == again.keyframe_indices
+    for k, v in res.gmap.tensors().items():
+        assert np.array_equal(v.numpy(), getattr(again.gmap, k).numpy()), k
+
+
+def test_no_priors_skips_feature_pass(room):
+    src, frames = room
+    res = run_slam([f.observation() for f in frames[:3]], build_priors("none", src), tiny_config())
+    assert res.num_classes == 0 and "features" not in res.timings
+    assert float(res.gmap.features.abs().sum()) == 0.0
+
+
+def test_too_many_classes_for_feature_dim(room):
+    src, frames = room
+    with pytest.raises(EngineError, match="feature_dim"):
+        run_slam([f.observation() for f in frames[:2]], build_priors("gt", src), tiny_config(feature_dim=8))
+
+
+def test_mismatched_intrinsics_is_an_error(room):
+    import dataclasses
+
+    src, frames = room
+    obs = frames[0].observation()
+    bad = dataclasses.replace(obs, intrinsics=obs.intrinsics.resized(40, 30))
+    with pytest.raises(EngineError, match="intrinsics"):
+        run_slam([bad], None, tiny_config())

@@ -1,0 +1,116 @@
+"""The run stage: options, frame selection, resizing, the run folder, resume."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gsffkit.errors import ConfigError, WorkspaceError
+from gsffkit.runs import (
+    RunOptions, parse_frames, parse_resolution, resize_frame, resolve_device, run_source, target_size,
+)
+from gsffkit.structures import Frame, Intrinsics
+
+TINY = ("mapping.rho_pc=0.25", "mapping.iterations=5", "mapping.first_iterations=20", "features.iterations=3")
+
+
+class Kill(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def room():
+    from gsffkit.io.synthetic import open_synthetic
+
+    return open_synthetic("room", width=80, height=60, num_frames=6)
+
+
+def test_parse_frames():
+    assert parse_frames(None, 5) == [0, 1, 2, 3, 4]
+    assert parse_frames("1:4", 10) == [1, 2, 3]
+    assert parse_frames("::3", 10) == [0, 3, 6, 9]
+    assert parse_frames("5:", 7) == [5, 6]
+    for bad in ("3", "a:b", "1:2:0", "8:9"):
+        with pytest.raises(ConfigError, match="frames"):
+            parse_frames(bad, 5)
+
+
+def test_target_size_and_resolution():
+    intr = Intrinsics(500, 500, 320, 240, 640, 480)
+    assert target_size(intr, None, None) is None
+    assert target_size(intr, (320, 240), None) == (320, 240)
+    assert target_size(intr, None, 2) == (320, 240)
+    assert target_size(intr, (640, 480), None) is None
+    assert parse_resolution("320x240") == (320, 240)
+    with pytest.raises(ConfigError, match="not both"):
+        target_size(intr, (320, 240), 2)
+    with pytest.raises(ConfigError, match="WxH"):
+        parse_resolution("320")
+
+
+def test_resolve_device():
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type in ("cpu", "cuda")
+    with pytest.raises(ConfigError, match="device"):
+        resolve_device("tpu")
+
+
+def test_resize_frame_area_and_nearest():
+    rgb = np.zeros((4, 4, 3), np.float32)
+    rgb[:2, :2] = 1.0
+    depth = np.arange(16, dtype=np.float32).reshape(4, 4)
+    labels = np.arange(16, dtype=np.int32).reshape(4, 4)
+    f = Frame(0, 0.0, rgb, depth, Intrinsics(4, 4, 2, 2, 4, 4), labels=labels)
+    r = resize_frame(f, (2, 2))
+    np.testing.assert_allclose(r.rgb[..., 0], [[1.0, 0.0], [0.0, 0.0]])  # area average of 2x2 blocks
+    assert set(r.depth.reshape(-1).tolist()) <= set(depth.reshape(-1).tolist())  # nearest: no new values
+    assert r.labels.dtype == np.int32 and set(r.labels.reshape(-1).tolist()) <= set(range(16))
+    assert (r.intrinsics.fx, r.intrinsics.cx, r.intrinsics.width) == (2, 1, 2)
+
+
+def test_run_folder_layout_and_resume(room, tmp_path):
+    from gsffkit.engine.gaussians import GaussianMap
+    from gsffkit.runinfo import RunPaths, read_run_info
+    from gsffkit.trajectory import read_tum
+
+    opts = RunOptions(priors="gt", preset="cpu", overrides=TINY, run_id="a", frames="0:6")
+    out = run_source(room, tmp_path, opts, sequence="synthetic/room")
+    p = RunPaths(out.run_dir)
+    for f in (p.config, p.info, p.trajectory, p.map, p.checkpoint / "state.json"):
+        assert f.is_file(), f
+    assert not (tmp_path / ".a.partial").exists()
+    info = read_run_info(out.run_dir)
+    assert info.frame_indices == tuple(range(6)) and info.num_classes == 16 and info.status == "complete"
+    assert info.extra["resolution"] == [80, 60] and info.preset == "cpu" and info.peak_memory_mb > 0
+    cfg = json.loads(p.config.read_text())
+    assert cfg["engine"]["mapping"]["iterations"] == 5 and cfg["run"]["priors"] == "gt"
+    traj = read_tum(p.trajectory)
+    np.testing.assert_allclose(traj.timestamps, [room[i].timestamp for i in range(6)], atol=1e-6)
+    np.testing.assert_allclose(traj.cam_to_world[0], np.eye(4), atol=1e-12)
+    assert len(GaussianMap.load(p.map)) == info.num_gaussians
+    if out.metrics is not None:  # evaluation present: metrics.json written
+        assert p.metrics.is_file()
+
+    with pytest.raises(WorkspaceError, match="already exists"):
+        run_source(room, tmp_path, opts)
+
+    # interrupted run: the partial folder stays; --resume finishes it identically
+    def killer(ev):
+        if getattr(ev, "position", -1) == 3 and type(ev).__name__ == "FrameTracked":
+            raise Kill()
+
+    opts_b = RunOptions(priors="gt", preset="cpu", overrides=TINY + ("keyframes.max_interval=2",), run_id="b",
+                        evaluate=False)
+    with pytest.raises(Kill):
+        run_source(room, tmp_path, opts_b, callback=killer)
+    assert (tmp_path / ".b.partial" / "options.json").is_file() and not (tmp_path / "b").exists()
+    resumed = run_source(room, tmp_path, RunOptions(resume=True, evaluate=False))
+    straight = run_source(room, tmp_path, RunOptions(**{**opts_b.__dict__, "run_id": "c"}))
+    assert resumed.run_dir.name == "b"
+    assert np.array_equal(read_tum(RunPaths(resumed.run_dir).trajectory).cam_to_world,
+                          read_tum(RunPaths(straight.run_dir).trajectory).cam_to_world)
+    assert read_run_info(resumed.run_dir).extra["resumed"] is True
+    with pytest.raises(WorkspaceError, match="no interrupted run"):
+        run_source(room, tmp_path, RunOptions(resume=True))
