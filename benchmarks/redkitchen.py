@@ -80,11 +80,11 @@ def run_dense_slam(rgbs, depths):
     model = o3d.t.pipelines.slam.Model(voxel_size, block_res, block_count, T, dev)
     inp = o3d.t.pipelines.slam.Frame(H, W, K, dev)
     ray = o3d.t.pipelines.slam.Frame(H, W, K, dev)
-    poses, times = [], []
+    poses, times, cpu = [], [], []
     for i in range(len(rgbs)):
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depths[i][..., None])))
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgbs[i])))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         inp.set_data_from_image("depth", depth)
         inp.set_data_from_image("color", color)
         if i > 0:
@@ -95,8 +95,10 @@ def run_dense_slam(rgbs, depths):
         model.integrate(inp, depth_scale, depth_max, trunc)
         model.synthesize_model_frame(ray, depth_scale, depth_min, depth_max, trunc, False)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     return np.stack(poses), times, {"voxel_size_m": voxel_size, "block_count": block_count, "depth_max": depth_max,
-                                    "odometry_distance_thr": dist_thr, "trunc_voxel_multiplier": trunc}
+                                    "odometry_distance_thr": dist_thr, "trunc_voxel_multiplier": trunc,
+                                    "cpu_s_per_frame_mean": float(np.mean(cpu))}
 
 
 def run_odometry(rgbs, depths):
@@ -113,9 +115,9 @@ def run_odometry(rgbs, depths):
             depth_scale=1000.0, depth_trunc=4.0, convert_rgb_to_intensity=True)
 
     images = [rgbd(i) for i in range(len(rgbs))]
-    poses, times, failures = [np.eye(4)], [0.0], 0
+    poses, times, cpu, failures = [np.eye(4)], [0.0], [], 0
     for i in range(1, len(rgbs)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ok, T_src_to_tgt, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
             images[i], images[i - 1], intr, np.eye(4), jac, option)
         if not ok:
@@ -123,7 +125,9 @@ def run_odometry(rgbs, depths):
             T_src_to_tgt = np.eye(4)
         poses.append(poses[-1] @ T_src_to_tgt)  # cam_i -> cam_{i-1} -> world
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     return np.stack(poses), times[1:], {"failures": failures, "init": "identity",
+                                        "cpu_s_per_frame_mean": float(np.mean(cpu)),
                                         "jacobian": "hybrid", "option": str(option).replace("\n", " ")}
 
 
@@ -181,6 +185,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     t_all = time.perf_counter()
+    load_avg = os.getloadavg()[0]
     rgbs, depths, gt = load_frames(args.data, args.frames)
     t_load = time.perf_counter() - t_all
     rows = {}
@@ -206,13 +211,13 @@ def main(argv=None) -> int:
                                             "wall_s": time.perf_counter() - t0, "frames": len(est), "extra": extra}
             print(f"gsffkit: ATE {rows['gsffkit (cpu preset)']['ate_cm']:.2f} cm", flush=True)
     total = time.perf_counter() - t_all
-    write_markdown(args, rows, t_load, total)
+    write_markdown(args, rows, t_load, total, (load_avg, os.getloadavg()[0]))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2, default=str))
     return 0
 
 
-def write_markdown(args, rows, t_load, total) -> None:
+def write_markdown(args, rows, t_load, total, load=(0.0, 0.0)) -> None:
     import open3d
 
     cmd = "python benchmarks/redkitchen.py " + " ".join(sys.argv[1:])
@@ -220,7 +225,8 @@ def write_markdown(args, rows, t_load, total) -> None:
         "# 7-Scenes redkitchen: gsffkit vs Open3D (real data)", "",
         f"Command: `{cmd.strip()}`  ", f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU, "
         f"Python {platform.python_version()}, open3d {open3d.__version__}; other engineers were using the CPU "
-        "at the same time, so times are noisy.  ",
+        f"at the same time (1-min load average {load[0]:.1f} at the start, {load[1]:.1f} at the end), "
+        "so times are noisy; cpu_s_per_frame (process CPU time, all threads) is less sensitive to that.  ",
         f"Data: {args.frames} frames of 7-Scenes redkitchen (frame-000000..), 640x480 resized to {W}x{H} "
         "(colour INTER_AREA, depth INTER_NEAREST), depth mm with 0/65535 invalid, fx=fy=292.5, cx=160, cy=120.  ",
         "ATE: RMSE over all frames after SE(3) Umeyama alignment (gsffkit.eval.ate), camera centres, against the "

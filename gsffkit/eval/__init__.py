@@ -191,7 +191,8 @@ def evaluate_run(run_dir: str | Path, store=None, *, every: int = 5, render_sett
     ``report/`` (report.md + report.json) atomically unless ``write`` is False.
 
     ``render_settings`` default: the run's own (config.json ``engine.render``), else
-    RenderSettings(); ``backend`` replaces its backend. ``device`` default: cuda when the run used it and it is available, else cpu.
+    RenderSettings(); ``backend`` replaces its backend. ``device`` default: cuda when the run
+    used it and it is available, else cpu.
     """
     from gsffkit.runinfo import RunPaths, read_run_info
     from gsffkit.trajectory import read_tum
@@ -289,7 +290,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
         have_ssim = True
         rows: list[FrameRenderMetrics] = []
         render_time = 0.0
-        backend = ""
+        used_backend = ""
         for n, k in enumerate(eval_pos):
             fr = eval_frames[k]
             rgb, depth, labels, intr = resize_frame(fr.rgb, fr.depth, fr.labels, fr.intrinsics, size)
@@ -306,7 +307,8 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
                 torch.cuda.synchronize()
             dt = time.perf_counter() - t0
             render_time += dt
-            backend = str(out.stats.get("backend", backend)) if isinstance(out.stats, dict) else backend
+            if isinstance(out.stats, dict):
+                used_backend = str(out.stats.get("backend", used_backend))
             gt_rgb = torch.as_tensor(rgb, dtype=torch.float32, device=out.rgb.device)
             gt_depth = torch.as_tensor(depth, dtype=torch.float32, device=out.rgb.device)
             pred = out.rgb.clamp(0.0, 1.0).float()
@@ -334,7 +336,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
             render_fps=len(rows) / render_time if render_time > 0 else float("inf"),
             frames=tuple(rows), resolution=tuple(size),
             frame_set=f"every {every}th processed frame from position 0 ({len(rows)} of {len(frame_idx)}), keyframes included",
-            render_features=semantic, backend=backend,
+            render_features=semantic, backend=used_backend,
             frames_without_depth=sum(not math.isfinite(r.depth_l1_cm) for r in rows),
         )
         if acc is not None:

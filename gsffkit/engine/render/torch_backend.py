@@ -258,7 +258,6 @@ def _blend(gidx, valid_slot, crop, centre, phi, uv, conic, log_opac, values, fea
     coef = torch.stack([-0.5 * ca, -cb, -0.5 * cc, au_bv, bu_cv,
                         lo - 0.5 * (u * au_bv + v * bu_cv)], dim=1)  # [Tc, 6, K]
     e = torch.matmul(phi, coef)  # [Tc, P, K] = log(opacity) - m / 2
-    alpha = torch.exp(e).clamp(max=settings.alpha_max)
 
     with torch.no_grad():
         thr = (lo - 0.5 * settings.sigma_extent ** 2).clamp(
@@ -268,7 +267,7 @@ def _blend(gidx, valid_slot, crop, centre, phi, uv, conic, log_opac, values, fea
         if crop is not None:
             blended &= crop[:, :, None]
 
-    a_b = torch.where(blended, alpha, torch.zeros_like(alpha))
+    a_b = _MaskedAlpha.apply(e, blended, settings.alpha_max)
     t_incl = torch.cumprod(1.0 - a_b, dim=-1)
     with torch.no_grad():
         stopped = bool((t_incl[..., -1] < settings.t_min).any()) if t_incl.shape[-1] else False
@@ -277,7 +276,7 @@ def _blend(gidx, valid_slot, crop, centre, phi, uv, conic, log_opac, values, fea
             # after it are not blended (T is monotone, so this is a mask on T after each slot).
             blended = blended & (t_incl >= settings.t_min)
     if stopped:
-        a_b = torch.where(blended, alpha, torch.zeros_like(alpha))
+        a_b = _MaskedAlpha.apply(e, blended, settings.alpha_max)
         t_incl = torch.cumprod(1.0 - a_b, dim=-1)
     t_before = torch.cat([torch.ones_like(t_incl[..., :1]), t_incl[..., :-1]], dim=-1)
     weight = a_b * t_before  # [Tc, P, K]
@@ -289,6 +288,24 @@ def _blend(gidx, valid_slot, crop, centre, phi, uv, conic, log_opac, values, fea
         n_blended = blended.sum(1, dtype=torch.int64)
         seen = (blended & (t_before > 0.5)).any(1)
     return cd, t_incl[..., -1], f_out, n_blended, seen
+
+
+class _MaskedAlpha(torch.autograd.Function):
+    """alpha = min(exp(e), alpha_max) where ``mask``, else 0; one fused backward (grad * alpha
+    where blended and unclamped), instead of autograd's exp, clamp and where backwards."""
+
+    @staticmethod
+    def forward(ctx, e, mask, alpha_max):
+        a = torch.exp(e)
+        a.clamp_(max=alpha_max)
+        a.mul_(mask)
+        ctx.save_for_backward(a * (a < alpha_max))
+        return a
+
+    @staticmethod
+    def backward(ctx, grad):
+        (d_alpha_d_e,) = ctx.saved_tensors
+        return grad * d_alpha_d_e, None, None
 
 
 def _tiles_to_image(tiles: torch.Tensor, n_ty: int, n_tx: int, ts: int, height: int,
