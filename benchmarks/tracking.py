@@ -6,9 +6,9 @@ Two workloads:
   80x60 (~8k Gaussians); the observation is the render at the true pose (exact model), the
   start pose is perturbed by 2 cm and 1 deg in random directions (seeded).
 * ``synthetic``: gsffkit's synthetic room at 80x60. For frame pairs (k, k+gap), gap 1 (the
-  SLAM case, ~1.5 cm) and 3, the map is frame k back-projected (one Gaussian per pixel) with
-  its depth fitted to frame k (2 passes, a stand-in for mapping); frame k+gap is tracked from
-  frame k's pose.
+  SLAM case, ~1.5 cm) and 3, frame k+gap is tracked from frame k's pose against a map of frame
+  k: "raw" = frame k back-projected (one Gaussian per pixel) with its depth fitted to frame k
+  (2 passes), "mapped" = gsffkit.engine.mapping's growth (rho 1/4) + 150 iterations.
 
     python benchmarks/tracking.py [--trials 5] [--pairs 4] [--out benchmarks/results/tracking.md]
 
@@ -18,7 +18,6 @@ Prints a Markdown table and writes it (with the command and machine) to ``--out`
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import platform
 import statistics
@@ -72,7 +71,22 @@ def bench_corner(trials: int, settings: RenderSettings) -> tuple[list[str], str]
     return rows, f"corner scene, {len(gmap)} Gaussians, 80x60, {trials} perturbations of 2 cm / 1 deg"
 
 
-def bench_synthetic(pairs: int, settings: RenderSettings, gap: int) -> tuple[list[str], str]:
+def _mapped(frame, settings: RenderSettings):
+    """Frame back-projected at rho 1/4 and optimised 150 iterations on that frame alone with
+    gsffkit.engine.mapping (its defaults otherwise): what the SLAM loop's first keyframe gives."""
+    from gsffkit.engine import mapping as mp
+    from gsffkit.engine.gaussians import GaussianMap
+
+    cfg = mp.MappingConfig()
+    gen = torch.Generator().manual_seed(0)
+    w2c = torch.linalg.inv(torch.from_numpy(frame.cam_to_world)).float()
+    rgb, depth = torch.from_numpy(frame.rgb), torch.from_numpy(frame.depth)
+    gmap, _ = mp.grow(GaussianMap.empty(0), rgb, depth, frame.intrinsics, w2c, None, cfg, gen, 0, rho=0.25)
+    gmap, _ = mp.optimise(gmap, [mp.View(rgb, depth, frame.intrinsics, w2c)], cfg, settings, gen, iterations=150)
+    return gmap
+
+
+def bench_synthetic(pairs: int, settings: RenderSettings, gap: int, build: str) -> tuple[list[str], str]:
     from gsffkit.io.synthetic import open_synthetic
 
     src = open_synthetic("room", width=80, height=60, num_frames=pairs * 5 + gap + 1)
@@ -80,7 +94,7 @@ def bench_synthetic(pairs: int, settings: RenderSettings, gap: int) -> tuple[lis
     maps = {}
     motion = []
     for k in ks:
-        maps[k] = _fit_depth(_backprojected_map(src[k]), src[k])
+        maps[k] = _fit_depth(_backprojected_map(src[k]), src[k]) if build == "raw" else _mapped(src[k], settings)
         motion.append(pose_error(torch.linalg.inv(torch.from_numpy(src[k].cam_to_world)).float(),
                                  torch.linalg.inv(torch.from_numpy(src[k + gap].cam_to_world)).float()))
     rows = []
@@ -98,8 +112,10 @@ def bench_synthetic(pairs: int, settings: RenderSettings, gap: int) -> tuple[lis
         print(rows[-1], flush=True)
     mt = statistics.median(m[0] for m in motion) * 1000
     mr = statistics.median(m[1] for m in motion)
-    return rows, (f"synthetic room 80x60, frame k -> k+{gap} for k in {ks} (median motion {mt:.1f} mm, "
-                  f"{mr:.2f} deg), map = frame k back-projected + depth fit")
+    what = ("frame k back-projected (1 Gaussian/pixel) + depth fit" if build == "raw" else
+            "frame k grown at rho 1/4 + 150 mapping iterations (gsffkit.engine.mapping)")
+    return rows, (f"synthetic room 80x60, frame k -> k+{gap} for k in {ks} from frame k's pose (median motion "
+                  f"{mt:.1f} mm, {mr:.2f} deg = the error without tracking); map = {what}")
 
 
 def main() -> None:
@@ -117,7 +133,8 @@ def main() -> None:
               "median s/frame | median renders |\n|---|---|---|---|---|---|")
     t0 = time.perf_counter()
     sections = []
-    jobs = [(bench_corner, (args.trials,)), (bench_synthetic, (args.pairs, 1)), (bench_synthetic, (args.pairs, 3))]
+    jobs = [(bench_corner, (args.trials,)), (bench_synthetic, (args.pairs, 1, "raw")),
+            (bench_synthetic, (args.pairs, 3, "raw")), (bench_synthetic, (args.pairs, 1, "mapped"))]
     for fn, extra in jobs:
         print(f"== {fn.__name__} {extra}", flush=True)
         rows, title = fn(*extra[:1], settings, *extra[1:])

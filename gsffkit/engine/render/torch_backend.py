@@ -4,16 +4,21 @@ The reference implementation of :mod:`gsffkit.engine.render.api` and the fallbac
 works. Steps:
 
 1. :func:`~gsffkit.engine.render.projection.project` (u, v, conic, radius, culling).
-2. Bin Gaussian-tile pairs with tensor ops: a Gaussian goes to every tile its
-   [u - r, u + r] x [v - r, v + r] square overlaps. Pairs are sorted by (tile, depth, index).
-3. Composite tiles in chunks: a padded [tiles, tile_size^2 pixels, K Gaussians] block per chunk
-   (tiles sorted by pair count, so padding stays small), transmittance by cumprod. A Gaussian is
-   blended at a pixel iff it passes the 3-sigma cut-off and the alpha_min skip and the
-   transmittance after it stays >= t_min; skipped Gaussians multiply T by 1, and because T only
-   decreases, "after the first termination nothing blends" is the same mask.
+2. Bin Gaussian-tile pairs with tensor ops, in this backend's own ``COMPOSITE_TILE`` (4 px)
+   tiles: a Gaussian goes to every tile of its [u - r, u + r] x [v - r, v + r] square whose
+   nearest pixel centre lies within r. Pairs are sorted by (tile, depth, index).
+3. Composite tiles in chunks: a padded [tiles, tile^2 pixels, K Gaussians] block per chunk
+   (tiles sorted by pair count, so padding stays small). The exponent log(opacity) - m/2 is
+   one batched matmul; transmittance is a cumprod. A Gaussian is blended at a pixel iff it
+   passes the 3-sigma cut-off and the alpha_min skip and the transmittance after it stays
+   >= t_min; skipped Gaussians multiply T by 1, and because T only decreases, "after the first
+   termination nothing blends" is the same mask.
 
-Memory is bounded by ``CHUNK_ELEMENTS`` padded pair slots per chunk (autograd keeps roughly ten
-such tensors per chunk alive for the backward).
+The result does not depend on the tile size (tested). Memory: ``CHUNK_ELEMENTS`` padded slots
+are worked on at once; autograd keeps a few tensors per padded slot of every chunk for the
+backward unless the render exceeds ``RECOMPUTE_ABOVE`` slots, when chunks are checkpointed.
+``stats``: backend, pairs (Gaussian-pixel pairs evaluated: real slots x in-image pixels),
+tile_pairs (Gaussian-tile pairs after binning), seconds_forward.
 """
 
 from __future__ import annotations
@@ -31,9 +36,8 @@ COMPOSITE_TILE: int | None = 4
 result does not depend on it; None: use settings.tile_size). Our measurement, 320x240 with 30k
 SLAM-sized Gaussians on one CPU thread (benchmarks/render_torch.py): 4 px takes 0.65x the CPU
 time of 16 px and beats 2 and 8 px (a 16x16 tile makes every pair evaluate 256 pixels; at
-2 px the pair sort dominates). Small tiles also keep
-the tile-centred expansion of the exponent accurate: float32 rounding ~1e-6 at <= 8 px,
-~1e-5 at 16-32 px."""
+2 px the pair sort dominates). Small tiles also keep the tile-centred expansion of the
+exponent accurate: float32 rounding ~1e-6 at <= 8 px, ~1e-5 at 16-32 px."""
 
 RECOMPUTE_ABOVE = 1 << 26
 """Padded (tile, pixel, Gaussian) slots per render (64M) above which chunks are checkpointed
@@ -42,8 +46,8 @@ measurement, float32 on CPU: ~37 bytes of process memory per padded slot without
 100k Gaussians: 35M slots, 1.3 GB), so 64M slots is ~2.4 GB."""
 
 CHUNK_ELEMENTS = 1 << 22
-"""Padded (tile, pixel, Gaussian) slots composited at once (4M; our measurement: 320x240 with
-30k Gaussians stays under ~1 GB of autograd state in float32)."""
+"""Padded (tile, pixel, Gaussian) slots composited at once (4M: ~16 MB per float32 temporary;
+big enough that per-op overhead is negligible at 320x240, our choice)."""
 
 
 def available(device: torch.device) -> tuple[bool, str]:
@@ -84,10 +88,9 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
         span_x = tx1 - tx0 + 1
         per_g = span_x * (ty1 - ty0 + 1)
         total = int(per_g.sum().item()) if idx.numel() else 0
-        pair_g = torch.repeat_interleave(idx, per_g)
-        first = torch.cumsum(per_g, 0) - per_g
-        local = torch.arange(total, device=device) - torch.repeat_interleave(first, per_g)
         owner = torch.repeat_interleave(torch.arange(idx.numel(), device=device), per_g)
+        first = torch.cumsum(per_g, 0) - per_g
+        local = torch.arange(total, device=device) - first[owner]  # index inside the square
         sx = span_x[owner]
         pair_tx = tx0[owner] + local % sx
         pair_ty = ty0[owner] + local // sx
@@ -99,7 +102,7 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
         gap_y = torch.clamp(torch.maximum(pair_ty * ts + 0.5 - uv_k[owner, 1],
                                           uv_k[owner, 1] - (pair_ty * ts + ts - 0.5)), min=0.0)
         near = gap_x * gap_x + gap_y * gap_y <= r_k[owner] * r_k[owner]
-        pair_g = pair_g[near]
+        pair_g = idx[owner[near]]
         pair_tile = (pair_ty * n_tx + pair_tx)[near]
         # Depth order with ties by index: a stable sort of z gives every Gaussian a rank.
         order = torch.sort(proj.z.detach(), stable=True).indices
@@ -299,7 +302,8 @@ class _MaskedAlpha(torch.autograd.Function):
         a = torch.exp(e)
         a.clamp_(max=alpha_max)
         a.mul_(mask)
-        ctx.save_for_backward(a * (a < alpha_max))
+        if ctx.needs_input_grad[0]:
+            ctx.save_for_backward(a * (a < alpha_max))
         return a
 
     @staticmethod
