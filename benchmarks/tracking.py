@@ -5,7 +5,7 @@ Two workloads:
 * ``corner``: the hand-built room-corner Gaussian scene of tests/engine/test_tracking.py at
   80x60 (~8k Gaussians); the observation is the render at the true pose (exact model), the
   start pose is perturbed by 2 cm and 1 deg in random directions (seeded).
-* ``synthetic``: gsffkit's synthetic room at 80x60. For frame pairs (k, k+gap), gap 1 (the
+* ``synthetic``: gsffkit's synthetic room at 80x60 (and the mapped case at 160x120). For frame pairs (k, k+gap), gap 1 (the
   SLAM case, ~1.5 cm) and 3, frame k+gap is tracked from frame k's pose against a map of frame
   k: "raw" = frame k back-projected (one Gaussian per pixel) with its depth fitted to frame k
   (2 passes), "mapped" = gsffkit.engine.mapping's growth (rho 1/4) + 150 iterations.
@@ -86,10 +86,11 @@ def _mapped(frame, settings: RenderSettings):
     return gmap
 
 
-def bench_synthetic(pairs: int, settings: RenderSettings, gap: int, build: str) -> tuple[list[str], str]:
+def bench_synthetic(pairs: int, settings: RenderSettings, gap: int, build: str,
+                    size: tuple[int, int] = (80, 60)) -> tuple[list[str], str]:
     from gsffkit.io.synthetic import open_synthetic
 
-    src = open_synthetic("room", width=80, height=60, num_frames=pairs * 5 + gap + 1)
+    src = open_synthetic("room", width=size[0], height=size[1], num_frames=pairs * 5 + gap + 1)
     ks = [i * 5 for i in range(pairs)]
     maps = {}
     motion = []
@@ -114,7 +115,7 @@ def bench_synthetic(pairs: int, settings: RenderSettings, gap: int, build: str) 
     mr = statistics.median(m[1] for m in motion)
     what = ("frame k back-projected (1 Gaussian/pixel) + depth fit" if build == "raw" else
             "frame k grown at rho 1/4 + 150 mapping iterations (gsffkit.engine.mapping)")
-    return rows, (f"synthetic room 80x60, frame k -> k+{gap} for k in {ks} from frame k's pose (median motion "
+    return rows, (f"synthetic room {size[0]}x{size[1]}, frame k -> k+{gap} for k in {ks} from frame k's pose (median motion "
                   f"{mt:.1f} mm, {mr:.2f} deg = the error without tracking); map = {what}")
 
 
@@ -134,7 +135,8 @@ def main() -> None:
     t0 = time.perf_counter()
     sections = []
     jobs = [(bench_corner, (args.trials,)), (bench_synthetic, (args.pairs, 1, "raw")),
-            (bench_synthetic, (args.pairs, 3, "raw")), (bench_synthetic, (args.pairs, 1, "mapped"))]
+            (bench_synthetic, (args.pairs, 3, "raw")), (bench_synthetic, (args.pairs, 1, "mapped")),
+            (bench_synthetic, (2, 1, "mapped", (160, 120)))]
     for fn, extra in jobs:
         print(f"== {fn.__name__} {extra}", flush=True)
         rows, title = fn(*extra[:1], settings, *extra[1:])

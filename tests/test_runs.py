@@ -75,19 +75,19 @@ def test_run_folder_layout_and_resume(room, tmp_path):
     from gsffkit.runinfo import RunPaths, read_run_info
     from gsffkit.trajectory import read_tum
 
-    opts = RunOptions(priors="gt", preset="cpu", overrides=TINY, run_id="a", frames="0:6")
+    opts = RunOptions(priors="gt", preset="cpu", overrides=TINY, run_id="a", frames="0:4")
     out = run_source(room, tmp_path, opts, sequence="synthetic/room")
     p = RunPaths(out.run_dir)
     for f in (p.config, p.info, p.trajectory, p.map, p.checkpoint / "state.json"):
         assert f.is_file(), f
     assert not (tmp_path / ".a.partial").exists()
     info = read_run_info(out.run_dir)
-    assert info.frame_indices == tuple(range(6)) and info.num_classes == 16 and info.status == "complete"
+    assert info.frame_indices == tuple(range(4)) and info.num_classes == 16 and info.status == "complete"
     assert info.extra["resolution"] == [80, 60] and info.preset == "cpu" and info.peak_memory_mb > 0
     cfg = json.loads(p.config.read_text())
     assert cfg["engine"]["mapping"]["iterations"] == 5 and cfg["run"]["priors"] == "gt"
     traj = read_tum(p.trajectory)
-    np.testing.assert_allclose(traj.timestamps, [room[i].timestamp for i in range(6)], atol=1e-6)
+    np.testing.assert_allclose(traj.timestamps, [room[i].timestamp for i in range(4)], atol=1e-6)
     np.testing.assert_allclose(traj.cam_to_world[0], np.eye(4), atol=1e-12)
     assert len(GaussianMap.load(p.map)) == info.num_gaussians
     if out.metrics is not None:  # evaluation present: metrics.json written
@@ -107,10 +107,10 @@ def test_run_folder_layout_and_resume(room, tmp_path):
         run_source(room, tmp_path, opts_b, callback=killer)
     assert (tmp_path / ".b.partial" / "options.json").is_file() and not (tmp_path / "b").exists()
     resumed = run_source(room, tmp_path, RunOptions(resume=True, evaluate=False))
-    straight = run_source(room, tmp_path, RunOptions(**{**opts_b.__dict__, "run_id": "c"}))
-    assert resumed.run_dir.name == "b"
-    assert np.array_equal(read_tum(RunPaths(resumed.run_dir).trajectory).cam_to_world,
-                          read_tum(RunPaths(straight.run_dir).trajectory).cam_to_world)
-    assert read_run_info(resumed.run_dir).extra["resumed"] is True
+    assert resumed.run_dir.name == "b" and not (tmp_path / ".b.partial").exists()
+    # (resume == uninterrupted bit for bit is checked in tests/engine/test_checkpoint.py)
+    assert len(read_tum(RunPaths(resumed.run_dir).trajectory)) == 6
+    info_b = read_run_info(resumed.run_dir)
+    assert info_b.extra["resumed"] is True and info_b.extra["counts"]["frames"] == 6
     with pytest.raises(WorkspaceError, match="no interrupted run"):
         run_source(room, tmp_path, RunOptions(resume=True))

@@ -42,6 +42,15 @@ Two solvers share one objective family (paper eq. 6, :mod:`gsffkit.engine.losses
 
 ``final_loss`` is eq. 6 at the last rendered pose for both solvers, so they can be compared.
 All tensors follow the map's device and dtype; nothing random is drawn (deterministic on CPU).
+
+Measured trade-off (benchmarks/results/tracking.md, 2-core CPU, compiled cpu renderer): on a
+map that reproduces the observation exactly, gn recovers 2 cm / 1 deg to ~0.002 mm in 3-4
+renders (adam: ~0.7 mm / 0.04 deg after 100 renders, limited by its fixed step size). On maps
+built from one keyframe (back-projection or a few mapping iterations) the map itself is the
+limit: sorted compositing renders slanted surfaces ~1 % too near and blurs colour edges, and
+gn, whose geometric term trusts the rendered depth, is then less accurate than adam (e.g.
+160x120 synthetic room, one mapped keyframe, 13 mm motion: adam 3 mm, gn 10 mm). Choose adam
+where accuracy matters and renders are cheap (GPU, paper preset), gn where renders are the cost.
 """
 
 from __future__ import annotations
@@ -74,8 +83,9 @@ class TrackingConfig:
     """Tracking settings. Every default names its source."""
 
     solver: Solver = "gn"
-    """"gn" (ours, few renders; the cpu preset) or "adam" (paper/MonoGS). Default gn; the engine's
-    presets choose (paper preset: adam)."""
+    """"gn" (ours, 3-4 renders and no backward; the cpu preset) or "adam" (paper/MonoGS, up to
+    ``iters`` renders with backward; more accurate on imperfect maps, see the module docstring).
+    Default gn; the engine's presets choose (paper preset: adam)."""
     iters: int = 100
     """adam: renders (= Adam steps) per frame at most (MonoGS tracking_itr_num 100)."""
     lr_rot: float = 0.003

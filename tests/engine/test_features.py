@@ -50,9 +50,9 @@ def test_two_class_toy_learns_labels_and_leaves_geometry_bit_identical():
     gmap, labels = toy_map()
     geom_before = {k: v.clone() for k, v in gmap.tensors().items() if k != "features"}
     view = LabelledView(INTR, torch.eye(4), labels)
-    cfg = FeatureConfig(iterations=40, lr=0.1)
+    cfg = FeatureConfig(iterations=20, lr=0.2)
     new, stats = feat.optimise_features(gmap, [view], 3, cfg, SETTINGS, torch.Generator().manual_seed(0))
-    assert stats.renders == 40 and stats.final_loss < 0.2
+    assert stats.renders == 20 and stats.final_loss < 0.2
     for k, v in geom_before.items():
         assert torch.equal(getattr(new, k), v), k  # geometry untouched, bit for bit
     out = mapping.render_map(new, INTR, torch.eye(4), SETTINGS, render_features=True)

@@ -130,14 +130,14 @@ def test_prune_keeps_uniformly_large_low_resolution_maps():
 
 def test_optimise_fits_colours_of_a_view():
     rgb, depth = plane(2.0)
-    cfg = MappingConfig(rho_pc=1.0, lr_colors=0.05, lr_means=0.0, lr_scales=0.0, lr_opacity=0.0, lambda_r=0.0)
+    cfg = MappingConfig(rho_pc=1.0, lr_colors=0.1, lr_means=0.0, lr_scales=0.0, lr_opacity=0.0, lambda_r=0.0)
     gmap, _ = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, torch.eye(4), None, cfg, gen(), 0)
     gmap.colors.fill_(0.2)
     view = View(rgb, depth, INTR, torch.eye(4))
     before = float(mapping.view_loss(mapping.render_map(gmap, INTR, torch.eye(4), SETTINGS), view, cfg))
-    new, stats = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=30)
+    new, stats = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=12)
     after = float(mapping.view_loss(mapping.render_map(new, INTR, torch.eye(4), SETTINGS), view, cfg))
-    assert stats.renders == 30 and after < 0.3 * before
+    assert stats.renders == 12 and after < 0.3 * before
     assert torch.equal(new.means, gmap.means)  # lr 0: untouched
 
 

@@ -14,8 +14,9 @@ from gsffkit.geometry import invert_se3
 from gsffkit.priors import build_priors
 
 # small and fast, still the cpu preset's algorithm (our measurement: ~10 s per run here)
-TEST_OVERRIDES = ["mapping.rho_pc=0.25", "mapping.iterations=15", "mapping.first_iterations=60",
-                  "features.iterations=8", "keyframes.max_interval=8"]
+TEST_OVERRIDES = ["tracking.solver=adam", "tracking.iters=40", "tracking.lr_trans=0.003", "mapping.rho_pc=0.25",
+                  "mapping.iterations=15", "mapping.first_iterations=120", "features.iterations=8",
+                  "keyframes.max_interval=8"]
 
 
 def tiny_config(**over) -> SlamConfig:

@@ -26,7 +26,7 @@ import torch
 
 from gsffkit.engine.lie import se3_exp
 from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
-from gsffkit.errors import RenderError
+from gsffkit.errors import RenderError, where
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ def backend_available(name: str, device: torch.device | str) -> tuple[bool, str]
     """(ok, reason) for backend ``name`` on ``device``; never raises for a broken backend."""
     if name not in BACKENDS:
         raise RenderError(f"unknown render backend {name!r}; choose one of "
-                          f"auto, {', '.join(BACKENDS)}{_w('settings.backend')}")
+                          f"auto, {', '.join(BACKENDS)}{where(param='settings.backend')}")
     device = torch.device(device)
     key = (name, device.type)
     if key not in _AVAILABILITY:
@@ -82,7 +82,7 @@ def select_backend(settings: RenderSettings, device: torch.device) -> str:
         ok, reason = backend_available(wanted, device)
         if not ok:
             raise RenderError(f"render backend {wanted!r} is not available on "
-                              f"{device.type}: {reason}{_w('settings.backend')}")
+                              f"{device.type}: {reason}{where(param='settings.backend')}")
         return wanted
     preferred = "gsplat" if device.type == "cuda" else "cpu"
     ok, reason = backend_available(preferred, device)
@@ -96,20 +96,17 @@ def select_backend(settings: RenderSettings, device: torch.device) -> str:
     return "torch"
 
 
-def _w(param: str) -> str:
-    return f" (param={param})"
-
-
 def _check_tensor(value, param: str, device: torch.device | None = None,
                   dtype: torch.dtype | None = None) -> torch.Tensor:
+    at = where(param=param)
     if not isinstance(value, torch.Tensor):
-        raise RenderError(f"{param} must be a torch.Tensor, got {type(value).__name__}{_w(param)}")
+        raise RenderError(f"{param} must be a torch.Tensor, got {type(value).__name__}{at}")
     if not value.is_floating_point():
-        raise RenderError(f"{param} must be a floating-point tensor, got {value.dtype}{_w(param)}")
+        raise RenderError(f"{param} must be a floating-point tensor, got {value.dtype}{at}")
     if device is not None and value.device != device:
-        raise RenderError(f"{param} is on {value.device}, expected {device} like means{_w(param)}")
+        raise RenderError(f"{param} is on {value.device}, expected {device} like means{at}")
     if dtype is not None and value.dtype != dtype:
-        raise RenderError(f"{param} has dtype {value.dtype}, expected {dtype} like means{_w(param)}")
+        raise RenderError(f"{param} has dtype {value.dtype}, expected {dtype} like means{at}")
     return value
 
 
@@ -119,52 +116,52 @@ def _per_gaussian_scalar(value, n: int, param: str, device, dtype) -> torch.Tens
         value = value[:, 0]
     if value.dim() != 1 or value.shape[0] != n:
         raise RenderError(f"{param} must have shape [N] or [N, 1] with N={n}, got "
-                          f"{list(value.shape)}{_w(param)}")
+                          f"{list(value.shape)}{where(param=param)}")
     return value
 
 
 def _check_settings(settings: RenderSettings) -> None:
     if not isinstance(settings, RenderSettings):
         raise RenderError(f"settings must be a RenderSettings, got {type(settings).__name__}"
-                          f"{_w('settings')}")
+                          f"{where(param='settings')}")
     if settings.backend != "auto" and settings.backend not in BACKENDS:
         raise RenderError(f"unknown render backend {settings.backend!r}; choose one of "
-                          f"auto, {', '.join(BACKENDS)}{_w('settings.backend')}")
+                          f"auto, {', '.join(BACKENDS)}{where(param='settings.backend')}")
     if (isinstance(settings.tile_size, bool) or not isinstance(settings.tile_size, numbers.Integral)
             or settings.tile_size < 1):
         raise RenderError(f"tile_size must be a positive int, got {settings.tile_size!r}"
-                          f"{_w('settings.tile_size')}")
+                          f"{where(param='settings.tile_size')}")
     if not (0.0 < settings.near < settings.far):
         raise RenderError(f"need 0 < near < far, got near={settings.near}, far={settings.far}"
-                          f"{_w('settings.near')}")
+                          f"{where(param='settings.near')}")
     if not (0.0 < settings.alpha_max <= 1.0) or not (0.0 <= settings.alpha_min < settings.alpha_max):
         raise RenderError(f"need 0 <= alpha_min < alpha_max <= 1, got {settings.alpha_min}, "
-                          f"{settings.alpha_max}{_w('settings.alpha_max')}")
+                          f"{settings.alpha_max}{where(param='settings.alpha_max')}")
     if len(settings.background) != 3:
         raise RenderError(f"background must have 3 values, got {settings.background!r}"
-                          f"{_w('settings.background')}")
+                          f"{where(param='settings.background')}")
 
 
 def _check_camera(camera: Camera, device, dtype) -> torch.Tensor:
     if not isinstance(camera, Camera):
-        raise RenderError(f"camera must be a Camera, got {type(camera).__name__}{_w('camera')}")
+        raise RenderError(f"camera must be a Camera, got {type(camera).__name__}{where(param='camera')}")
     for name in ("width", "height"):
         value = getattr(camera, name)
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
             raise RenderError(f"camera.{name} must be a positive int, got {value!r}"
-                              f"{_w('camera.' + name)}")
+                              f"{where(param='camera.' + name)}")
     for name in ("fx", "fy", "cx", "cy"):
         value = getattr(camera, name)
         if (isinstance(value, bool) or not isinstance(value, numbers.Real)
                 or not math.isfinite(value)):
             raise RenderError(f"camera.{name} must be a finite number, got {value!r}"
-                              f"{_w('camera.' + name)}")
+                              f"{where(param='camera.' + name)}")
         if name in ("fx", "fy") and value <= 0:
-            raise RenderError(f"camera.{name} must be > 0, got {value!r}{_w('camera.' + name)}")
+            raise RenderError(f"camera.{name} must be > 0, got {value!r}{where(param='camera.' + name)}")
     w2c = _check_tensor(camera.world_to_cam, "camera.world_to_cam", device)
     if tuple(w2c.shape) != (4, 4):
         raise RenderError(f"camera.world_to_cam must have shape [4, 4], got {list(w2c.shape)}"
-                          f"{_w('camera.world_to_cam')}")
+                          f"{where(param='camera.world_to_cam')}")
     return w2c.to(dtype)
 
 
@@ -180,21 +177,21 @@ def dispatch(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torc
     _check_settings(settings)
     means = _check_tensor(means, "means")
     if means.dim() != 2 or means.shape[1] != 3:
-        raise RenderError(f"means must have shape [N, 3], got {list(means.shape)}{_w('means')}")
+        raise RenderError(f"means must have shape [N, 3], got {list(means.shape)}{where(param='means')}")
     device, dtype, n = means.device, means.dtype, means.shape[0]
     log_scales = _per_gaussian_scalar(log_scales, n, "log_scales", device, dtype)
     opacity_logits = _per_gaussian_scalar(opacity_logits, n, "opacity_logits", device, dtype)
     colors = _check_tensor(colors, "colors", device, dtype)
     if tuple(colors.shape) != (n, 3):
         raise RenderError(f"colors must have shape [N, 3] with N={n}, got {list(colors.shape)}"
-                          f"{_w('colors')}")
+                          f"{where(param='colors')}")
     if render_features:
         if features is None:
-            raise RenderError("render_features=True needs features [N, F]" + _w("features"))
+            raise RenderError("render_features=True needs features [N, F]" + where(param="features"))
         features = _check_tensor(features, "features", device, dtype)
         if features.dim() != 2 or features.shape[0] != n or features.shape[1] < 1:
             raise RenderError(f"features must have shape [N, F] with N={n}, F >= 1, got "
-                              f"{list(features.shape)}{_w('features')}")
+                              f"{list(features.shape)}{where(param='features')}")
     else:
         features = None
     w2c = _check_camera(camera, device, dtype)
@@ -202,9 +199,13 @@ def dispatch(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torc
         pose_delta = _check_tensor(pose_delta, "pose_delta", device)
         if tuple(pose_delta.shape) != (6,):
             raise RenderError(f"pose_delta must have shape [6] (rho, theta), got "
-                              f"{list(pose_delta.shape)}{_w('pose_delta')}")
+                              f"{list(pose_delta.shape)}{where(param='pose_delta')}")
         w2c = se3_exp(pose_delta.to(dtype)) @ w2c
-    camera_eff = dataclasses.replace(camera, world_to_cam=w2c)
+    # Plain Python numbers for the backends (a camera built from NumPy values is accepted).
+    camera_eff = dataclasses.replace(
+        camera, fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx),
+        cy=float(camera.cy), width=int(camera.width), height=int(camera.height),
+        world_to_cam=w2c)
 
     name = select_backend(settings, device)
     out = _module(name).render(means, log_scales, opacity_logits, colors, camera_eff, features,
