@@ -44,10 +44,17 @@ def run(ctx, sequence, priors, preset, overrides, frames, resolution, downscale,
 
 
 def _metric_lines(metrics) -> list[str]:
+    """One short line of headline metrics (each with its protocol in metrics.json)."""
     if metrics is None:
         return []
-    summary = getattr(metrics, "summary", None)
-    if callable(summary):
-        text = summary()
-        return [text] if isinstance(text, str) else list(text)
-    return [str(metrics)]
+    parts = []
+    ate = getattr(metrics, "ate_rmse_cm", None)
+    if ate is not None:
+        parts.append(f"ATE RMSE {ate:.2f} cm (SE(3) Umeyama, all frames)")
+    render = getattr(metrics, "render", None)
+    if render is not None:
+        parts.append(f"PSNR {render.psnr_db:.2f} dB, depth L1 {render.depth_l1_cm:.2f} cm (every 5th frame)")
+    sem = getattr(metrics, "semantic", None)
+    if sem is not None:
+        parts.append(f"mIoU {100 * sem.miou:.1f}%, acc {100 * sem.pixel_accuracy:.1f}%")
+    return ["metrics: " + "; ".join(parts)] if parts else []

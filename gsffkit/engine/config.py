@@ -47,6 +47,9 @@ class SlamConfig:
     """Seed of the run's torch.Generator (every random draw of the engine)."""
     feature_dim: int = 128
     """N, the per-Gaussian feature size (paper 128); labels decode from the first num_classes."""
+    tracking_downscale: int = 1
+    """Track (and test keyframe visibility) on images downscaled by this integer factor;
+    mapping stays at full resolution (ours: the cpu preset's main saving, 1 = off)."""
     reuse_tracking_render: bool = True
     """Use tracking's last render (at the converged pose) for the keyframe rule and growth
     instead of rendering again (ours; saves one render per frame)."""
@@ -71,7 +74,7 @@ def preset(name: str) -> SlamConfig:
                                    mapping=dataclasses.replace(base.mapping, rho_pc=1.0 / 64.0))
     if name == "cpu":
         return SlamConfig(
-            tracking=dataclasses.replace(TrackingConfig(), solver="gn"),
+            tracking=dataclasses.replace(TrackingConfig(), solver="adam", iters=40, lr_trans=0.003),
             keyframes=KeyframeConfig(overlap_tau=0.9, window_size=8, replay=2, max_interval=20),
             mapping=MappingConfig(rho_pc=1.0 / 16.0, iterations=30, first_iterations=100, views_per_iteration=2,
                                   lr_means=0.002, lr_scales=0.005),

@@ -19,6 +19,7 @@ takes :class:`gsffkit.structures.Observation` and a :class:`gsffkit.structures.P
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import resource
@@ -169,15 +170,16 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         obs = observations[pos]
         rgb, depth = _images(obs, device)
         t0 = time.perf_counter()
+        trgb, tdepth, tintr = downscale_images(rgb, depth, obs.intrinsics, cfg.tracking_downscale)
         iters = 0
-        rendered = None
+        rendered = None  # a render at the tracked pose, at the tracking resolution
         if pos == 0:
             w2c = torch.eye(4, dtype=torch.float64)
         else:
             prev = torch.stack(state.world_to_cams)
             init = tracking.initial_pose(prev, cfg.tracking)
             try:
-                res = tracking.track(rgb, depth, obs.intrinsics, state.gmap, init.to(device), cfg.tracking,
+                res = tracking.track(trgb, tdepth, tintr, state.gmap, init.to(device), cfg.tracking,
                                      cfg.render, frame=int(obs.index))
                 w2c = res.world_to_cam.detach().to("cpu", torch.float64)
                 iters = int(res.iterations)
@@ -197,7 +199,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         w2c_dev = w2c.to(device, state.gmap.means.dtype)
         if rendered is None and len(state.gmap):
             with torch.no_grad():
-                rendered = mapping.render_map(state.gmap, obs.intrinsics, w2c_dev, cfg.render)
+                rendered = mapping.render_map(state.gmap, tintr, w2c_dev, cfg.render)
             _count(state, "renders")
         visible = rendered.visible if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
         last = state.keyframes.last
@@ -208,7 +210,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         t0 = _add_time(state, "keyframes", t0)
 
         if decision.is_keyframe:
-            _keyframe(state, pos, obs, rgb, depth, w2c, w2c_dev, rendered, decision, priors, num_classes,
+            _keyframe(state, pos, obs, rgb, depth, tintr, w2c, w2c_dev, rendered, decision, priors, num_classes,
                       observations, cfg, callback, device)
             state.frames_since_keyframe = 0
         else:
@@ -248,6 +250,22 @@ def _check_priors(priors: PriorSource | None, cfg: SlamConfig) -> int:
     return int(priors.num_classes) if priors.kind == "labels" else 0
 
 
+def downscale_images(rgb: torch.Tensor, depth: torch.Tensor, intr, factor: int):
+    """Images for tracking at 1/factor resolution: rgb 2x2..kxk block means, depth the mean of
+    a block whose pixels are all valid (0 otherwise, so depth edges do not blend), intrinsics
+    via Intrinsics.resized (consistent with the pixel-centre convention)."""
+    if factor <= 1:
+        return rgb, depth, intr
+    H, W = depth.shape
+    h, w = H // factor, W // factor
+    r = rgb[: h * factor, : w * factor].reshape(h, factor, w, factor, 3).mean(dim=(1, 3))
+    d = depth[: h * factor, : w * factor].reshape(h, factor, w, factor)
+    ok = (d > 0).all(dim=3).all(dim=1)
+    d = torch.where(ok, d.mean(dim=(1, 3)), torch.zeros_like(ok, dtype=depth.dtype))
+    cropped = dataclasses.replace(intr, width=w * factor, height=h * factor)  # drop the remainder rows/cols
+    return r, d, cropped.resized(w, h)
+
+
 def _images(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     rgb = torch.as_tensor(np.ascontiguousarray(obs.rgb), dtype=torch.float32, device=device)
     depth = torch.as_tensor(np.ascontiguousarray(obs.depth), dtype=torch.float32, device=device)
@@ -280,9 +298,14 @@ def keyframe_view(state: SlamState, position: int, observations: Sequence[Observ
     return v
 
 
-def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, w2c, w2c_dev, rendered, decision,
+def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, tintr, w2c, w2c_dev, rendered, decision,
               priors, num_classes: int, observations, cfg: SlamConfig, callback, device) -> None:
     t0 = time.perf_counter()
+    full = rendered if cfg.tracking_downscale == 1 else None  # growth needs the full resolution
+    if full is None and len(state.gmap):
+        with torch.no_grad():
+            full = mapping.render_map(state.gmap, obs.intrinsics, w2c_dev, cfg.render)
+        _count(state, "renders")
     first = len(state.keyframes) == 0
     kid = len(state.keyframes)
     if first:
@@ -290,14 +313,14 @@ def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, w2c, w2c
         max_depth = float(valid.max()) if valid.numel() else 0.0
         state.scene_radius = max_depth / cfg.mapping.scene_radius_depth_ratio
     rho = cfg.mapping.first_rho_pc if (first and cfg.mapping.first_rho_pc is not None) else cfg.mapping.rho_pc
-    state.gmap, added = mapping.grow(state.gmap, rgb, depth, obs.intrinsics, w2c_dev, rendered, cfg.mapping,
+    state.gmap, added = mapping.grow(state.gmap, rgb, depth, obs.intrinsics, w2c_dev, full, cfg.mapping,
                                      state.generator, kid, rho)
     _count(state, "added", added)
     t0 = _add_time(state, "growth", t0)
 
-    n = len(state.gmap)
-    state.keyframes.add(Keyframe(pos, int(obs.index), w2c, torch.zeros(n, dtype=torch.bool, device=device)),
-                        cfg.keyframes)
+    # window cutoff with the visibility seen before growth (refreshed after mapping below)
+    seen = rendered.visible.clone() if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
+    state.keyframes.add(Keyframe(pos, int(obs.index), w2c, seen), cfg.keyframes)
     if callback is not None:
         callback(KeyframeAdded(pos, int(obs.index), kid, decision.reason, decision.iou, added))
 
@@ -317,7 +340,7 @@ def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, w2c, w2c
     # refresh the new keyframe's visibility now that its own Gaussians exist (MonoGS updates
     # keyframe visibility during mapping)
     with torch.no_grad():
-        out = mapping.render_map(state.gmap, obs.intrinsics, w2c_dev, cfg.render)
+        out = mapping.render_map(state.gmap, tintr, w2c_dev, cfg.render)  # same resolution as frames
     state.keyframes.keyframes[kid].visible = out.visible.clone()
     _count(state, "renders")
     t0 = _add_time(state, "mapping", t0)

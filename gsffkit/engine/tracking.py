@@ -16,8 +16,10 @@ Two solvers share one objective family (paper eq. 6, :mod:`gsffkit.engine.losses
     1. Render at the current estimate ``T_k``: rgb, depth, alpha. Model depth is the rendered
        (un-normalised, MonoGS) depth where ``alpha > alpha_mask`` -- the quantity that mapping
        fits to the sensor depth, so the model's prediction of the observation -- giving a
-       vertex map ``V`` in camera-k coordinates, normals
-       ``n`` (cross product of central differences) and the grey image's Scharr gradients.
+       vertex map ``V`` in camera-k coordinates, normals ``n`` (cross product of central
+       differences) and the grey image's Scharr gradients. Model pixels within
+       ``gn_edge_dilate`` of a depth jump larger than ``gn_depth_edge`` x depth are dropped:
+       splats blend foreground and background there.
     2. Estimate ``M``, the rigid motion from the observed camera to camera k (identity at
        start), by minimising over the observed pixels x with valid depth, with the observed
        points ``X = backproject(D_obs(x))`` and ``p = M X``, ``u = pi(p)``:
@@ -38,7 +40,8 @@ Two solvers share one objective family (paper eq. 6, :mod:`gsffkit.engine.losses
        is below ``converge_eps`` (MonoGS's threshold, on the same 6-vector) or ``gn_renders``
        renders were done. Because the last render is taken at (nearly) the solution, the
        model images there match the observation and the bias of the fixed-render
-       linearisation vanishes; 2-3 renders suffice for motions of a few cm.
+       linearisation vanishes; each render cuts the error ~10x on a consistent map, so 3-4
+       renders suffice for motions of a few cm.
 
 ``final_loss`` is eq. 6 at the last rendered pose for both solvers, so they can be compared.
 All tensors follow the map's device and dtype; nothing random is drawn (deterministic on CPU).
@@ -49,7 +52,7 @@ renders (adam: ~0.7 mm / 0.04 deg after 100 renders, limited by its fixed step s
 built from one keyframe (back-projection or a few mapping iterations) the map itself is the
 limit: sorted compositing renders slanted surfaces ~1 % too near and blurs colour edges, and
 gn, whose geometric term trusts the rendered depth, is then less accurate than adam (e.g.
-160x120 synthetic room, one mapped keyframe, 13 mm motion: adam 3 mm, gn 10 mm). Choose adam
+160x120 synthetic room, one mapped keyframe, 14 mm motion: adam 5.8 mm, gn 10.6 mm). Choose adam
 where accuracy matters and renders are cheap (GPU, paper preset), gn where renders are the cost.
 """
 
@@ -141,6 +144,11 @@ class TrackingConfig:
     used (splats blend across depth edges; our measurement on the synthetic room). 0: off."""
     gn_edge_dilate: int = 1
     """gn: pixels by which the depth-edge band is widened (our measurement)."""
+    gn_blur: int = 0
+    """gn: passes of a [1, 2, 1] / 4 blur applied to both grey images before the photometric
+    term (2 passes ~ sigma 1 px), against the pixel-scale splat detail that bilinear resampling
+    of a fixed render does not predict. Default 0 (off): in our measurements 2 passes helped on
+    raw back-projected maps and hurt on mapped ones."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
 
@@ -394,6 +402,18 @@ def _normals(vert: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, tor
     return n * ok[..., None], ok
 
 
+def _blur(img: torch.Tensor, passes: int) -> torch.Tensor:
+    """``passes`` x separable binomial [1, 2, 1] / 4 blur of an [h, w] image (reflect border)."""
+    if passes <= 0:
+        return img
+    k = torch.tensor([0.25, 0.5, 0.25], dtype=img.dtype, device=img.device)
+    x = img[None, None]
+    for _ in range(passes):
+        x = F.conv2d(F.pad(x, (1, 1, 0, 0), mode="reflect"), k.view(1, 1, 1, 3))
+        x = F.conv2d(F.pad(x, (0, 0, 1, 1), mode="reflect"), k.view(1, 1, 3, 1))
+    return x[0, 0]
+
+
 def _smooth_depth(z: torch.Tensor, valid: torch.Tensor, rel_jump: float, dilate: int) -> torch.Tensor:
     """[h, w] bool: no 4-neighbour depth differs by more than ``rel_jump`` x depth, with the
     failing pixels dilated by ``dilate`` pixels. Splatting blends foreground and background
@@ -447,13 +467,15 @@ def _build_levels(obs_rgb, obs_depth, edge, out: RenderOutput, K: Intrinsics, cf
         smooth = m_valid & _smooth_depth(mz, m_valid, cfg.gn_depth_edge, cfg.gn_edge_dilate)
         vert = _backproject(mz, fx, fy, cx, cy)
         normal, geo_ok = _normals(vert, smooth)
-        g = m_stack[..., 1]
+        g = _blur(m_stack[..., 1], cfg.gn_blur)
+        obs_g = _blur(o_stack[..., 1], cfg.gn_blur)
         gx, gy = image_gradient(g, dark_eps=0.0)
-        # Photometric samples need the 3x3 neighbourhood valid (the gradient stencil).
+        # Photometric samples need the blur + gradient stencil inside valid model pixels.
         mv = smooth.to(g.dtype)[None, None]
-        nb_ok = F.max_pool2d(1.0 - mv, 3, stride=1, padding=1) < 0.5
+        r = 1 + 2 * max(0, cfg.gn_blur)
+        nb_ok = F.max_pool2d(1.0 - mv, 2 * r + 1, stride=1, padding=r) < 0.5
         levels.append(_Level(
-            fx=fx, fy=fy, cx=cx, cy=cy, obs_pts=pts, obs_grey=o_stack[..., 1][o_valid],
+            fx=fx, fy=fy, cx=cx, cy=cy, obs_pts=pts, obs_grey=obs_g[o_valid],
             obs_color_ok=(o_stack[..., 2] > 0.5)[o_valid], vert=vert, normal=normal, geo_ok=geo_ok,
             grey_grad=torch.stack([g, gx, gy])[None], color_ok=nb_ok.to(g.dtype)))
     return levels[::-1]  # coarse to fine

@@ -122,3 +122,19 @@ def test_mismatched_intrinsics_is_an_error(room):
     bad = dataclasses.replace(obs, intrinsics=obs.intrinsics.resized(40, 30))
     with pytest.raises(EngineError, match="intrinsics"):
         run_slam([bad], None, tiny_config())
+
+
+def test_tracking_downscale_images_hand_computed():
+    import torch
+
+    from gsffkit.engine.slam import downscale_images
+    from gsffkit.structures import Intrinsics
+
+    rgb = torch.arange(4 * 6 * 3, dtype=torch.float32).reshape(4, 6, 3)
+    depth = torch.full((4, 6), 2.0)
+    depth[0, 0] = 0.0  # one invalid pixel invalidates its block only
+    r, d, intr = downscale_images(rgb, depth, Intrinsics(10.0, 12.0, 3.0, 2.0, 6, 4), 2)
+    torch.testing.assert_close(r[0, 0], rgb[:2, :2].reshape(-1, 3).mean(0))
+    assert d.tolist() == [[0.0, 2.0, 2.0], [2.0, 2.0, 2.0]]
+    # pixel centres stay consistent: coarse (u + 0.5) / fx' == fine (2u + 1) / fx
+    assert (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height) == (5.0, 6.0, 1.5, 1.0, 3, 2)

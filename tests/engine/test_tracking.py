@@ -119,8 +119,9 @@ def test_constant_velocity_repeats_the_last_motion():
     assert torch.allclose(T2[:3, :3], _rz(20.0), atol=1e-12)
     assert torch.allclose(T2[:3, 3], torch.tensor(expected_t, dtype=torch.float64), atol=1e-12)
     assert T2.dtype == torch.float64
-    # only the last two poses matter
+    # only the last two poses matter; a stacked [K, 4, 4] history works too (the SLAM loop's)
     assert torch.allclose(initial_pose([T1, T0, T1]), T2, atol=1e-12)
+    assert torch.allclose(initial_pose(torch.stack([T0, T1])), T2, atol=1e-12)
 
 
 def test_previous_and_single_pose_init_return_the_last_pose():
