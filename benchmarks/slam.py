@@ -8,6 +8,10 @@
              ATE and tracking time per frame.
     python benchmarks/slam.py presets  [--frames 10]
         (3b) paper vs cpu presets on a short frame range (paper is very slow on CPU).
+    python benchmarks/slam.py redkitchen [--frames 300]
+        (2, engine side only) 7-Scenes redkitchen at 320x240 (--downscale 2), cpu preset,
+        priors none, ATE against its ground truth; the Open3D baselines in the same script
+        are benchmarks/redkitchen.py (eval engineer).
 
 Each prints one markdown table row per configuration (copy into the results file); a JSON
 line with everything measured goes to stderr.
@@ -27,15 +31,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def run_one(frames: int, preset: str, overrides: list[str], width: int, height: int, priors: str = "gt",
-            evaluate: bool = True) -> dict:
+            evaluate: bool = True, source=None, downscale: float | None = None) -> dict:
     from gsffkit.io.synthetic import open_synthetic
     from gsffkit.runs import RunOptions, run_source
 
-    src = open_synthetic("room", width=width, height=height, num_frames=frames)
+    src = source or open_synthetic("room", width=width, height=height, num_frames=frames)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         out = run_source(src, tmp, RunOptions(priors=priors, preset=preset, overrides=tuple(overrides),
-                                              run_id="bench", evaluate=evaluate), sequence="synthetic/room")
+                                              run_id="bench", evaluate=evaluate, downscale=downscale,
+                                              frames=f"0:{frames}"), sequence="bench")
         wall = time.perf_counter() - t0
     res, m = out.result, out.metrics
     row = {"preset": preset, "overrides": overrides, "frames": frames, "size": [width, height],
@@ -61,7 +66,9 @@ def fmt(v, spec: str = ".3f") -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("what", choices=["quality", "solvers", "presets"])
+    ap.add_argument("what", choices=["quality", "solvers", "presets", "redkitchen"])
+    ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes"
+                    / "redkitchen")
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
@@ -74,6 +81,11 @@ def main() -> None:
     elif a.what == "solvers":
         for solver in ("adam", "gn"):
             rows.append(run_one(a.frames or 30, "cpu", [f"tracking.solver={solver}", *a.overrides], a.width, a.height))
+    elif a.what == "redkitchen":
+        from gsffkit.io.sevenscenes import SevenScenesReader
+
+        rows.append(run_one(a.frames or 300, "cpu", a.overrides, 320, 240, priors="none",
+                            source=SevenScenesReader(a.data), downscale=2.0))
     else:
         for p in ("cpu", "paper"):
             rows.append(run_one(a.frames or 10, p, a.overrides, a.width, a.height))

@@ -114,3 +114,26 @@ def test_run_folder_layout_and_resume(room, tmp_path):
     assert info_b.extra["resumed"] is True and info_b.extra["counts"]["frames"] == 6
     with pytest.raises(WorkspaceError, match="no interrupted run"):
         run_source(room, tmp_path, RunOptions(resume=True))
+
+
+def test_prior_providers(room):
+    from gsffkit.errors import PriorError
+    from gsffkit.priors import build_priors
+
+    gt = build_priors("gt", room)
+    assert gt.kind == "labels" and gt.num_classes == 16
+    pf = gt.get(2)
+    assert pf.index == 2 and np.array_equal(pf.labels, room[2].labels)
+    none = build_priors("none", room)
+    assert none.kind == "none" and none.get(0) is None
+    with pytest.raises(PriorError, match="unknown prior provider"):
+        build_priors("clip", room)
+
+    class NoLabels:
+        info = room.info.__class__(**{**room.info.__dict__, "has_labels": False})
+
+        def __len__(self):
+            return 0
+
+    with pytest.raises(PriorError, match="no ground-truth labels"):
+        build_priors("gt", NoLabels())

@@ -7,9 +7,11 @@
   whole window + 2 replay keyframes, single-thread).
 - ``speedup``: the paper's speed-up variant: paper with tau 0.8 and rho_pc 1/64.
 - ``cpu``: what lets a 2-core machine finish in minutes (measured, see
-  benchmarks/results/slam.md): the Gauss-Newton tracker, few mapping iterations on 2 views
-  per iteration, N = 16, the feature pass on one view per iteration. Frame downscaling
-  (e.g. 320x240) is a run option (gsffkit.runs), not part of the engine config.
+  benchmarks/results/slam.md): the Gauss-Newton tracker, 50
+  mapping iterations on 2 views per iteration, rho_pc 1/4 (meant for 320x240 input, where it
+  gives the paper's 1/16-at-640x480 density), tau 0.9, N = 16, the feature pass on one view
+  per iteration. Frame downscaling (e.g. 320x240) is a run option (gsffkit.runs), not part
+  of the engine config.
 
 Every run writes the resolved config (``to_dict``) into its run folder.
 """
@@ -73,10 +75,13 @@ def preset(name: str) -> SlamConfig:
         return dataclasses.replace(base, keyframes=dataclasses.replace(base.keyframes, overlap_tau=0.8),
                                    mapping=dataclasses.replace(base.mapping, rho_pc=1.0 / 64.0))
     if name == "cpu":
+        # measured on the synthetic room 320x240 (benchmarks/results/slam.md): gn tracking,
+        # rho_pc 1/4 at 320x240 = the paper's 1/16 density at 640x480 (tracking_downscale=2 is
+        # 1.7x faster at 2x the ATE)
         return SlamConfig(
-            tracking=dataclasses.replace(TrackingConfig(), solver="adam", iters=40, lr_trans=0.003),
+            tracking=dataclasses.replace(TrackingConfig(), solver="gn"),
             keyframes=KeyframeConfig(overlap_tau=0.9, window_size=8, replay=2, max_interval=20),
-            mapping=MappingConfig(rho_pc=1.0 / 16.0, iterations=30, first_iterations=100, views_per_iteration=2,
+            mapping=MappingConfig(rho_pc=1.0 / 4.0, iterations=50, first_iterations=100, views_per_iteration=2,
                                   lr_means=0.002, lr_scales=0.005),
             features=FeatureConfig(iterations=20, lr=0.05, views_per_iteration=1),
             feature_dim=16,

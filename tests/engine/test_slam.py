@@ -14,9 +14,10 @@ from gsffkit.geometry import invert_se3
 from gsffkit.priors import build_priors
 
 # small and fast, still the cpu preset's algorithm (our measurement: ~10 s per run here)
-TEST_OVERRIDES = ["tracking.solver=adam", "tracking.iters=40", "tracking.lr_trans=0.003", "mapping.rho_pc=0.25",
-                  "mapping.iterations=15", "mapping.first_iterations=120", "features.iterations=8",
-                  "keyframes.max_interval=8"]
+# (adam at full resolution: at 80x60 the cpu preset's half-resolution gn tracking would run on 40x30)
+TEST_OVERRIDES = ["tracking.solver=adam", "tracking_downscale=1", "tracking.iters=40", "tracking.lr_trans=0.003",
+                  "mapping.rho_pc=0.25", "mapping.iterations=15", "mapping.first_iterations=120",
+                  "features.iterations=8", "keyframes.max_interval=8"]
 
 
 def tiny_config(**over) -> SlamConfig:

@@ -56,7 +56,7 @@ def test_ambiguous_format_lists_candidates(tmp_path):
 
 
 def test_no_format_says_what_was_looked_for(tmp_path):
-    with pytest.raises(DatasetError, match=r"no known dataset layout \(looked for tum: rgb.txt \+ depth.txt"):
+    with pytest.raises(DatasetError, match=r"no known dataset layout \(looked for .*tum: rgb.txt \+ depth.txt"):
         open_source(tmp_path)
     with pytest.raises(DatasetError, match=r"dataset path not found"):
         open_source(tmp_path / "missing")
