@@ -166,3 +166,37 @@ def check(spec: str | None = None, *, workspace: Workspace | None = None, progre
     ws = workspace or Workspace()
     ref = ws.resolve_sequence(spec)
     return ref, check_store(ref.path, progress=progress)
+
+
+def run(sequence: str | None = None, *, workspace: Workspace | None = None, progress: ProgressFn | None = None,
+        **options):
+    """``gsffkit run``: SLAM on a stored sequence (default: the last ingested) -> a run folder.
+
+    ``options`` are the fields of :class:`gsffkit.runs.RunOptions` (priors, preset, overrides,
+    frames, resolution, downscale, device, run_id, resume, overwrite, evaluate).
+    """
+    from gsffkit.runs import RunOptions, run_sequence
+
+    return run_sequence(workspace or Workspace(), sequence, RunOptions(**options), progress=progress)
+
+
+def evaluate(run: str | None = None, *, workspace: Workspace | None = None, **kwargs):
+    """``gsffkit eval``: metrics + report for a run (default: the last run)."""
+    from gsffkit.eval import evaluate_run
+    from gsffkit.io.store import SequenceStore
+
+    ws = workspace or Workspace()
+    ref = ws.resolve_run(run)
+    from gsffkit.runinfo import read_run_info
+
+    with SequenceStore(read_run_info(ref.path).store_path) as store:
+        return evaluate_run(ref.path, store, **kwargs)
+
+
+def export(fmt: str, run: str | None = None, *, workspace: Workspace | None = None, out=None,
+           overwrite: bool = False):
+    """``gsffkit export``: a run's map/trajectory as files (ply, ply-semantic, trajectory-tum, ...)."""
+    from gsffkit.export import export as export_run
+
+    ws = workspace or Workspace()
+    return export_run(ws.resolve_run(run).path, fmt, out, overwrite=overwrite)
