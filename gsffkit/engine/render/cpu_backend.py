@@ -5,7 +5,9 @@ in float32, parallel over 16x16 tiles with OpenMP and vectorised over 8-pixel ro
 They are compiled on first use with ``torch.utils.cpp_extension.load`` (ninja) into
 ``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/gsffkit/torch_extensions`` and cached there; torch's
 file baton in the build folder serialises concurrent builds across processes, a lock here
-within the process. ``-mavx2 -mfma`` are added only when ``/proc/cpuinfo`` lists them, and the
+within the process; a hash of every csrc file (headers included) is passed as a define, so any
+source change rebuilds. ``-mavx512f -mavx512vl -mavx512bw -mavx512dq`` (32 vector registers) or
+``-mavx2 -mfma`` (8 lanes) are added only when ``/proc/cpuinfo`` lists them, and the
 build folder name includes the instruction set, so machines sharing a home folder never load a
 library built for another CPU. If there is no compiler or the build fails, :func:`available`
 returns ``(False, reason)`` and the dispatch falls back to the torch backend with one warning.
@@ -20,6 +22,7 @@ pairs, i.e. pixels of each Gaussian's 3-sigma bounding rectangle inside each til
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import shutil
@@ -54,6 +57,10 @@ def _cpu_flags() -> set[str]:
 def _isa() -> tuple[str, list[str]]:
     """(tag, extra compiler flags) for the SIMD level this CPU supports."""
     flags = _cpu_flags()
+    if {"avx512f", "avx512vl", "avx512bw", "avx512dq", "avx2", "fma"} <= flags:
+        # 32 vector registers (the loops keep 8 lanes, see render_cpu.cpp).
+        return "avx512", ["-mavx512f", "-mavx512vl", "-mavx512bw", "-mavx512dq", "-mavx2",
+                          "-mfma"]
     if {"avx2", "fma"} <= flags:
         return "avx2", ["-mavx2", "-mfma"]
     return "base", []
@@ -68,6 +75,20 @@ def _build_dir(name: str) -> Path:
     return path
 
 
+def _source_hash() -> str:
+    """Hash of every file in csrc/ (headers included).
+
+    torch's JIT versioning hashes the listed sources and the flags but not included headers;
+    passing this as a define makes any csrc change (a header too) trigger a rebuild.
+    """
+    h = hashlib.sha256()
+    for path in sorted(_CSRC.iterdir()):
+        if path.is_file() and path.suffix in (".cpp", ".h"):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _build():
     """Compile (or load the cached build of) the extension; raises on any failure."""
     compiler = os.environ.get("CXX", "c++")
@@ -77,7 +98,8 @@ def _build():
 
     tag, isa_flags = _isa()
     name = f"gsffkit_render_cpu_{tag}"
-    cflags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi", *isa_flags]
+    cflags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi", *isa_flags,
+              f"-DGSFF_SRC_HASH={_source_hash()}"]
     return cpp_extension.load(
         name=name, sources=[str(_CSRC / s) for s in _SOURCES], extra_cflags=cflags,
         extra_ldflags=["-fopenmp"], extra_include_paths=[str(_CSRC)],

@@ -3,9 +3,16 @@
 // Layout: each 16x16 tile is composited Gaussian-major: for every Gaussian of the tile's
 // depth-sorted list, the rows of its pixel rectangle are processed in 8-lane halves whose
 // per-pixel state (T, colour, depth, last index) lives in tile-local arrays, so the lane loop
-// is branch-free and vectorises. The file must be compiled with -ffp-contract=off: the
-// forward, the feature pass and the backward recompute alpha with the same inline function
-// and their skip decisions must agree bit for bit.
+// is branch-free and vectorises. Whether a rectangle needs one or both halves of a row is
+// decided once per (Gaussian, tile) entry, and the row-independent column terms (dx, a dx^2,
+// the column mask) are computed once per entry too. Lane selects are bit operations (sel()),
+// not vector ternaries, which GCC lowers through scalar mask code when AVX-512 is enabled.
+//
+// The file must be compiled with -ffp-contract=off: the forward, the feature pass and the
+// backward recompute alpha with the same inline function and their skip decisions must agree
+// bit for bit. Fused multiply-adds appear only where written out (vfma(): the exp polynomial,
+// which is the same inline code in every pass, and the backward's accumulations, which no
+// skip decision reads).
 #include "render_cpu.h"
 
 #include <algorithm>
@@ -14,6 +21,10 @@
 #include <cstring>
 #include <limits>
 
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
+
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -21,50 +32,80 @@
 namespace gsffcpu {
 namespace {
 
+// 8 lanes: one AVX2 register (two SSE registers on CPUs without AVX2; GCC/Clang vector
+// extensions lower them to whatever the target has). With AVX-512 the build gets 32 vector
+// registers (fewer spills) but keeps 8 lanes: 16-lane rows measured slower here (more
+// lanes per candidate pair for the small rectangles of SLAM maps, and masked selects).
 constexpr int kLanes = 8;
+static_assert(kTile % kLanes == 0 && kTile / kLanes <= 2, "a tile row is one or two groups");
 // Per-Gaussian loops shorter than this run on the calling thread: they take well under a
 // millisecond, and on a busy machine an OpenMP barrier can cost more than that.
 constexpr int64_t kParallelMin = 1 << 17;
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
-// 8-lane vectors (GCC/Clang vector extensions): one AVX2 register, or two SSE registers on
-// CPUs without AVX2. Forward, feature pass and backward evaluate alpha with eval_lanes(), so
-// their skip decisions agree bit for bit.
-typedef float v8f __attribute__((vector_size(32)));
-typedef int32_t v8i __attribute__((vector_size(32)));
+// Forward, feature pass and backward evaluate alpha with eval_lanes(), so their skip
+// decisions agree bit for bit.
+typedef float vf __attribute__((vector_size(4 * kLanes)));
+typedef int32_t vi __attribute__((vector_size(4 * kLanes)));
 
-inline v8f splat(float a) { return v8f{a, a, a, a, a, a, a, a}; }
-inline v8i splati(int32_t a) { return v8i{a, a, a, a, a, a, a, a}; }
-inline v8f vmin(v8f a, v8f b) { return a < b ? a : b; }
-inline v8f vload(const float* p) { v8f r; std::memcpy(&r, p, sizeof(r)); return r; }
-inline v8i vloadi(const int32_t* p) { v8i r; std::memcpy(&r, p, sizeof(r)); return r; }
-inline void vstore(float* p, v8f a) { std::memcpy(p, &a, sizeof(a)); }
-inline void vstorei(int32_t* p, v8i a) { std::memcpy(p, &a, sizeof(a)); }
-inline int32_t hsum(v8i a) { return a[0] + a[1] + a[2] + a[3] + a[4] + a[5] + a[6] + a[7]; }
-inline float hsumf(v8f a) {
+inline vf splat(float a) { return vf{a, a, a, a, a, a, a, a}; }
+inline vi splati(int32_t a) { return vi{a, a, a, a, a, a, a, a}; }
+// Lane selects as bit operations (m lanes are all ones or all zeros). The vector ternary
+// `m ? a : b` means the same, but GCC lowers it through scalar mask code when AVX-512 is on.
+inline vf sel(vi m, vf a, vf b) { return (vf)(((vi)a & m) | ((vi)b & ~m)); }
+inline vi seli(vi m, vi a, vi b) { return (a & m) | (b & ~m); }
+template <typename V>
+V lane_index() {
+  V r;
+  for (int i = 0; i < kLanes; ++i) r[i] = i;
+  return r;
+}
+// a < b ? a : b lane-wise (exactly what minps computes).
+inline vf vmin(vf a, vf b) {
+#if defined(__AVX__)
+  return _mm256_min_ps(a, b);
+#else
+  return sel(a < b, a, b);
+#endif
+}
+inline vf vload(const float* p) { vf r; std::memcpy(&r, p, sizeof(r)); return r; }
+inline vi vloadi(const int32_t* p) { vi r; std::memcpy(&r, p, sizeof(r)); return r; }
+inline void vstore(float* p, vf a) { std::memcpy(p, &a, sizeof(a)); }
+inline void vstorei(int32_t* p, vi a) { std::memcpy(p, &a, sizeof(a)); }
+inline int32_t hsum(vi a) { return a[0] + a[1] + a[2] + a[3] + a[4] + a[5] + a[6] + a[7]; }
+inline float hsumf(vf a) {
   return ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
 }
 
-// exp(x) for x <= 0 (Cephes expf polynomial, ~1 ulp).
-inline v8f vexp_neg(v8f x) {
-  x = x < splat(-87.f) ? splat(-87.f) : x;
-  const v8f magic = splat(12582912.f);  // 1.5 * 2^23: round to nearest integer
-  const v8f n = (x * 1.44269504088896341f + magic) - magic;
-  v8f r = x - n * 0.693359375f;
-  r = r - n * -2.12194440e-4f;
-  v8f p = splat(1.9875691500E-4f);
-  p = p * r + 1.3981999507E-3f;
-  p = p * r + 8.3334519073E-3f;
-  p = p * r + 4.1665795894E-2f;
-  p = p * r + 1.6666665459E-1f;
-  p = p * r + 5.0000001201E-1f;
-  p = p * (r * r) + r + 1.f;
-  const v8i bits = (__builtin_convertvector(n, v8i) + 127) << 23;
-  return p * (v8f)bits;  // same-size vector cast: a bit cast
+// a * b + c: one fused multiply-add where the target has FMA (the exp polynomial only; it is
+// the same inline code in forward and backward, so their results still agree bit for bit).
+inline vf vfma(vf a, vf b, vf c) {
+#if defined(__FMA__) && defined(__AVX__)
+  return _mm256_fmadd_ps(a, b, c);
+#else
+  return a * b + c;
+#endif
 }
 
-const v8f kLaneF = {0.f, 1.f, 2.f, 3.f, 4.f, 5.f, 6.f, 7.f};
-const v8i kLaneI = {0, 1, 2, 3, 4, 5, 6, 7};
+// exp(x) for -87 <= x <= 0 (Cephes expf polynomial, ~1 ulp); callers clamp the argument.
+inline vf vexp_neg(vf x) {
+  const vf magic = splat(12582912.f);  // 1.5 * 2^23: round to nearest integer
+  const vf n = vfma(x, splat(1.44269504088896341f), magic) - magic;
+  vf r = vfma(n, splat(-0.693359375f), x);
+  r = vfma(n, splat(2.12194440e-4f), r);
+  vf p = splat(1.9875691500E-4f);
+  p = vfma(p, r, splat(1.3981999507E-3f));
+  p = vfma(p, r, splat(8.3334519073E-3f));
+  p = vfma(p, r, splat(4.1665795894E-2f));
+  p = vfma(p, r, splat(1.6666665459E-1f));
+  p = vfma(p, r, splat(5.0000001201E-1f));
+  p = vfma(p, r * r, r) + 1.f;
+  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
+  return p * (vf)bits;  // same-size vector cast: a bit cast
+}
+
+const vf kLaneF = lane_index<vf>();
+const vi kLaneI = lane_index<vi>();
 
 // Per-Gaussian constants of the lane loop.
 struct GaussLanes {
@@ -72,21 +113,37 @@ struct GaussLanes {
 };
 
 struct LaneEval {
-  v8f dx, G, raw, al;
-  v8i ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
+  vf dx, G, raw, al;
+  vi ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
 };
 
-// Pixels xb..xb+7 of a row (tile-local), pixel x-origin x0, dy and the row terms given.
-inline LaneEval eval_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int rx1, float bdy,
-                           float cdy) {
+// Column terms of pixels xb..xb+kLanes-1 (tile-local) of any row: dx and "inside the rectangle's
+// column range". They do not depend on the row, so each entry computes them once per half.
+struct ColLanes {
+  vf dx, adx2, dx2;  // dx, a dx^2 (the first term of m) and dx^2
+  vi in;
+};
+
+inline ColLanes col_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int rx1) {
+  ColLanes c;
+  const vi xi = splati(xb) + kLaneI;
+  c.dx = (splat(static_cast<float>(x0 + xb)) + kLaneF) + 0.5f - gl.u;
+  c.adx2 = gl.ca * c.dx * c.dx;
+  c.dx2 = c.dx * c.dx;
+  c.in = (xi >= rx0) & (xi <= rx1);
+  return c;
+}
+
+// One row of lanes given its column terms and the row terms bdy = 2 b dy, cdy = c dy^2.
+inline LaneEval eval_lanes(const GaussLanes& gl, const ColLanes& c, float bdy, float cdy) {
   LaneEval e;
-  const v8i xi = splati(xb) + kLaneI;
-  e.dx = (splat(static_cast<float>(x0 + xb)) + kLaneF) + 0.5f - gl.u;
-  const v8f m = gl.ca * e.dx * e.dx + bdy * e.dx + cdy;
-  e.G = vexp_neg(-0.5f * vmin(m, splat(200.f)));
+  e.dx = c.dx;
+  const vf m = c.adx2 + bdy * e.dx + cdy;
+  // m <= sigma^2 is all that is used; capping m at 174 keeps exp's argument >= -87.
+  e.G = vexp_neg(-0.5f * vmin(m, splat(174.f)));
   e.raw = gl.op * e.G;
   e.al = vmin(splat(gl.amax), e.raw);
-  e.ok = (xi >= rx0) & (xi <= rx1) & (m <= gl.s2cut) & (e.al >= gl.amin);
+  e.ok = c.in & (m <= gl.s2cut) & (e.al >= gl.amin);
   return e;
 }
 
@@ -333,34 +390,49 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       const float op = P[6], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
       const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op};
-      v8i vcnt = splati(0), vvis = splati(0), vstop = splati(0);
-      const v8i kv = splati(k);
-      for (int y = rc.y0; y <= rc.y1; ++y) {
-        const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-        const float cdy = cc * dy * dy;
-        const float bdy = cb2 * dy;
-        for (int h = rc.x0 / kLanes; h <= rc.x1 / kLanes; ++h) {
-          const int base = y * kTile + h * kLanes;
-          lane_sum += kLanes;
-          const LaneEval e = eval_lanes(gl, tl.x0, h * kLanes, rc.x0, rc.x1, bdy, cdy);
-          const v8f Tc = vload(T + base);
-          const v8i a = vloadi(act + base);
-          const v8i ok = e.ok & a;
-          const v8f Tn = Tc * (1.f - e.al);
-          const v8i stop = ok & (Tn < tmin);
-          const v8i blend = ok & ~stop;
-          const v8f w = blend ? e.al * Tc : splat(0.f);
-          vstore(Cr + base, vload(Cr + base) + w * cr);
-          vstore(Cg + base, vload(Cg + base) + w * cg);
-          vstore(Cb + base, vload(Cb + base) + w * cbl);
-          vstore(Cd + base, vload(Cd + base) + w * z);
-          vstore(wl + base, w);
-          vstore(T + base, blend ? Tn : Tc);
-          vstorei(act + base, a & ~stop);
-          vstorei(lst + base, blend ? kv : vloadi(lst + base));
-          vcnt -= blend;
-          vvis -= blend & (Tc > 0.5f);
-          vstop -= stop;
+      vi vcnt = splati(0), vvis = splati(0), vstop = splati(0);
+      const vi kv = splati(k);
+      // One lane group: pixels h*kLanes.. of tile row y.
+      auto group = [&](int y, int h, const ColLanes& c, float bdy, float cdy) __attribute__((always_inline)) {
+        const int base = y * kTile + h * kLanes;
+        const LaneEval e = eval_lanes(gl, c, bdy, cdy);
+        const vf Tc = vload(T + base);
+        const vi a = vloadi(act + base);
+        const vi ok = e.ok & a;
+        const vf Tn = Tc * (1.f - e.al);
+        const vi stop = ok & (Tn < tmin);
+        const vi blend = ok & ~stop;
+        const vf w = sel(blend, e.al * Tc, splat(0.f));
+        vstore(Cr + base, vload(Cr + base) + w * cr);
+        vstore(Cg + base, vload(Cg + base) + w * cg);
+        vstore(Cb + base, vload(Cb + base) + w * cbl);
+        vstore(Cd + base, vload(Cd + base) + w * z);
+        vstore(wl + base, w);
+        vstore(T + base, sel(blend, Tn, Tc));
+        vstorei(act + base, a & ~stop);
+        vstorei(lst + base, seli(blend, kv, vloadi(lst + base)));
+        vcnt -= blend;
+        vvis -= blend & (Tc > 0.5f);
+        vstop -= stop;
+      };
+      // With 8 lanes a rectangle covers one or both halves of the 16-pixel tile row (with 16
+      // lanes always one group); the choice is made once per entry so that the row loop has no data-dependent inner branch.
+      const int h0 = rc.x0 / kLanes, h1 = rc.x1 / kLanes;
+      const ColLanes c0 = col_lanes(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1);
+      const ColLanes c1 = col_lanes(gl, tl.x0, h1 * kLanes, rc.x0, rc.x1);
+      lane_sum += static_cast<int64_t>(kLanes) * (h1 - h0 + 1) * (rc.y1 - rc.y0 + 1);
+      if (h0 == h1) {
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          group(y, h0, c0, cb2 * dy, cc * dy * dy);
+        }
+      } else {
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          const float cdy = cc * dy * dy;
+          const float bdy = cb2 * dy;
+          group(y, 0, c0, bdy, cdy);
+          group(y, 1, c1, bdy, cdy);
         }
       }
       const int cnt = hsum(vcnt), vis = hsum(vvis), stops = hsum(vstop);
@@ -433,8 +505,8 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
     if (e_end == s) continue;
     const Tile tl = tile_of(t, ntx, W, H);
     constexpr int NP = kTile * kTile;
-    alignas(64) float T[NP], Tf[NP], Ar[NP], Ag[NP], Ab[NP], Ad[NP];
-    alignas(64) float Gr[NP], Gg[NP], Gb[NP], Gd[NP], GT[NP];
+    alignas(64) float T[NP], Ar[NP], Ag[NP], Ab[NP], Ad[NP];
+    alignas(64) float Gr[NP], Gg[NP], Gb[NP], Gd[NP], TG[NP];
     alignas(64) int32_t lst[NP];
     int32_t kmax = s - 1;
     for (int j = 0; j < NP; ++j) {
@@ -442,7 +514,6 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
       const bool inside = x < tl.w && y < tl.h;
       const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x;
       T[j] = inside ? t_final[o] : 1.f;
-      Tf[j] = T[j];
       lst[j] = inside ? last[o] : s - 1;
       kmax = std::max(kmax, lst[j]);
       Ar[j] = Ag[j] = Ab[j] = Ad[j] = 0.f;
@@ -451,7 +522,9 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
       Gb[j] = inside && g_rgb ? g_rgb[3 * o + 2] : 0.f;
       Gd[j] = inside && g_depth ? g_depth[o] : 0.f;
       // dL/dT_final: rgb = C + T bg and alpha = 1 - T.
-      GT[j] = Gr[j] * bg0 + Gg[j] * bg1 + Gb[j] * bg2 - (inside && g_alpha ? g_alpha[o] : 0.f);
+      const float GT = Gr[j] * bg0 + Gg[j] * bg1 + Gb[j] * bg2 - (inside && g_alpha ? g_alpha[o] : 0.f);
+      // The T_final term of dL/dalpha_i is -T_final GT / (1 - alpha_i).
+      TG[j] = T[j] * GT;
     }
     for (int32_t k = kmax; k >= s; --k) {
       if (e_count[tile_e[k]] == 0) continue;  // blended nowhere in this tile: zero gradient
@@ -461,47 +534,62 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
       const float z = P[5], op = P[6], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
       const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op};
-      const v8f zero = splat(0.f);
-      v8f sr = zero, sg = zero, sb = zero, sz = zero, so = zero, su = zero, sv = zero,
-          sa = zero, sbb = zero, sc = zero;
-      const v8i kv = splati(k);
-      for (int y = rc.y0; y <= rc.y1; ++y) {
-        const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-        const float cdy = cc * dy * dy;
-        const float bdy = cb2 * dy;
-        for (int h = rc.x0 / kLanes; h <= rc.x1 / kLanes; ++h) {
-          const int base = y * kTile + h * kLanes;
-          const LaneEval e = eval_lanes(gl, tl.x0, h * kLanes, rc.x0, rc.x1, bdy, cdy);
-          const v8i ok = e.ok & (kv <= vloadi(lst + base));
-          const v8f om = 1.f - e.al;
-          const v8f inv_om = 1.f / om;
-          const v8f Tb = vload(T + base) * inv_om;
-          const v8f w = e.al * Tb;
-          const v8f gr = vload(Gr + base), gg = vload(Gg + base), gbv = vload(Gb + base);
-          const v8f gd = vload(Gd + base);
-          const v8f ar = vload(Ar + base), ag = vload(Ag + base), ab = vload(Ab + base);
-          const v8f ad = vload(Ad + base);
-          const v8f dal = Tb * ((cr - ar) * gr + (cg - ag) * gg + (cbl - ab) * gbv +
-                                (z - ad) * gd) -
-                          vload(Tf + base) * inv_om * vload(GT + base);
-          const v8f dl = (ok & (e.raw <= amax)) ? dal : zero;
-          const v8f dm = dl * (-0.5f * e.raw);
-          const v8f wo = ok ? w : zero;
-          sr += wo * gr;
-          sg += wo * gg;
-          sb += wo * gbv;
-          sz += wo * gd;
-          so += dl * e.G;
-          su += dm * (-2.f * (ca * e.dx + cb * dy));
-          sv += dm * (-2.f * (cb * e.dx + cc * dy));
-          sa += dm * (e.dx * e.dx);
-          sbb += dm * (2.f * e.dx * dy);
-          sc += dm * (dy * dy);
-          vstore(Ar + base, ok ? e.al * cr + om * ar : ar);
-          vstore(Ag + base, ok ? e.al * cg + om * ag : ag);
-          vstore(Ab + base, ok ? e.al * cbl + om * ab : ab);
-          vstore(Ad + base, ok ? e.al * z + om * ad : ad);
-          vstore(T + base, ok ? Tb : vload(T + base));
+      const vf zero = splat(0.f);
+      vf sr = zero, sg = zero, sb = zero, sz = zero, so = zero, s_dx = zero, s_dy = zero,
+         s_dx2 = zero, s_dxdy = zero, s_dy2 = zero;
+      const vi kv = splati(k);
+      auto group = [&](int y, int h, const ColLanes& c, float dy, float bdy,
+                       float cdy) __attribute__((always_inline)) {
+        const int base = y * kTile + h * kLanes;
+        const LaneEval e = eval_lanes(gl, c, bdy, cdy);
+        const vi ok = e.ok & (kv <= vloadi(lst + base));
+        const vf om = 1.f - e.al;
+        const vf inv_om = 1.f / om;
+        const vf Tb = vload(T + base) * inv_om;
+        const vf w = e.al * Tb;
+        const vf gr = vload(Gr + base), gg = vload(Gg + base), gbv = vload(Gb + base);
+        const vf gd = vload(Gd + base);
+        const vf ar = vload(Ar + base), ag = vload(Ag + base), ab = vload(Ab + base);
+        const vf ad = vload(Ad + base);
+        const vf dot = vfma(cr - ar, gr, vfma(cg - ag, gg, vfma(cbl - ab, gbv, (z - ad) * gd)));
+        const vf dal = Tb * dot - vload(TG + base) * inv_om;
+        const vf dl = sel(ok & (e.raw <= amax), dal, zero);
+        const vf dm = dl * (-0.5f * e.raw);
+        const vf wo = sel(ok, w, zero);
+        sr = vfma(wo, gr, sr);
+        sg = vfma(wo, gg, sg);
+        sb = vfma(wo, gbv, sb);
+        sz = vfma(wo, gd, sz);
+        so = vfma(dl, e.G, so);
+        // Conic and centre terms: m = a dx^2 + 2 b dx dy + c dy^2, dy constant along a row;
+        // the row scalars are applied to lane sums once per entry (see below).
+        const vf dmy = dm * dy;
+        s_dx = vfma(dm, e.dx, s_dx);
+        s_dy += dmy;
+        s_dx2 = vfma(dm, c.dx2, s_dx2);
+        s_dxdy = vfma(dmy, e.dx, s_dxdy);
+        s_dy2 = vfma(dmy, splat(dy), s_dy2);
+        vstore(Ar + base, sel(ok, vfma(e.al, splat(cr), om * ar), ar));
+        vstore(Ag + base, sel(ok, vfma(e.al, splat(cg), om * ag), ag));
+        vstore(Ab + base, sel(ok, vfma(e.al, splat(cbl), om * ab), ab));
+        vstore(Ad + base, sel(ok, vfma(e.al, splat(z), om * ad), ad));
+        vstore(T + base, sel(ok, Tb, vload(T + base)));
+      };
+      const int h0 = rc.x0 / kLanes, h1 = rc.x1 / kLanes;
+      const ColLanes c0 = col_lanes(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1);
+      const ColLanes c1 = col_lanes(gl, tl.x0, h1 * kLanes, rc.x0, rc.x1);
+      if (h0 == h1) {
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          group(y, h0, c0, dy, cb2 * dy, cc * dy * dy);
+        }
+      } else {
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          const float cdy = cc * dy * dy;
+          const float bdy = cb2 * dy;
+          group(y, 0, c0, dy, bdy, cdy);
+          group(y, 1, c1, dy, bdy, cdy);
         }
       }
       float* dst = eg.data() + static_cast<size_t>(tile_e[k]) * kEntryGrad;
@@ -510,11 +598,14 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
       dst[2] = hsumf(sb);
       dst[3] = hsumf(sz);
       dst[4] = hsumf(so);
-      dst[5] = hsumf(su);
-      dst[6] = hsumf(sv);
-      dst[7] = hsumf(sa);
-      dst[8] = hsumf(sbb);
-      dst[9] = hsumf(sc);
+      // dm/du = -2 (a dx + b dy), dm/dv = -2 (b dx + c dy), dm/da = dx^2, dm/db = 2 dx dy
+      // (b enters m twice), dm/dc = dy^2.
+      const float t_dx = hsumf(s_dx), t_dy = hsumf(s_dy);
+      dst[5] = -2.f * (ca * t_dx + cb * t_dy);
+      dst[6] = -2.f * (cb * t_dx + cc * t_dy);
+      dst[7] = hsumf(s_dx2);
+      dst[8] = 2.f * hsumf(s_dxdy);
+      dst[9] = hsumf(s_dy2);
     }
   }
 
