@@ -77,13 +77,14 @@ def preset(name: str) -> SlamConfig:
     if name == "cpu":
         # measured on the synthetic room 320x240 (benchmarks/results/slam.md): gn tracking,
         # rho_pc 1/4 at 320x240 = the paper's 1/16 density at 640x480 (tracking_downscale=2 is
-        # 1.7x faster at 2x the ATE); lambda_m 0.5: an equal depth weight fits real (Kinect) depth
-        # far better than MonoGS's 0.95 (redkitchen 100 frames: 0.86 vs 1.33 cm ATE)
+        # 1.7x faster at 2x the ATE); lambda_m 0.7: more depth weight than MonoGS's 0.95 fits real
+        # (Kinect) depth far better (redkitchen 100 frames: 1.02 cm vs 1.33; 0.5 gives 0.86 but
+        # the synthetic ATE then misses its 0.5 cm goal: 0.506 vs 0.435 at 0.7)
         return SlamConfig(
             tracking=dataclasses.replace(TrackingConfig(), solver="gn"),
             keyframes=KeyframeConfig(overlap_tau=0.9, window_size=8, replay=2, max_interval=20),
             mapping=MappingConfig(rho_pc=1.0 / 4.0, iterations=50, first_iterations=100, views_per_iteration=2,
-                                  lambda_m=0.5, lr_scales=0.005),
+                                  lambda_m=0.7, lr_scales=0.005),
             features=FeatureConfig(iterations=20, lr=0.05, views_per_iteration=1),
             feature_dim=16,
         )
