@@ -94,13 +94,9 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
             raise StoreError(f"sequence store already exists; pass --overwrite to replace it (path={dest})")
         if len(source) == 0:
             raise DatasetError(f"no frames found (path={getattr(source.info, 'source_path', spec)})")
-        fp = ""
-        try:
-            from gsffkit.io.sources import fingerprint
+        from gsffkit.io.sources import fingerprint
 
-            fp = fingerprint(source)
-        except (ImportError, AttributeError):  # synthetic sources have no files
-            fp = ""
+        fp = fingerprint(source)  # sources without files (synthetic) hash their SequenceInfo
         # folders this call creates above the store; removed again if the write fails
         created = [d for d in (dest.parent, dest.parent.parent, ws.root) if not d.exists()]
         t0 = time.perf_counter()
