@@ -124,8 +124,9 @@ def decide(visible: torch.Tensor, world_to_cam: torch.Tensor, last_visible: torc
 
 @dataclass
 class Keyframe:
-    """One keyframe: its position in the processed sequence, the frame index, its pose at
-    selection time (mapping keeps poses fixed) and its visibility vector."""
+    """One keyframe: its position in the processed sequence, the frame index, its pose (set at
+    selection, refined by mapping while it is among the newest ``pose_window`` window keyframes)
+    and its visibility vector."""
 
     position: int
     index: int

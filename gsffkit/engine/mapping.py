@@ -34,6 +34,7 @@ from typing import Literal, Sequence
 import torch
 
 from gsffkit.engine.gaussians import GaussianMap
+from gsffkit.engine.lie import se3_exp
 from gsffkit.engine.losses import masked_l1
 from gsffkit.engine.render import Camera, RenderOutput, RenderSettings, render
 from gsffkit.errors import EngineError
@@ -92,6 +93,14 @@ class MappingConfig:
     """...and larger than this x the median scale of the map (our guard, see prune())."""
     scene_radius_depth_ratio: float = 3.0
     """Scene radius = max depth of the first frame / this (SplaTAM 3 Replica, 2 TUM)."""
+    pose_window: int = 3
+    """Refine the poses of the newest this-many window keyframes jointly with the map, the
+    first keyframe of the run excepted (it fixes the world frame) (MonoGS pose_window: 3 TUM,
+    5 Replica; 0 = poses fixed)."""
+    lr_pose_rot: float = 0.003 * 0.5
+    """Adam lr of a keyframe's rotation delta (MonoGS cam_rot_delta 0.003 x 0.5 in mapping)."""
+    lr_pose_trans: float = 0.001 * 0.5
+    """Adam lr of a keyframe's translation delta (MonoGS cam_trans_delta 0.001 x 0.5 in mapping)."""
 
 
 @dataclass(frozen=True)
@@ -111,6 +120,8 @@ class MappingStats:
     renders: int
     final_loss: float
     num_gaussians: int
+    world_to_cams: tuple[torch.Tensor, ...] = ()
+    """The views' poses after the round, in the order of ``views`` (refined where free)."""
 
 
 def camera(view_intr: Intrinsics, world_to_cam: torch.Tensor) -> Camera:
@@ -227,22 +238,41 @@ def view_loss(out: RenderOutput, view: View, cfg: MappingConfig) -> torch.Tensor
 
 
 def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, settings: RenderSettings,
-             generator: torch.Generator, iterations: int | None = None) -> tuple[GaussianMap, MappingStats]:
+             generator: torch.Generator, iterations: int | None = None,
+             free_poses: Sequence[bool] | None = None) -> tuple[GaussianMap, MappingStats]:
     """Optimise means, scales, opacities and colours on ``views`` (views[0] is the current
-    keyframe) with a fresh Adam. Features are untouched."""
+    keyframe) with a fresh Adam. Features are untouched.
+
+    ``free_poses[i]`` True also optimises view i's pose: a left se(3) delta through the
+    renderer's ``pose_delta`` (MonoGS's joint keyframe-pose refinement), folded into the pose
+    at the end of the round; the refined poses are ``stats.world_to_cams``."""
     iterations = cfg.iterations if iterations is None else iterations
+    poses = tuple(v.world_to_cam for v in views)
     if len(gmap) == 0 or iterations <= 0 or not views:
-        return gmap, MappingStats(0, 0, float("nan"), len(gmap))
+        return gmap, MappingStats(0, 0, float("nan"), len(gmap), poses)
+    free = list(free_poses) if free_poses is not None else [False] * len(views)
+    if len(free) != len(views):
+        raise EngineError(f"free_poses has {len(free)} entries for {len(views)} views (param=free_poses)")
     means = gmap.means.detach().clone().requires_grad_(True)
     log_scales = gmap.log_scales.detach().clone().requires_grad_(True)
     opac = gmap.opacity_logits.detach().clone().requires_grad_(True)
     colors = gmap.colors.detach().clone().requires_grad_(True)
-    opt = torch.optim.Adam([
+    groups = [
         {"params": [means], "lr": cfg.lr_means},
         {"params": [log_scales], "lr": cfg.lr_scales},
         {"params": [opac], "lr": cfg.lr_opacity},
         {"params": [colors], "lr": cfg.lr_colors},
-    ], eps=1e-15)
+    ]
+    # one (rho, theta) pair per free view; a view not rendered in an iteration gets no
+    # gradient and Adam leaves it (and its moments) alone
+    deltas: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    for i, f in enumerate(free):
+        if f:
+            rho = means.new_zeros(3, requires_grad=True)
+            theta = means.new_zeros(3, requires_grad=True)
+            deltas[i] = (rho, theta)
+            groups += [{"params": [rho], "lr": cfg.lr_pose_trans}, {"params": [theta], "lr": cfg.lr_pose_rot}]
+    opt = torch.optim.Adam(groups, eps=1e-15)
     renders = 0
     loss_val = float("nan")
     for _ in range(iterations):
@@ -250,7 +280,9 @@ def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, setti
         loss = means.new_zeros(())
         for i in chosen:
             v = views[i]
-            out = render(means, log_scales, opac, colors, camera(v.intrinsics, v.world_to_cam), settings=settings)
+            delta = torch.cat(deltas[i]) if i in deltas else None
+            out = render(means, log_scales, opac, colors, camera(v.intrinsics, v.world_to_cam), pose_delta=delta,
+                         settings=settings)
             loss = loss + view_loss(out, v, cfg)
             renders += 1
         loss = loss / len(chosen) + cfg.lambda_r * global_scale_reg(log_scales)
@@ -260,9 +292,18 @@ def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, setti
         with torch.no_grad():
             colors.clamp_(0.0, 1.0)
         loss_val = float(loss.detach())
+    if deltas:
+        poses = tuple(_fold(views[i].world_to_cam, deltas[i]) if i in deltas else views[i].world_to_cam
+                      for i in range(len(views)))
     new = GaussianMap(means.detach(), log_scales.detach(), opac.detach(), colors.detach(),
                       gmap.features, gmap.created_at)
-    return new, MappingStats(iterations, renders, loss_val, len(new))
+    return new, MappingStats(iterations, renders, loss_val, len(new), poses)
+
+
+def _fold(world_to_cam: torch.Tensor, delta: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """se3_exp(delta) @ world_to_cam in float64, returned in the pose's dtype."""
+    tau = torch.cat(delta).detach().double()
+    return (se3_exp(tau) @ world_to_cam.double()).to(world_to_cam.dtype)
 
 
 def _choose_views(n: int, k: int, generator: torch.Generator) -> list[int]:

@@ -329,8 +329,16 @@ def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, tintr, w
                            state.keyframes.keyframes[i].world_to_cam.to(device, torch.float32), device, num_classes)
              for i in ids]
     iters = cfg.mapping.first_iterations if first else cfg.mapping.iterations
-    state.gmap, mstats = mapping.optimise(state.gmap, views, cfg.mapping, cfg.render, state.generator, iters)
+    # the newest pose_window window keyframes (ids[0] is the new one) get their poses refined;
+    # keyframe 0 fixes the world frame, replay views stay fixed (MonoGS)
+    free = [j < cfg.mapping.pose_window and ids[j] != 0 for j in range(len(ids))]
+    state.gmap, mstats = mapping.optimise(state.gmap, views, cfg.mapping, cfg.render, state.generator, iters,
+                                          free_poses=free)
     _count(state, "mapping_renders", mstats.renders)
+    for j, kf_id in enumerate(ids):
+        if free[j]:
+            _move_keyframe(state, kf_id, mstats.world_to_cams[j])
+    w2c_dev = state.keyframes.keyframes[kid].world_to_cam.to(device, w2c_dev.dtype)
     before = len(state.gmap)
     state.gmap, keep = mapping.prune(state.gmap, cfg.mapping, state.scene_radius)
     pruned = before - len(state.gmap)
@@ -358,6 +366,26 @@ def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, tintr, w
         state.views = {p: v for p, v in state.views.items() if p in keep_pos}
     if callback is not None:
         callback(MapUpdated(pos, int(obs.index), len(state.gmap), pruned, mstats.final_loss, fstats_loss))
+
+
+def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor) -> None:
+    """Give keyframe ``kf_id`` a refined pose: its record, its cached view, its frame's
+    trajectory entry, and the frames tracked after it up to the next keyframe, which keep
+    their pose relative to it (the keyframe is their reference, as in ORB-SLAM)."""
+    kfs = state.keyframes.keyframes
+    kf = kfs[kf_id]
+    old = kf.world_to_cam
+    new = world_to_cam.detach().to("cpu", torch.float64)
+    kf.world_to_cam = new
+    view = state.views.get(kf.position)
+    if view is not None:
+        state.views[kf.position] = dataclasses.replace(view, world_to_cam=world_to_cam.detach().to(
+            view.world_to_cam.device, view.world_to_cam.dtype))
+    correction = torch.linalg.inv(old) @ new  # w2c_f <- w2c_f @ old^-1 @ new keeps w2c_f @ old^-1
+    end = kfs[kf_id + 1].position if kf_id + 1 < len(kfs) else len(state.world_to_cams)
+    state.world_to_cams[kf.position] = new
+    for f in range(kf.position + 1, end):
+        state.world_to_cams[f] = state.world_to_cams[f] @ correction
 
 
 def peak_memory_mb(device: torch.device | str) -> float:

@@ -11,6 +11,7 @@ from gsffkit.engine import mapping
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.mapping import MappingConfig, View
 from gsffkit.engine.render import RenderSettings
+from gsffkit.errors import EngineError
 from gsffkit.structures import Intrinsics
 
 INTR = Intrinsics(40.0, 40.0, 16.0, 12.0, 32, 24)
@@ -147,3 +148,32 @@ def test_choose_views_keeps_current_keyframe():
         c = mapping._choose_views(6, 2, g)
         assert c[0] == 0 and len(c) == 2 and 1 <= c[1] < 6
     assert mapping._choose_views(3, 0, g) == [0, 1, 2]
+
+
+def test_optimise_refines_a_free_pose_towards_the_true_one():
+    # the tracking tests' textured room corner, observed exactly from the true pose; the
+    # keyframe's pose starts 2 cm / 1 deg off and the map is frozen, so only the pose can move
+    from tests.engine.test_tracking import K, corner_scene, perturb, pose_error, true_pose
+
+    gmap, T = corner_scene(), true_pose()
+    with torch.no_grad():
+        out = mapping.render_map(gmap, K, T, SETTINGS)
+    start = perturb(T, 0.02, 1.0, 0)
+    view = View(out.rgb, out.depth, K, start)
+    frozen = dict(lr_colors=0.0, lr_means=0.0, lr_scales=0.0, lr_opacity=0.0, lambda_r=0.0)
+    cfg = MappingConfig(lr_pose_trans=0.001, lr_pose_rot=0.003, **frozen)  # the tracking rates
+    new, stats = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=100, free_poses=[True])
+    err_t, err_r = pose_error(stats.world_to_cams[0], T)
+    assert err_t < 2e-3 and err_r < 0.1, (err_t, err_r)  # from 20 mm / 1 deg
+    assert torch.equal(new.means, gmap.means)  # map frozen: only the pose moved
+    _, fixed = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=5, free_poses=[False])
+    assert torch.equal(fixed.world_to_cams[0], start)  # a fixed pose comes back untouched
+
+
+def test_optimise_rejects_mismatched_free_poses():
+    rgb, depth = plane(2.0)
+    gmap, _ = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, torch.eye(4), None, MappingConfig(rho_pc=1.0),
+                           gen(), 0)
+    with pytest.raises(EngineError, match="free_poses"):
+        mapping.optimise(gmap, [View(rgb, depth, INTR, torch.eye(4))], MappingConfig(), SETTINGS, gen(),
+                         iterations=1, free_poses=[True, False])

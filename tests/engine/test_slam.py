@@ -139,3 +139,31 @@ def test_tracking_downscale_images_hand_computed():
     assert d.tolist() == [[0.0, 2.0, 2.0], [2.0, 2.0, 2.0]]
     # pixel centres stay consistent: coarse (u + 0.5) / fx' == fine (2u + 1) / fx
     assert (intr.fx, intr.fy, intr.cx, intr.cy, intr.width, intr.height) == (5.0, 6.0, 1.5, 1.0, 3, 2)
+
+
+def test_refined_keyframe_moves_the_frames_it_references():
+    """A keyframe's refined pose carries the frames tracked after it (up to the next keyframe)
+    along, keeping their pose relative to it; earlier and later frames stay put."""
+    import torch
+
+    from gsffkit.engine.keyframes import Keyframe
+    from gsffkit.engine.lie import se3_exp
+    from gsffkit.engine.slam import _move_keyframe, new_state
+
+    cfg = tiny_config()
+    state = new_state(cfg)
+    poses = [se3_exp(torch.tensor([0.01 * i, 0.0, 0.002 * i, 0.0, 0.01 * i, 0.0], dtype=torch.float64))
+             for i in range(7)]
+    state.world_to_cams = [p.clone() for p in poses]
+    for pos in (0, 2, 5):  # keyframes at frame positions 0, 2 and 5
+        state.keyframes.add(Keyframe(pos, pos, poses[pos].clone(), torch.zeros(0, dtype=torch.bool)), cfg.keyframes)
+    moved = se3_exp(torch.tensor([0.003, -0.002, 0.001, 0.004, 0.0, -0.002], dtype=torch.float64)) @ poses[2]
+    _move_keyframe(state, 1, moved)
+    assert torch.equal(state.keyframes.keyframes[1].world_to_cam, moved)
+    torch.testing.assert_close(state.world_to_cams[2], moved, rtol=0, atol=1e-12)
+    for f in (3, 4):  # frames referenced by keyframe 1: relative pose preserved
+        rel_before = poses[f] @ torch.linalg.inv(poses[2])
+        rel_after = state.world_to_cams[f] @ torch.linalg.inv(moved)
+        torch.testing.assert_close(rel_after, rel_before, rtol=0, atol=1e-12)
+    for f in (0, 1, 5, 6):  # before it, and from the next keyframe on
+        assert torch.equal(state.world_to_cams[f], poses[f])
