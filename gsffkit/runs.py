@@ -266,6 +266,7 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     from gsffkit import __version__
     from gsffkit.atomic import atomic_dir, atomic_write_text
     from gsffkit.config import apply_overrides, to_dict
+    from gsffkit.engine.config import adapt_to_sequence
     from gsffkit.engine.config import preset as make_preset
     from gsffkit.engine.slam import run_slam
     from gsffkit.priors import build_priors
@@ -298,6 +299,7 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     if final.exists() and not options.overwrite:
         raise WorkspaceError(f"run '{run_id}' already exists (pass --overwrite to replace it)" + where(final))
 
+    cfg = adapt_to_sequence(cfg, source.info, options.overrides)
     size = target_size(source.info.intrinsics, options.resolution, options.downscale)
     view = ResizedSource(source, size)
     positions = parse_frames(options.frames, len(view))

@@ -140,6 +140,8 @@ class SequenceInfo:
     num_invalid_poses: int = 0
     dropped: tuple[DroppedFrame, ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)  # reader options and constants used
+    rgb_depth_registered: bool = True  # False: colour pixels do not line up with depth pixels
+    # (two unregistered cameras, e.g. 7-Scenes); the engine then tracks on depth alone
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

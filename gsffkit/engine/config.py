@@ -19,7 +19,9 @@ Every run writes the resolved config (``to_dict``) into its run folder.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass, field
+from typing import Sequence
 
 from gsffkit.engine.features import FeatureConfig
 from gsffkit.engine.keyframes import KeyframeConfig
@@ -27,6 +29,9 @@ from gsffkit.engine.mapping import MappingConfig
 from gsffkit.engine.render.api import RenderSettings
 from gsffkit.engine.tracking import TrackingConfig
 from gsffkit.errors import ConfigError
+from gsffkit.structures import SequenceInfo
+
+log = logging.getLogger(__name__)
 
 PRESETS = ("paper", "speedup", "cpu")
 
@@ -89,3 +94,22 @@ def preset(name: str) -> SlamConfig:
             feature_dim=16,
         )
     raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)} (param=preset)")
+
+
+def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[str] = ()) -> SlamConfig:
+    """Adjust ``cfg`` to what the sequence's reader knows about its data; a ``--set`` of the
+    same key (in ``overrides``) wins. Each adjustment is logged and ends up in the run's
+    resolved config.
+
+    - Colour not registered to depth (``info.rgb_depth_registered`` False, e.g. 7-Scenes):
+      tracking drops the photometric term (``tracking.lambda_t = 0``), since the colour pixel
+      under a depth pixel shows a different surface point near every depth edge. Measured on
+      7-Scenes redkitchen, 300 frames at 320x240, cpu preset: ATE 3.84 cm with lambda_t 0.9,
+      2.88 cm with 0.5, 1.84 cm with depth alone (benchmarks/results/slam.md).
+    """
+    keys = {o.split("=", 1)[0].strip() for o in overrides}
+    if not info.rgb_depth_registered and "tracking.lambda_t" not in keys and cfg.tracking.lambda_t != 0.0:
+        log.info("%s: colour is not registered to depth; tracking on depth alone (tracking.lambda_t=0; "
+                 "--set tracking.lambda_t=... to override)", info.name)
+        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, lambda_t=0.0))
+    return cfg

@@ -66,6 +66,7 @@ class ImageSpec:
     depth_invalid: tuple[int, ...] = ()  # raw depth values meaning "no measurement"
     label_lut: np.ndarray | None = None  # raw id -> class id (ids past the end -> 0)
     num_classes: int = 0  # > 0: mapped ids must be < num_classes
+    rgb_depth_registered: bool = True  # False: colour comes from a second camera not registered to depth
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -283,7 +284,7 @@ class SequenceReader:
             source_path=str(self.root), num_classes=int(spec.num_classes) if has_labels else 0,
             class_names=tuple(class_names) if has_labels else (),
             label_mapping=label_mapping if has_labels else "", num_invalid_poses=n_invalid,
-            dropped=tuple(dropped), extra=info_extra,
+            dropped=tuple(dropped), extra=info_extra, rgb_depth_registered=spec.rgb_depth_registered,
         )
 
     # -- FrameSource

@@ -13,7 +13,8 @@ Layouts::
 - Intrinsics: ``camera-intrinsics.txt`` (in the folder or the scene folder above it) when
   present, else :data:`CAMERA` (Microsoft's page: fx = fy = 585, cx 320, cy 240). In the
   original data colour and depth come from two unregistered cameras; we use the depth
-  camera for both, as the anchors do.
+  camera for both, as the anchors do, and mark the sequence ``rgb_depth_registered=False``
+  (the engine then tracks on depth alone: on redkitchen the photometric term doubles the ATE).
 - ``frame-N.pose.txt`` is a 4x4 cam_to_world; without any pose files frames have no pose.
 - No timestamps: frame number / 30 Hz (the Kinect rate).
 """
@@ -151,7 +152,8 @@ class SevenScenesReader(SequenceReader):
             records.append(FrameRecord(timestamp=n / opts.fps, color=c, depth=d, cam_to_world=T,
                                        source_index=n))
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
-                         crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth))
+                         crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth),
+                         rgb_depth_registered=False)  # two Kinect cameras, no registration
         name = f"{root.name}_{folder.name}" if folder is not root else (
             f"{scene.name}_{root.name}" if scene is not root else root.name)
         layout = "3dmatch" if intr_file is not None and intr_file.parent == folder else "original"

@@ -167,3 +167,18 @@ def test_refined_keyframe_moves_the_frames_it_references():
         torch.testing.assert_close(rel_after, rel_before, rtol=0, atol=1e-12)
     for f in (0, 1, 5, 6):  # before it, and from the next keyframe on
         assert torch.equal(state.world_to_cams[f], poses[f])
+
+
+def test_unregistered_colour_tracks_on_depth_alone_unless_overridden():
+    import dataclasses
+
+    from gsffkit.engine.config import adapt_to_sequence
+    from gsffkit.structures import Intrinsics, SequenceInfo
+
+    info = SequenceInfo("7scenes", "redkitchen", 3, Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480), True, False,
+                        1000.0, rgb_depth_registered=False)
+    cfg = preset("cpu")
+    assert adapt_to_sequence(cfg, info).tracking.lambda_t == 0.0
+    assert adapt_to_sequence(cfg, dataclasses.replace(info, rgb_depth_registered=True)) == cfg
+    user = apply_overrides(cfg, ["tracking.lambda_t=0.3"])
+    assert adapt_to_sequence(user, info, ["tracking.lambda_t=0.3"]).tracking.lambda_t == 0.3

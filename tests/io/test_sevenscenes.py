@@ -7,6 +7,7 @@ import pytest
 
 from gsffkit.errors import DatasetError
 from gsffkit.io.sevenscenes import SevenScenesReader
+from gsffkit.structures import SequenceInfo
 from tests.io.fixtures import expected_depth, expected_rgb, write_7scenes
 
 
@@ -22,6 +23,9 @@ def test_original_layout_round_trip_and_65535_invalid(tmp_path):
         assert f.timestamp == pytest.approx(i / 30)
     assert w.depth[0][1, 1] == 65535 and r[0].depth[1, 1] == 0.0
     assert r[0].source_name == "seq-01/frame-000000.color.png"
+    # two unregistered Kinect cameras: flagged, and the flag survives the manifest round trip
+    assert r.info.rgb_depth_registered is False
+    assert SequenceInfo.from_dict(r.info.to_dict()).rgb_depth_registered is False
 
 
 def test_3dmatch_layout_reads_camera_intrinsics(tmp_path):
