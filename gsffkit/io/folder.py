@@ -94,6 +94,10 @@ class FolderOptions:
     """TUM pose association window in s; default 0.08 (MonoGS/SplaTAM)."""
     crop_edge: int = 0
     """Pixels cropped from each border; default 0."""
+    registered: bool = True
+    """Colour is registered to depth (pixel (u, v) of both shows the same point; what RealSense
+    ``align`` / Azure Kinect transformation give); default True. False: tracking uses depth
+    alone."""
 
 
 def _images(folder: Path, exts: tuple[str, ...]) -> list[Path]:
@@ -197,7 +201,8 @@ class FolderReader(SequenceReader):
         records = [FrameRecord(timestamp=float(t), color=c, depth=d, cam_to_world=None if poses is None else poses[k],
                                source_index=k) for k, (t, (c, d)) in enumerate(zip(ts, pairs, strict=True))]
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
-                         crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth))
+                         crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth),
+                         rgb_depth_registered=bool(opts.registered))
         self._setup(root=root, name=root.name, records=records, intrinsics=intr, spec=spec, options=opts,
                     calibration_files=calib,
                     extra={"intrinsics_file": None if ipath is None else str(ipath), "poses": pose_src,

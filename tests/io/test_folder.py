@@ -23,6 +23,8 @@ def test_round_trip_by_stem_with_pose_dir_and_json_intrinsics(tmp_path):
         np.testing.assert_array_equal(f.depth, expected_depth(w.depth[k], 1000.0))
         np.testing.assert_allclose(f.cam_to_world, w.poses[k], atol=1e-15)
         assert f.timestamp == float(k)  # numeric stems 0000, 0001, ...
+    assert r.info.rgb_depth_registered  # the default; an unregistered camera says so:
+    assert FolderReader(w.root, registered=False).info.rgb_depth_registered is False
 
 
 def test_pairs_by_order_when_stems_differ(tmp_path):
