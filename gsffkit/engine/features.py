@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -90,8 +91,16 @@ def semantic_loss(feature_image: torch.Tensor, labels: torch.Tensor, num_classes
 
 
 def decode_labels(feature_image: torch.Tensor, num_classes: int) -> torch.Tensor:
-    """Eq. 10: argmax over the first ``num_classes`` channels of [..., N] features -> [...] int64."""
-    return feature_image[..., :num_classes].argmax(-1)
+    """Eq. 10: class ids [...] int64 from [..., N] features, ``1 + argmax`` over channels
+    ``1 .. num_classes - 1``. Void (0) is never predicted: training ignores void pixels, so the
+    void channel is never a target, and the metrics ignore void ground truth. Ties (e.g. no
+    Gaussian covers the pixel) go to class 1. Works on numpy arrays too. With
+    ``num_classes < 2`` there is no class: everything decodes to void."""
+    if num_classes < 2:
+        if isinstance(feature_image, torch.Tensor):
+            return torch.zeros(feature_image.shape[:-1], dtype=torch.int64, device=feature_image.device)
+        return np.zeros(feature_image.shape[:-1], dtype=np.int64)
+    return feature_image[..., 1:num_classes].argmax(-1) + 1
 
 
 @dataclass(frozen=True)

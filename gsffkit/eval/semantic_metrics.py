@@ -165,22 +165,18 @@ def semantic_metrics(frames: list[np.ndarray], num_classes: int,
 
 
 def decode_labels(features, num_classes: int):
-    """Class ids from features [..., F] (torch tensor or numpy array): the first
-    ``num_classes`` channels are class logits (as trained with cross-entropy, void ignored);
-    the id is ``1 + argmax`` over channels ``1 .. num_classes - 1``.
-
-    Void (0) is never predicted: the training loss ignores void pixels, so the void channel is
-    never a target (it is only pushed down through the softmax), and the metrics ignore void GT,
-    so predicting void on a labelled pixel could only ever count as a miss. (The engine's own
-    ``gsffkit.engine.features.decode_labels`` takes the argmax over channels 0..K-1; the two
-    differ only where the void channel wins, which this rule always scores as a class.) Ties
-    (e.g. pixels no Gaussian covers, features all 0) go to the lowest id, 1. With
-    ``num_classes < 2`` there is no class to predict: raises :class:`EvalError`.
+    """Class ids from features [..., F] (torch tensor or numpy array) by the engine's rule
+    (:func:`gsffkit.engine.features.decode_labels`: ``1 + argmax`` over channels
+    ``1 .. num_classes - 1``; void is never predicted, ties go to class 1), after checking the
+    inputs: ``num_classes < 2`` (no class to predict) or fewer feature channels than classes
+    raise :class:`EvalError`.
     """
+    from gsffkit.engine.features import decode_labels as engine_decode
+
     if num_classes < 2:
         raise EvalError(f"decoding labels needs num_classes >= 2 (void + one class), got {num_classes}"
                         " (param=num_classes)")
     if features.shape[-1] < num_classes:
         raise EvalError(f"features have {features.shape[-1]} channels < num_classes {num_classes}"
                         " (param=feature_dim)")
-    return features[..., 1:num_classes].argmax(-1) + 1  # numpy and torch alike
+    return engine_decode(features, num_classes)

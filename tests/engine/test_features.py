@@ -40,10 +40,14 @@ def test_semantic_loss_ignores_void_hand_computed():
     assert float(feat.semantic_loss(logits, torch.zeros(1, 2, dtype=torch.int64), 3)) == 0.0
 
 
-def test_decode_uses_first_num_classes_channels():
+def test_decode_uses_first_num_classes_channels_and_never_void():
     f = torch.tensor([[0.1, 0.9, 0.2, 5.0]])  # channel 3 is beyond num_classes
     assert feat.decode_labels(f, 3).tolist() == [1]
     assert feat.decode_labels(f, 4).tolist() == [3]
+    g = torch.tensor([[9.0, 0.2, 0.7], [9.0, 0.0, 0.0]])  # void logit highest: still a class; tie -> 1
+    assert feat.decode_labels(g, 3).tolist() == [2, 1]
+    assert feat.decode_labels(g.numpy(), 3).tolist() == [2, 1]
+    assert feat.decode_labels(g, 1).tolist() == [0, 0]  # no class channels: void
 
 
 def test_two_class_toy_learns_labels_and_leaves_geometry_bit_identical():
