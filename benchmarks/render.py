@@ -239,22 +239,50 @@ def main() -> None:
 
     peak_mm = sgemm_gflops()
     peak_nom, nom_desc = nominal_gflops()
-    configs = ([((320, 240), 30_000, 4)] if args.quick else
+    # --quick: the headline config, plus 160x120 with the same scene and N (cpu only) for
+    # the per-pixel scaling line.
+    configs = ([((320, 240), 30_000, 4), ((160, 120), 30_000, 4)] if args.quick else
                [(r, n, c) for r in RESOLUTIONS for n in COUNTS for c in CHANNELS])
     rows = []
     for res, n, c in configs:
         cpu = _spawn(res, n, c, "cpu", args.reps, args.max_seconds)
         ref = None
-        if not args.no_torch and (res, n, c) not in TORCH_SKIP:
+        quick_extra = args.quick and res != (320, 240)
+        if not args.no_torch and not quick_extra and (res, n, c) not in TORCH_SKIP:
             ref = _spawn(res, n, c, "torch", args.torch_reps, args.max_seconds)
         rows.append((cpu, ref))
         _print_row(cpu, ref, peak_mm)
     header = _header(peak_mm, peak_nom, nom_desc)
     table = _table(rows, peak_mm)
-    print(header + "\n" + table)
+    scaling = _pixel_scaling(rows)
+    print(header + "\n" + table + "\n\n" + scaling)
     if args.write:
         args.write.parent.mkdir(parents=True, exist_ok=True)
-        args.write.write_text(header + "\n" + table + "\n")
+        args.write.write_text(header + "\n" + table + "\n\n" + scaling + "\n")
+
+
+def _pixel_scaling(rows) -> str:
+    """Per-pixel cost of the cpu backend at 160x120 vs 320x240 (same scene, same N and
+    channels): a ratio <= 1 means the cost grows no faster than linearly in pixels."""
+    by_key = {}
+    for cpu, _ in rows:
+        if cpu is not None:
+            by_key[(cpu["res"], cpu["n"], cpu["channels"])] = cpu
+    lines = ["Per-pixel cost, cpu backend, 160x120 -> 320x240 (same scene, N, channels; "
+             "ns per pixel, ratio = 320x240 / 160x120):", "",
+             "| N | ch | fwd ns/px | fwd+bwd ns/px | fwd ratio | fwd+bwd ratio | lanes/px |",
+             "|---|---|---|---|---|---|---|"]
+    for (res, n, c), big in sorted(by_key.items()):
+        small = by_key.get(("160x120", n, c))
+        if res != "320x240" or small is None:
+            continue
+        px_b, px_s = 320 * 240, 160 * 120
+        f_b, f_s = big["fwd_ms"] * 1e6 / px_b, small["fwd_ms"] * 1e6 / px_s
+        b_b, b_s = big["fwdbwd_ms"] * 1e6 / px_b, small["fwdbwd_ms"] * 1e6 / px_s
+        lanes = f"{small['lanes'] / px_s:.0f} -> {big['lanes'] / px_b:.0f}"
+        lines.append(f"| {n // 1000}k | {c} | {f_s:.0f} -> {f_b:.0f} | {b_s:.0f} -> {b_b:.0f} | "
+                     f"{f_b / f_s:.2f} | {b_b / b_s:.2f} | {lanes} |")
+    return "\n".join(lines)
 
 
 def _header(peak_mm, peak_nom, nom_desc) -> str:
@@ -272,7 +300,9 @@ def _row_cells(cpu, ref, peak_mm):
     cells = [cpu["res"], f"{cpu['n'] // 1000}k", str(cpu["channels"]),
              f"{cpu['fwd_ms']:.1f}", f"{cpu['fwdbwd_ms']:.1f}", f"{cpu['fwdbwd_cpu_ms']:.1f}",
              f"{cpu['peak_mb']:.0f}",
-             f"{cpu['pairs'] / 1e6:.2f}", f"{pairs_s / 1e6:.0f}", f"{peak_mm / gflops:.1f}x"]
+             f"{cpu['pairs'] / 1e6:.2f}",
+             f"{cpu['lanes'] / 1e6:.2f} ({100 * cpu['blended'] / max(cpu['lanes'], 1):.0f}%)",
+             f"{pairs_s / 1e6:.0f}", f"{peak_mm / gflops:.1f}x"]
     if ref:
         cells += [f"{ref['fwd_ms']:.0f}", f"{ref['fwdbwd_ms']:.0f}", f"{ref['peak_mb']:.0f}",
                   f"{ref['fwd_ms'] / cpu['fwd_ms']:.0f}x", f"{ref['fwdbwd_ms'] / cpu['fwdbwd_ms']:.0f}x"]
@@ -283,7 +313,7 @@ def _row_cells(cpu, ref, peak_mm):
 
 def _table(rows, peak_mm) -> str:
     head = ["res", "N", "ch", "cpu fwd ms", "cpu fwd+bwd ms", "cpu fwd+bwd CPU-time ms",
-            "cpu peak MB", "cand. pairs M",
+            "cpu peak MB", "cand. pairs M", "lanes M (blended %)",
             "pairs/s M (fwd)", "composite vs sgemm", "torch fwd ms", "torch fwd+bwd ms",
             "torch peak MB", "speed-up fwd", "speed-up fwd+bwd"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

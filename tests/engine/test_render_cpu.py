@@ -196,6 +196,27 @@ def test_thread_count_does_not_change_result():
         assert torch.equal(g1[name], g2[name]), name
 
 
+def test_pooled_raster_state_is_never_shared_by_live_graphs():
+    """The backend reuses its per-render C++ state once no autograd graph holds it; three
+    renders alive at once (more than the pool of two) must each keep their own state."""
+    scenes = [make_scene(s, n=300, width=40, height=30, n_features=1, dtype=torch.float32) for s in (4, 5, 6)]
+
+    def forward(sc):
+        args = _inputs(sc, torch.float32)
+        out = render(*args[:4], sc.camera, settings=CPU)
+        g = torch.Generator().manual_seed(0)
+        loss = sum((x * torch.randn(x.shape, generator=g)).sum() for x in (out.rgb, out.depth, out.alpha))
+        return args[0], loss
+
+    live = [forward(sc) for sc in scenes]  # three graphs alive at once
+    for _, loss in reversed(live):
+        loss.backward()
+    for (means, _), sc in zip(live, scenes):  # against one render at a time
+        ref, loss = forward(sc)
+        loss.backward()
+        assert torch.equal(means.grad, ref.grad)
+
+
 def test_build_dir_follows_torch_extensions_dir(monkeypatch, tmp_path):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     path = cpu_backend._build_dir("gsffkit_render_cpu_x")
@@ -228,3 +249,27 @@ def test_build_failure_falls_back_to_torch_with_one_warning(monkeypatch, caplog)
         cpu_backend.reset_build_cache()
         backends.reset_backend_cache()
     assert cpu_backend.available(torch.device("cpu"))[0]
+
+
+@pytest.mark.parametrize("xi", [(0.0,) * 6, (0.01, 0.0, -0.02, 1e-5, 0.0, 2e-5),
+                                (0.05, 0.1, -0.05, 0.3, -0.2, 0.1)])
+def test_native_pose_delta_matches_torch_backend(xi):
+    """The cpu backend applies se3_exp(pose_delta) @ world_to_cam itself (both branches of
+    the small-angle switch): pose and world_to_cam gradients as with the torch backend."""
+    scene = make_scene(2, n=300, width=64, height=48, n_features=0)
+    grads = {}
+    for settings in (CPU, TORCH):
+        args = _inputs(scene)[:4]
+        w0 = scene.camera.world_to_cam.double().clone().requires_grad_(True)
+        delta = torch.tensor(xi, dtype=torch.float64, requires_grad=True)
+        c = scene.camera
+        out = render(*args, Camera(c.fx, c.fy, c.cx, c.cy, c.width, c.height, w0),
+                     pose_delta=delta, settings=settings)
+        g = torch.Generator().manual_seed(0)
+        loss = ((out.rgb * torch.randn(out.rgb.shape, generator=g, dtype=torch.float64)).sum()
+                + (out.depth * torch.randn(out.depth.shape, generator=g, dtype=torch.float64)).sum())
+        loss.backward()
+        grads[settings.backend] = {"pose_delta": delta.grad, "world_to_cam": w0.grad,
+                                   "means": args[0].grad}
+    for name, want in grads["torch"].items():
+        _assert_grad_close(name, grads["cpu"][name], want)

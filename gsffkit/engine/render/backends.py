@@ -3,7 +3,9 @@
 Validates and normalises the inputs once (so every backend sees the same shapes: means [N, 3],
 log_scales [N], opacity_logits [N], colors [N, 3], features [N, F] or None), applies the pose
 delta in torch (``se3_exp(delta) @ world_to_cam``, so every backend yields pose gradients) and
-picks the backend. Backend modules are ``gsffkit.engine.render.<name>_backend`` with
+picks the backend. A backend module with ``NATIVE_POSE_DELTA = True`` (the cpu backend) gets
+``pose_delta=`` passed to its render instead and applies the same math itself. Backend
+modules are ``gsffkit.engine.render.<name>_backend`` with
 
     available(device) -> (ok, reason)
     render(means, log_scales, opacity_logits, colors, camera, features, render_features,
@@ -195,20 +197,28 @@ def dispatch(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torc
     else:
         features = None
     w2c = _check_camera(camera, device, dtype)
+    name = select_backend(settings, device)
+    module = _module(name)
+    # A backend with NATIVE_POSE_DELTA applies the delta itself (same math, its own gradient):
+    # the cpu backend does, which saves ~40 small torch ops per call.
+    native_pose = getattr(module, "NATIVE_POSE_DELTA", False)
+    extra = {}
     if pose_delta is not None:
         pose_delta = _check_tensor(pose_delta, "pose_delta", device)
         if tuple(pose_delta.shape) != (6,):
             raise RenderError(f"pose_delta must have shape [6] (rho, theta), got "
                               f"{list(pose_delta.shape)}{where(param='pose_delta')}")
-        w2c = se3_exp(pose_delta.to(dtype)) @ w2c
+        if native_pose:
+            extra["pose_delta"] = pose_delta
+        else:
+            w2c = se3_exp(pose_delta.to(dtype)) @ w2c
     # Plain Python numbers for the backends (a camera built from NumPy values is accepted).
     camera_eff = dataclasses.replace(
         camera, fx=float(camera.fx), fy=float(camera.fy), cx=float(camera.cx),
         cy=float(camera.cy), width=int(camera.width), height=int(camera.height),
         world_to_cam=w2c)
 
-    name = select_backend(settings, device)
-    out = _module(name).render(means, log_scales, opacity_logits, colors, camera_eff, features,
-                               render_features, settings)
+    out = module.render(means, log_scales, opacity_logits, colors, camera_eff, features,
+                        render_features, settings, **extra)
     out.stats.setdefault("backend", name)
     return out

@@ -1,7 +1,10 @@
 """Compiled CPU renderer backend: C++ projection, binning, compositing and backward.
 
 The kernels (``csrc/render_cpu.cpp``) implement the math of :mod:`gsffkit.engine.render.api`
-in float32, parallel over 16x16 tiles with OpenMP and vectorised over 8-pixel row halves.
+in float32, parallel over 16x16 tiles with OpenMP and vectorised over 8-pixel row halves or
+16-pixel rows (AVX-512). The pose delta is applied inside the kernel (``NATIVE_POSE_DELTA``),
+and the ``Raster`` objects that hold the state between forward and backward are pooled, so a
+render allocates nothing on the C++ side once warm.
 They are compiled on first use with ``torch.utils.cpp_extension.load`` (ninja) into
 ``$TORCH_EXTENSIONS_DIR`` or ``~/.cache/gsffkit/torch_extensions`` and cached there; torch's
 file baton in the build folder serialises concurrent builds across processes, a lock here
@@ -126,6 +129,38 @@ def reset_build_cache() -> None:
     """Forget the build result (tests; after installing a compiler)."""
     with _LOCK:
         _STATE.clear()
+        _POOL.clear()
+
+
+# Raster objects are reused once no autograd graph holds them any more: their buffers keep
+# their capacity, so a render allocates (and page-faults) nothing on the C++ side. A pooled
+# object is free when only the pool, the loop variable and getrefcount's argument refer to it.
+_POOL: list = []
+_POOL_SIZE = 2
+
+
+def _free_refcount() -> int:
+    """getrefcount of a pooled object nothing else holds, seen from the loop in _take_raster
+    (3 on CPython 3.11: pool, loop variable, argument). Measured rather than assumed, since
+    interpreters that borrow the loop variable's reference count one less; a Raster in use
+    is also held by its autograd ctx and always counts more."""
+    probe = [object()]
+    for r in probe:
+        return sys.getrefcount(r)
+    return 0
+
+
+_FREE_REFS = _free_refcount()
+
+
+def _take_raster(ext):
+    for r in _POOL:
+        if sys.getrefcount(r) == _FREE_REFS:
+            return r
+    r = ext.Raster()
+    if len(_POOL) < _POOL_SIZE:
+        _POOL.append(r)
+    return r
 
 
 def available(device: torch.device) -> tuple[bool, str]:
@@ -145,10 +180,13 @@ def _ptr(t: torch.Tensor | None) -> int:
 
 
 class _CpuRender(torch.autograd.Function):
-    """Inputs float32 contiguous CPU tensors; outputs rgb, depth, alpha, feat, vis, touched, radii."""
+    """Inputs float32 contiguous CPU tensors (the pose delta float64, or None); outputs rgb,
+    depth, alpha, feat, vis, touched, radii. The pose is se3_exp(pose_delta) @ w2c, applied
+    (with its Jacobian) in the kernel's double-precision prologue."""
 
     @staticmethod
-    def forward(ctx, means, log_scales, opacity_logits, colors, features, w2c, params, info):
+    def forward(ctx, means, log_scales, opacity_logits, colors, features, w2c, pose_delta,
+                params, info):
         ext = extension()
         n = means.shape[0]
         h, w = params.height, params.width
@@ -156,14 +194,16 @@ class _CpuRender(torch.autograd.Function):
         rgb = torch.empty(h, w, 3, dtype=torch.float32)
         depth = torch.empty(h, w, dtype=torch.float32)
         alpha = torch.empty(h, w, dtype=torch.float32)
-        feat = torch.zeros(h, w, f, dtype=torch.float32)
-        visible = torch.zeros(n, dtype=torch.uint8)
-        touched = torch.zeros(n, dtype=torch.int32)
-        radii = torch.zeros(n, dtype=torch.int32)
+        feat = torch.zeros(h, w, f, dtype=torch.float32) if f else rgb.new_empty(h, w, 0)
+        # Written for every Gaussian by the kernel (bool is one byte, 0 or 1).
+        visible = torch.empty(n, dtype=torch.bool)
+        touched = torch.empty(n, dtype=torch.int32)
+        radii = torch.empty(n, dtype=torch.int32)
         save_w = bool(features is not None and ctx.needs_input_grad[4])
-        raster = ext.Raster()
+        raster = _take_raster(ext)
         raster.forward(params, n, f, _ptr(means), _ptr(log_scales), _ptr(opacity_logits),
-                       _ptr(colors), _ptr(features), _ptr(w2c), _ptr(rgb), _ptr(depth),
+                       _ptr(colors), _ptr(features), _ptr(w2c), _ptr(pose_delta), _ptr(rgb),
+                       _ptr(depth),
                        _ptr(alpha), _ptr(feat) if f else 0, _ptr(visible), _ptr(touched),
                        _ptr(radii), save_w)
         info["pairs"] = int(raster.pairs)
@@ -174,20 +214,20 @@ class _CpuRender(torch.autograd.Function):
         ctx.raster = raster
         ctx.info = info
         ctx.n_feat = f
-        ctx.save_for_backward(means, log_scales, w2c)
+        ctx.has_pose = pose_delta is not None
+        ctx.save_for_backward(means, log_scales)
         ctx.set_materialize_grads(False)
-        visible = visible.bool()
         ctx.mark_non_differentiable(visible, touched, radii)
         return rgb, depth, alpha, feat, visible, touched, radii
 
     @staticmethod
     def backward(ctx, g_rgb, g_depth, g_alpha, g_feat, _g_vis, _g_touched, _g_radii):
-        means, log_scales, w2c = ctx.saved_tensors
+        means, log_scales = ctx.saved_tensors
         raster = ctx.raster
         n = means.shape[0]
         need = ctx.needs_input_grad
-        out = [None] * 8
-        geometry_wanted = any(need[i] for i in (0, 1, 2, 3, 5))
+        out = [None] * 9
+        geometry_wanted = any(need[i] for i in (0, 1, 2, 3, 5, 6))
         if geometry_wanted and any(g is not None for g in (g_rgb, g_depth, g_alpha)):
             g_rgb = None if g_rgb is None else g_rgb.to(torch.float32).contiguous()
             g_depth = None if g_depth is None else g_depth.to(torch.float32).contiguous()
@@ -197,10 +237,11 @@ class _CpuRender(torch.autograd.Function):
             go = torch.empty(n, dtype=torch.float32)
             gc = torch.empty(n, 3, dtype=torch.float32)
             gw = torch.empty(4, 4, dtype=torch.float32)
-            raster.backward_geometry(_ptr(means), _ptr(log_scales), _ptr(w2c), _ptr(g_rgb),
+            gx = torch.empty(6, dtype=torch.float32) if ctx.has_pose else None
+            raster.backward_geometry(_ptr(means), _ptr(log_scales), _ptr(g_rgb),
                                      _ptr(g_depth), _ptr(g_alpha), _ptr(gm), _ptr(gl),
-                                     _ptr(go), _ptr(gc), _ptr(gw))
-            out[0], out[1], out[2], out[3], out[5] = gm, gl, go, gc, gw
+                                     _ptr(go), _ptr(gc), _ptr(gw), _ptr(gx))
+            out[0], out[1], out[2], out[3], out[5], out[6] = gm, gl, go, gc, gw, gx
         if need[4] and ctx.n_feat:
             gf = torch.empty(n, ctx.n_feat, dtype=torch.float32)
             if g_feat is None:
@@ -210,7 +251,7 @@ class _CpuRender(torch.autograd.Function):
                 raster.backward_features(_ptr(g_feat), _ptr(gf))
             out[4] = gf
         ctx.info["kernel_ms"] = dict(raster.timings_ms)
-        return tuple(out[i] if need[i] else None for i in range(8))
+        return tuple(out[i] if need[i] else None for i in range(9))
 
 
 def _params(ext, camera: Camera, settings: RenderSettings):
@@ -226,13 +267,21 @@ def _params(ext, camera: Camera, settings: RenderSettings):
     return p
 
 
+NATIVE_POSE_DELTA = True
+"""The dispatch passes ``pose_delta`` through instead of applying it in torch: the kernel
+computes se3_exp(pose_delta) @ world_to_cam and its Jacobian itself (in double, the formula of
+:func:`gsffkit.engine.lie.se3_exp`), which saves the ~40 small torch ops and their autograd
+nodes of every tracking or mapping iteration."""
+
+
 def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.Tensor,
            colors: torch.Tensor, camera: Camera, features: torch.Tensor | None,
-           render_features: bool, settings: RenderSettings) -> RenderOutput:
+           render_features: bool, settings: RenderSettings,
+           pose_delta: torch.Tensor | None = None) -> RenderOutput:
     """Render validated, normalised CPU inputs (see :func:`gsffkit.engine.render.api.render`).
 
-    ``camera.world_to_cam`` is the effective pose (pose delta applied by the dispatch); its
-    gradient is returned through autograd, so the pose delta gets one.
+    The pose is ``se3_exp(pose_delta) @ camera.world_to_cam`` (``pose_delta`` [6] or None);
+    gradients reach both through autograd.
     """
     t0 = time.perf_counter()
     ext = extension()
@@ -246,7 +295,9 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
     info: dict = {}
     rgb, depth, alpha, feat, visible, touched, radii = _CpuRender.apply(
         prep(means), prep(log_scales.reshape(-1)), prep(opacity_logits.reshape(-1)),
-        prep(colors), feats, prep(camera.world_to_cam), _params(ext, camera, settings), info)
+        prep(colors), feats, prep(camera.world_to_cam),
+        None if pose_delta is None else pose_delta.to(torch.float64).contiguous(),
+        _params(ext, camera, settings), info)
     if dtype != f32:
         rgb, depth, alpha, feat = rgb.to(dtype), depth.to(dtype), alpha.to(dtype), feat.to(dtype)
     # The same dict object: the backward adds its kernel timings to it.

@@ -23,7 +23,7 @@ T* ptr(std::uintptr_t a) {
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "gsffkit compiled CPU Gaussian rasterizer";
-  m.attr("ABI") = 1;
+  m.attr("ABI") = 2;
   py::class_<Params>(m, "Params")
       .def(py::init<>())
       .def_readwrite("width", &Params::width)
@@ -68,33 +68,36 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
             return static_cast<int64_t>(r.proj.size() * 4 + r.bbox.size() * 4 +
                                         r.tile_g.size() * 12 + r.g_eoff.size() * 4 +
                                         r.e_woff.size() * 8 + r.wbuf.size() * 4 +
-                                        r.t_final.size() * 4 + r.last.size() * 4);
+                                        r.t_final.size() * 4 + r.stop_at.size() * 4);
           })
       .def(
           "forward",
           [](Raster& r, const Params& p, int64_t n, int64_t f, std::uintptr_t means,
              std::uintptr_t log_scales, std::uintptr_t opacity_logits, std::uintptr_t colors,
-             std::uintptr_t features, std::uintptr_t w2c, std::uintptr_t rgb, std::uintptr_t depth,
+             std::uintptr_t features, std::uintptr_t w2c0, std::uintptr_t pose_delta,
+             std::uintptr_t rgb, std::uintptr_t depth,
              std::uintptr_t alpha, std::uintptr_t feat, std::uintptr_t visible,
              std::uintptr_t touched, std::uintptr_t radii, bool save_w) {
             r.forward(p, n, f, ptr<const float>(means), ptr<const float>(log_scales),
                       ptr<const float>(opacity_logits), ptr<const float>(colors),
-                      ptr<const float>(features), ptr<const float>(w2c), ptr<float>(rgb),
+                      ptr<const float>(features), ptr<const float>(w2c0),
+                      ptr<const double>(pose_delta), ptr<float>(rgb),
                       ptr<float>(depth), ptr<float>(alpha), ptr<float>(feat),
                       ptr<uint8_t>(visible), ptr<int32_t>(touched), ptr<int32_t>(radii), save_w);
           },
           py::call_guard<py::gil_scoped_release>())
       .def(
           "backward_geometry",
-          [](Raster& r, std::uintptr_t means, std::uintptr_t log_scales, std::uintptr_t w2c,
+          [](Raster& r, std::uintptr_t means, std::uintptr_t log_scales,
              std::uintptr_t g_rgb, std::uintptr_t g_depth, std::uintptr_t g_alpha,
              std::uintptr_t g_means, std::uintptr_t g_log_scales, std::uintptr_t g_opacity,
-             std::uintptr_t g_colors, std::uintptr_t g_w2c) {
+             std::uintptr_t g_colors, std::uintptr_t g_w2c0, std::uintptr_t g_pose_delta) {
             r.backward_geometry(ptr<const float>(means), ptr<const float>(log_scales),
-                                ptr<const float>(w2c), ptr<const float>(g_rgb),
+                                ptr<const float>(g_rgb),
                                 ptr<const float>(g_depth), ptr<const float>(g_alpha),
                                 ptr<float>(g_means), ptr<float>(g_log_scales),
-                                ptr<float>(g_opacity), ptr<float>(g_colors), ptr<float>(g_w2c));
+                                ptr<float>(g_opacity), ptr<float>(g_colors), ptr<float>(g_w2c0),
+                                ptr<float>(g_pose_delta));
           },
           py::call_guard<py::gil_scoped_release>())
       .def(

@@ -1,18 +1,24 @@
 // Kernels of the compiled CPU rasterizer (see render_cpu.h and gsffkit/engine/render/api.py).
 //
 // Layout: each 16x16 tile is composited Gaussian-major: for every Gaussian of the tile's
-// depth-sorted list, the rows of its pixel rectangle are processed in 8-lane halves whose
-// per-pixel state (T, colour, depth, last index) lives in tile-local arrays, so the lane loop
-// is branch-free and vectorises. Whether a rectangle needs one or both halves of a row is
-// decided once per (Gaussian, tile) entry, and the row-independent column terms (dx, a dx^2,
-// the column mask) are computed once per entry too. Lane selects are bit operations (sel()),
-// not vector ternaries, which GCC lowers through scalar mask code when AVX-512 is enabled.
+// depth-sorted list, the rows of its pixel rectangle are processed as lane groups whose
+// per-pixel state (T, colour, depth, stop index) lives in tile-local arrays, so the lane loop
+// is branch-free and vectorises. A rectangle inside one 8-pixel half of the tile rows uses
+// 8-lane groups, one straddling both halves one 16-lane group per row (decided once per
+// (Gaussian, tile) entry); the row-independent column terms (dx, a dx^2, the column mask)
+// are computed once per entry too. Each entry's rows are done in two passes: alpha and its
+// tests for all rows first (independent long exp chains the out-of-order core overlaps),
+// then the blend (forward) or gradient (backward) pass. Lane selects are bit operations
+// (sel()), not vector ternaries, which GCC lowers through scalar mask code with AVX-512.
+// Projection, binning and compositing allocate nothing when the Raster is reused (the Python
+// side keeps a small pool); tile lists are prefetched a few entries ahead.
 //
 // The file must be compiled with -ffp-contract=off: the forward, the feature pass and the
 // backward recompute alpha with the same inline function and their skip decisions must agree
 // bit for bit. Fused multiply-adds appear only where written out (vfma(): the exp polynomial,
 // which is the same inline code in every pass, and the backward's accumulations, which no
-// skip decision reads).
+// skip decision reads). 8- and 16-lane groups compute the same lane-wise operations, so the
+// group width never changes a value.
 #include "render_cpu.h"
 
 #include <algorithm>
@@ -20,6 +26,9 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <type_traits>
+#include <cstdio>
+#include <unistd.h>
 
 #if defined(__AVX__)
 #include <immintrin.h>
@@ -32,32 +41,70 @@
 namespace gsffcpu {
 namespace {
 
-// 8 lanes: one AVX2 register (two SSE registers on CPUs without AVX2; GCC/Clang vector
-// extensions lower them to whatever the target has). With AVX-512 the build gets 32 vector
-// registers (fewer spills) but keeps 8 lanes: 16-lane rows measured slower here (more
-// lanes per candidate pair for the small rectangles of SLAM maps, and masked selects).
+// Lane groups of 8 (one AVX2 register) and 16 (one AVX-512 register, a full tile row) pixels;
+// GCC/Clang vector extensions lower them to whatever the target has (two AVX2 or four SSE
+// registers per 16-lane group without AVX-512). An entry whose rectangle lies in one 8-pixel
+// half of the tile rows uses 8-lane groups; one that straddles the halves uses one 16-lane
+// group per row (the same lanes as two 8-lane groups, half the instructions with AVX-512).
+// Always using 16 lanes measured slower (53% more lanes for the small rectangles of SLAM maps).
 constexpr int kLanes = 8;
-static_assert(kTile % kLanes == 0 && kTile / kLanes <= 2, "a tile row is one or two groups");
+static_assert(kTile == 2 * kLanes, "a tile row is one 16-lane group or two 8-lane halves");
 // Per-Gaussian loops shorter than this run on the calling thread: they take well under a
 // millisecond, and on a busy machine an OpenMP barrier can cost more than that.
 constexpr int64_t kParallelMin = 1 << 17;
+// The projection of a SLAM map (tens of thousands of Gaussians) is worth splitting.
+constexpr int64_t kParallelMinProject = 1 << 13;
+
+// Threads for a render call's parallel regions: all of them (p.threads) on an idle machine,
+// one when other tasks already keep every CPU busy (Linux: /proc/loadavg's count of runnable
+// tasks, which includes the caller and at most one spinning helper of ours on an idle
+// 2-CPU machine). On a busy machine a parallel region waits at its end for a descheduled
+// helper thread: measured 5-8 ms per region here (projection 7 ms instead of 1.2, the
+// forward 16 ms instead of 8.5 with one thread). Read once per forward and per backward.
+int short_loop_threads(int nth) {
+  if (nth <= 1) return 1;
+  int running = 0;
+  if (FILE* fh = std::fopen("/proc/loadavg", "r")) {
+    double l1, l5, l15;
+    if (std::fscanf(fh, "%lf %lf %lf %d", &l1, &l5, &l15, &running) != 4) running = 0;
+    std::fclose(fh);
+  }
+  const long cpus = sysconf(_SC_NPROCESSORS_ONLN);
+  return (cpus > 0 && running - 1 >= cpus) ? 1 : nth;
+}
+constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the compositing loops
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
 // Forward, feature pass and backward evaluate alpha with eval_lanes(), so their skip
-// decisions agree bit for bit.
+// decisions agree bit for bit (an entry uses the same group width in every pass).
 typedef float vf __attribute__((vector_size(4 * kLanes)));
 typedef int32_t vi __attribute__((vector_size(4 * kLanes)));
+typedef float vf16 __attribute__((vector_size(4 * kTile)));
+typedef int32_t vi16 __attribute__((vector_size(4 * kTile)));
 
-inline vf splat(float a) { return vf{a, a, a, a, a, a, a, a}; }
-inline vi splati(int32_t a) { return vi{a, a, a, a, a, a, a, a}; }
+template <class VF> struct VecTraits;
+template <> struct VecTraits<vf> { typedef vi I; static constexpr int L = kLanes; };
+template <> struct VecTraits<vf16> { typedef vi16 I; static constexpr int L = kTile; };
+template <class VF> using VI = typename VecTraits<VF>::I;
+
+// Broadcasts as initializer lists (a loop of lane stores compiles to masked moves).
+template <class V, class S>
+inline V bcast(S a) {
+  if constexpr (sizeof(V) == 32) return V{a, a, a, a, a, a, a, a};
+  else return V{a, a, a, a, a, a, a, a, a, a, a, a, a, a, a, a};
+}
+template <class VF> inline VF splat(float a) { return bcast<VF, float>(a); }
+template <class VI_> inline VI_ splati(int32_t a) { return bcast<VI_, int32_t>(a); }
 // Lane selects as bit operations (m lanes are all ones or all zeros). The vector ternary
 // `m ? a : b` means the same, but GCC lowers it through scalar mask code when AVX-512 is on.
-inline vf sel(vi m, vf a, vf b) { return (vf)(((vi)a & m) | ((vi)b & ~m)); }
-inline vi seli(vi m, vi a, vi b) { return (a & m) | (b & ~m); }
+template <class VF> inline VF sel(VI<VF> m, VF a, VF b) {
+  return (VF)(((VI<VF>)a & m) | ((VI<VF>)b & ~m));
+}
+template <class VI_> inline VI_ seli(VI_ m, VI_ a, VI_ b) { return (a & m) | (b & ~m); }
 template <typename V>
 V lane_index() {
   V r;
-  for (int i = 0; i < kLanes; ++i) r[i] = i;
+  for (int i = 0; i < static_cast<int>(sizeof(V) / 4); ++i) r[i] = i;
   return r;
 }
 // a < b ? a : b lane-wise (exactly what minps computes).
@@ -65,20 +112,54 @@ inline vf vmin(vf a, vf b) {
 #if defined(__AVX__)
   return _mm256_min_ps(a, b);
 #else
-  return sel(a < b, a, b);
+  return sel<vf>(a < b, a, b);
 #endif
 }
-inline vf vload(const float* p) { vf r; std::memcpy(&r, p, sizeof(r)); return r; }
-inline vi vloadi(const int32_t* p) { vi r; std::memcpy(&r, p, sizeof(r)); return r; }
-inline void vstore(float* p, vf a) { std::memcpy(p, &a, sizeof(a)); }
-inline void vstorei(int32_t* p, vi a) { std::memcpy(p, &a, sizeof(a)); }
+inline vf16 vmin(vf16 a, vf16 b) {
+#if defined(__AVX512F__)
+  return _mm512_min_ps(a, b);
+#else
+  return sel<vf16>(a < b, a, b);
+#endif
+}
+template <class V> inline V vload(const float* p) { V r; std::memcpy(&r, p, sizeof(r)); return r; }
+template <class V> inline V vloadi(const int32_t* p) { V r; std::memcpy(&r, p, sizeof(r)); return r; }
+template <class V> inline void vstore(float* p, V a) { std::memcpy(p, &a, sizeof(a)); }
+template <class V> inline void vstorei(int32_t* p, V a) { std::memcpy(p, &a, sizeof(a)); }
 inline int32_t hsum(vi a) { return a[0] + a[1] + a[2] + a[3] + a[4] + a[5] + a[6] + a[7]; }
+// Halves of a 16-lane vector (no memory round trip: an address-taken accumulator would be
+// kept on the stack across the row loop).
+inline vf lo8(vf16 a) { return __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7); }
+inline vf hi8(vf16 a) { return __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15); }
+inline vi lo8(vi16 a) { return __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7); }
+inline vi hi8(vi16 a) { return __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15); }
+inline vf16 join8(vf a, vf b) {
+  return __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+}
+inline int32_t hsum(vi16 a) { return hsum(lo8(a) + hi8(a)); }
+// Any lane set (m lanes all ones or all zeros).
+inline bool any_lane(vi m) {
+#if defined(__AVX__)
+  return !_mm256_testz_si256((__m256i)m, (__m256i)m);
+#else
+  return hsum(m) != 0;
+#endif
+}
+inline bool any_lane(vi16 m) {
+#if defined(__AVX512F__)
+  return _mm512_test_epi32_mask((__m512i)m, (__m512i)m) != 0;
+#else
+  return any_lane(lo8(m) | hi8(m));
+#endif
+}
 inline float hsumf(vf a) {
   return ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
 }
+inline float hsumf(vf16 a) { return hsumf(lo8(a) + hi8(a)); }
 
-// a * b + c: one fused multiply-add where the target has FMA (the exp polynomial only; it is
-// the same inline code in forward and backward, so their results still agree bit for bit).
+// a * b + c: one fused multiply-add where the target has FMA (the exp polynomial and the
+// backward's accumulations; the polynomial is the same inline code in forward and backward,
+// so their results still agree bit for bit).
 inline vf vfma(vf a, vf b, vf c) {
 #if defined(__FMA__) && defined(__AVX__)
   return _mm256_fmadd_ps(a, b, c);
@@ -86,48 +167,59 @@ inline vf vfma(vf a, vf b, vf c) {
   return a * b + c;
 #endif
 }
-
-// exp(x) for -87 <= x <= 0 (Cephes expf polynomial, ~1 ulp); callers clamp the argument.
-inline vf vexp_neg(vf x) {
-  const vf magic = splat(12582912.f);  // 1.5 * 2^23: round to nearest integer
-  const vf n = vfma(x, splat(1.44269504088896341f), magic) - magic;
-  vf r = vfma(n, splat(-0.693359375f), x);
-  r = vfma(n, splat(2.12194440e-4f), r);
-  vf p = splat(1.9875691500E-4f);
-  p = vfma(p, r, splat(1.3981999507E-3f));
-  p = vfma(p, r, splat(8.3334519073E-3f));
-  p = vfma(p, r, splat(4.1665795894E-2f));
-  p = vfma(p, r, splat(1.6666665459E-1f));
-  p = vfma(p, r, splat(5.0000001201E-1f));
-  p = vfma(p, r * r, r) + 1.f;
-  const vi bits = (__builtin_convertvector(n, vi) + 127) << 23;
-  return p * (vf)bits;  // same-size vector cast: a bit cast
+inline vf16 vfma(vf16 a, vf16 b, vf16 c) {
+#if defined(__AVX512F__)
+  return _mm512_fmadd_ps(a, b, c);
+#elif defined(__FMA__) && defined(__AVX__)
+  return join8(_mm256_fmadd_ps(lo8(a), lo8(b), lo8(c)), _mm256_fmadd_ps(hi8(a), hi8(b), hi8(c)));
+#else
+  return a * b + c;
+#endif
 }
 
-const vf kLaneF = lane_index<vf>();
-const vi kLaneI = lane_index<vi>();
+// exp(x) for -87 <= x <= 0 (Cephes expf polynomial, ~1 ulp); callers clamp the argument.
+template <class VF>
+inline VF vexp_neg(VF x) {
+  const VF magic = splat<VF>(12582912.f);  // 1.5 * 2^23: round to nearest integer
+  const VF n = vfma(x, splat<VF>(1.44269504088896341f), magic) - magic;
+  VF r = vfma(n, splat<VF>(-0.693359375f), x);
+  r = vfma(n, splat<VF>(2.12194440e-4f), r);
+  // Estrin's scheme (shorter dependency chain than Horner's)
+  const VF r2 = r * r;
+  const VF q01 = vfma(splat<VF>(1.6666665459E-1f), r, splat<VF>(5.0000001201E-1f));
+  const VF q23 = vfma(splat<VF>(8.3334519073E-3f), r, splat<VF>(4.1665795894E-2f));
+  const VF q45 = vfma(splat<VF>(1.9875691500E-4f), r, splat<VF>(1.3981999507E-3f));
+  const VF r4 = r2 * r2;
+  VF p = vfma(q45, r4, vfma(q23, r2, q01));
+  p = vfma(p, r2, r) + 1.f;
+  const VI<VF> bits = (__builtin_convertvector(n, VI<VF>) + 127) << 23;
+  return p * (VF)bits;  // same-size vector cast: a bit cast
+}
 
 // Per-Gaussian constants of the lane loop.
 struct GaussLanes {
-  float u, ca, cb2, amin, amax, s2cut, op;
+  float u, ca, cb2, amin, amax, s2cut, op, mcap;
 };
 
+template <class VF>
 struct LaneEval {
-  vf dx, G, raw, al;
-  vi ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
+  VF dx, G, raw, al;
+  VI<VF> ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
 };
 
-// Column terms of pixels xb..xb+kLanes-1 (tile-local) of any row: dx and "inside the rectangle's
-// column range". They do not depend on the row, so each entry computes them once per half.
+// Column terms of pixels xb..xb+L-1 (tile-local) of any row: dx and "inside the rectangle's
+// column range". They do not depend on the row, so each entry computes them once.
+template <class VF>
 struct ColLanes {
-  vf dx, adx2, dx2;  // dx, a dx^2 (the first term of m) and dx^2
-  vi in;
+  VF dx, adx2, dx2;  // dx, a dx^2 (the first term of m) and dx^2
+  VI<VF> in;
 };
 
-inline ColLanes col_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int rx1) {
-  ColLanes c;
-  const vi xi = splati(xb) + kLaneI;
-  c.dx = (splat(static_cast<float>(x0 + xb)) + kLaneF) + 0.5f - gl.u;
+template <class VF>
+inline ColLanes<VF> col_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int rx1) {
+  ColLanes<VF> c;
+  const VI<VF> xi = splati<VI<VF>>(xb) + lane_index<VI<VF>>();
+  c.dx = (splat<VF>(static_cast<float>(x0 + xb)) + lane_index<VF>()) + 0.5f - gl.u;
   c.adx2 = gl.ca * c.dx * c.dx;
   c.dx2 = c.dx * c.dx;
   c.in = (xi >= rx0) & (xi <= rx1);
@@ -135,14 +227,18 @@ inline ColLanes col_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int rx1
 }
 
 // One row of lanes given its column terms and the row terms bdy = 2 b dy, cdy = c dy^2.
-inline LaneEval eval_lanes(const GaussLanes& gl, const ColLanes& c, float bdy, float cdy) {
-  LaneEval e;
+template <class VF>
+inline LaneEval<VF> eval_lanes(const GaussLanes& gl, const ColLanes<VF>& c, float bdy, float cdy) {
+  LaneEval<VF> e;
   e.dx = c.dx;
-  const vf m = c.adx2 + bdy * e.dx + cdy;
-  // m <= sigma^2 is all that is used; capping m at 174 keeps exp's argument >= -87.
-  e.G = vexp_neg(-0.5f * vmin(m, splat(174.f)));
+  const VF m = c.adx2 + bdy * e.dx + cdy;
+  // Only lanes with m <= sigma^2 are used, so m is capped at mcap = min(sigma^2, 174): that
+  // keeps exp's argument >= -87 and, more to the point, keeps G and alpha of the unused lanes
+  // (rectangle corners, columns outside the rectangle) far from the float32 denormal range,
+  // where every multiply costs a microcode assist (the old cap of 174 gave G ~ 1e-38).
+  e.G = vexp_neg(-0.5f * vmin(m, splat<VF>(gl.mcap)));
   e.raw = gl.op * e.G;
-  e.al = vmin(splat(gl.amax), e.raw);
+  e.al = vmin(splat<VF>(gl.amax), e.raw);
   e.ok = c.in & (m <= gl.s2cut) & (e.al >= gl.amin);
   return e;
 }
@@ -179,23 +275,124 @@ inline Rect rect_in(const int32_t* bb, const Tile& tl) {
   return r;
 }
 
-// Stable LSD radix sort of indices by non-negative float keys (ties keep index order).
-void sort_by_depth(const std::vector<float>& key, std::vector<int32_t>& idx) {
+// Stable LSD radix sort of indices by non-negative float keys (ties keep index order): three
+// 11-bit digits, all histograms from one pass. Scratch vectors keep their capacity between
+// calls (the Raster objects are reused by the Python side).
+void sort_by_depth(const std::vector<float>& key, std::vector<int32_t>& idx,
+                   std::vector<int32_t>& tmp, std::vector<uint32_t>& k,
+                   std::vector<uint32_t>& ktmp) {
   const size_t m = idx.size();
-  std::vector<int32_t> tmp(m);
-  std::vector<uint32_t> k(m), ktmp(m);
-  for (size_t i = 0; i < m; ++i) std::memcpy(&k[i], &key[idx[i]], 4);
-  for (int shift = 0; shift < 32; shift += 8) {
-    size_t count[257] = {0};
-    for (size_t i = 0; i < m; ++i) count[((k[i] >> shift) & 255u) + 1]++;
-    for (int b = 0; b < 256; ++b) count[b + 1] += count[b];
+  tmp.resize(m);
+  k.resize(m);
+  ktmp.resize(m);
+  constexpr int kBits = 11, kBuckets = 1 << kBits;
+  std::vector<uint32_t> count(3 * kBuckets, 0);
+  for (size_t i = 0; i < m; ++i) {
+    uint32_t b;
+    std::memcpy(&b, &key[idx[i]], 4);
+    k[i] = b;
+    count[b & (kBuckets - 1)]++;
+    count[kBuckets + ((b >> kBits) & (kBuckets - 1))]++;
+    count[2 * kBuckets + (b >> (2 * kBits))]++;
+  }
+  for (int d = 0; d < 3; ++d) {
+    uint32_t* c = count.data() + d * kBuckets;
+    uint32_t sum = 0;
+    for (int b = 0; b < kBuckets; ++b) {
+      const uint32_t x = c[b];
+      c[b] = sum;
+      sum += x;
+    }
+    if (m == 0) break;
+    // All keys in one bucket of this digit (the exponent byte of depths in [1, 2) m, say):
+    // the pass would be the identity.
+    const uint32_t b0 = (k[0] >> (d * kBits)) & (kBuckets - 1);
+    if ((b0 + 1 < static_cast<uint32_t>(kBuckets) ? c[b0 + 1] : sum) - c[b0] == m) continue;
     for (size_t i = 0; i < m; ++i) {
-      size_t pos = count[(k[i] >> shift) & 255u]++;
+      const uint32_t pos = c[(k[i] >> (d * kBits)) & (kBuckets - 1)]++;
       tmp[pos] = idx[i];
       ktmp[pos] = k[i];
     }
     idx.swap(tmp);
     k.swap(ktmp);
+  }
+}
+
+// ---- pose delta: W = se3_exp(xi) @ W0 in double, with the Jacobian of se3_exp -----------
+// Forward-mode dual numbers over the 6 twist components; the formula (branches included) is
+// gsffkit.engine.lie.se3_exp's, so the gradient is the one autograd gives for it there.
+struct Dual {
+  double v;
+  double d[6];
+};
+inline Dual dconst(double v) { Dual r{v, {0, 0, 0, 0, 0, 0}}; return r; }
+inline Dual operator+(const Dual& a, const Dual& b) {
+  Dual r{a.v + b.v, {}}; for (int k = 0; k < 6; ++k) r.d[k] = a.d[k] + b.d[k]; return r;
+}
+inline Dual operator-(const Dual& a, const Dual& b) {
+  Dual r{a.v - b.v, {}}; for (int k = 0; k < 6; ++k) r.d[k] = a.d[k] - b.d[k]; return r;
+}
+inline Dual operator*(const Dual& a, const Dual& b) {
+  Dual r{a.v * b.v, {}}; for (int k = 0; k < 6; ++k) r.d[k] = a.d[k] * b.v + a.v * b.d[k]; return r;
+}
+inline Dual operator/(const Dual& a, const Dual& b) {
+  Dual r{a.v / b.v, {}};
+  for (int k = 0; k < 6; ++k) r.d[k] = (a.d[k] * b.v - a.v * b.d[k]) / (b.v * b.v);
+  return r;
+}
+inline Dual dmap(const Dual& a, double f, double df) {
+  Dual r{f, {}}; for (int k = 0; k < 6; ++k) r.d[k] = df * a.d[k]; return r;
+}
+inline Dual dsqrt(const Dual& a) { const double s = std::sqrt(a.v); return dmap(a, s, 0.5 / s); }
+inline Dual dsin(const Dual& a) { return dmap(a, std::sin(a.v), std::cos(a.v)); }
+inline Dual dcos(const Dual& a) { return dmap(a, std::cos(a.v), -std::sin(a.v)); }
+
+// E [4x4 row major] = se3_exp(xi) and J[k][16] = dE/dxi_k.
+void se3_exp_jac(const double* xi, double* E, double (*J)[16]) {
+  Dual x[6];
+  for (int k = 0; k < 6; ++k) {
+    x[k] = dconst(xi[k]);
+    x[k].d[k] = 1.0;
+  }
+  const Dual* rho = x;
+  const Dual* th = x + 3;
+  const Dual angle2 = th[0] * th[0] + th[1] * th[1] + th[2] * th[2];
+  const bool small = angle2.v < 1e-8;
+  const Dual one = dconst(1.0);
+  const Dual a2s = small ? one : angle2;
+  const Dual angle = dsqrt(a2s);
+  Dual a, b, c;
+  if (small) {
+    a = one - angle2 / dconst(6.0);
+    b = dconst(0.5) - angle2 / dconst(24.0);
+    c = dconst(1.0 / 6.0) - angle2 / dconst(120.0);
+  } else {
+    a = dsin(angle) / angle;
+    b = (one - dcos(angle)) / a2s;
+    c = (angle - dsin(angle)) / (a2s * angle);
+  }
+  // K = skew(theta); K2 = K @ K
+  const Dual z = dconst(0.0);
+  const Dual K[3][3] = {{z, z - th[2], th[1]}, {th[2], z, z - th[0]}, {z - th[1], th[0], z}};
+  Dual K2[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) K2[i][j] = K[i][0] * K[0][j] + K[i][1] * K[1][j] + K[i][2] * K[2][j];
+  Dual R[3][3], V[3][3];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) {
+      const Dual eye = dconst(i == j ? 1.0 : 0.0);
+      R[i][j] = eye + a * K[i][j] + b * K2[i][j];
+      V[i][j] = eye + b * K[i][j] + c * K2[i][j];
+    }
+  Dual out[16];
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) out[4 * i + j] = R[i][j];
+    out[4 * i + 3] = V[i][0] * rho[0] + V[i][1] * rho[1] + V[i][2] * rho[2];
+  }
+  for (int j = 0; j < 4; ++j) out[12 + j] = dconst(j == 3 ? 1.0 : 0.0);
+  for (int e = 0; e < 16; ++e) {
+    E[e] = out[e].v;
+    for (int k = 0; k < 6; ++k) J[k][e] = out[e].d[k];
   }
 }
 
@@ -231,10 +428,26 @@ inline ProjScalars project_one(const Params& p, const float* W, const float* m, 
 
 void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* means,
                      const float* log_scales, const float* opacity_logits, const float* colors,
-                     const float* features, const float* w2c, float* rgb, float* depth,
+                     const float* features, const float* w2c0, const double* pose_delta,
+                     float* rgb, float* depth,
                      float* alpha, float* feat, uint8_t* visible, int32_t* touched,
                      int32_t* radii, bool save_w) {
   p = params;
+  // Effective pose W = se3_exp(pose_delta) @ W0 (in double; W0 itself without a delta).
+  has_pose = pose_delta != nullptr;
+  for (int e = 0; e < 16; ++e) w0[e] = w2c0[e];
+  if (has_pose) {
+    se3_exp_jac(pose_delta, pose_E, pose_J);
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) {
+        double acc = 0;
+        for (int k = 0; k < 4; ++k) acc += pose_E[4 * i + k] * static_cast<double>(w2c0[4 * k + j]);
+        w_eff[4 * i + j] = static_cast<float>(acc);
+      }
+  } else {
+    for (int e = 0; e < 16; ++e) w_eff[e] = w2c0[e];
+  }
+  const float* w2c = w_eff;
   n = n_;
   f = features ? f_ : 0;
   saved_w = save_w && f > 0;
@@ -246,14 +459,17 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
 
   // ---- projection ----------------------------------------------------------------------
   double t0 = now_ms();
-  proj.assign(static_cast<size_t>(n) * kProj, 0.f);
-  bbox.assign(static_cast<size_t>(n) * 4, 0);
-  std::vector<int32_t> ntiles_g(n, 0);
-  std::vector<float> zkey(n, 0.f);
+  // No zero fill: only the entries of projected Gaussians are read later.
+  proj.resize(static_cast<size_t>(n) * kProj);
+  bbox.resize(static_cast<size_t>(n) * 4);
+  ntiles_g.resize(n);
+  zkey.resize(n);
   const float wi = static_cast<float>(W), hi = static_cast<float>(H);
-#pragma omp parallel for schedule(static) num_threads(nth) if (n >= kParallelMin)
+  const int nth_short = short_loop_threads(nth);  // also for the tile loop below
+#pragma omp parallel for schedule(static) num_threads(nth_short) if (n >= kParallelMinProject && nth_short > 1)
   for (int64_t i = 0; i < n; ++i) {
     radii[i] = 0;
+    ntiles_g[i] = 0;
     ProjScalars q = project_one(p, w2c, means + 3 * i, log_scales[i]);
     if (!(q.z >= p.near_plane && q.z <= p.far_plane)) continue;
     const float det = q.cxx * q.cyy - q.cxy * q.cxy;
@@ -302,31 +518,68 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   // ---- binning: depth sort, per-tile lists in depth order --------------------------------
   double t1 = now_ms();
   ms_project = t1 - t0;
-  std::vector<int32_t> order;
-  order.reserve(n);
+  order.clear();
   for (int64_t i = 0; i < n; ++i)
     if (ntiles_g[i] > 0) order.push_back(static_cast<int32_t>(i));
-  sort_by_depth(zkey, order);
-  g_eoff.assign(n + 1, 0);
+  sort_by_depth(zkey, order, sort_tmp, sort_k, sort_ktmp);
+  g_eoff.resize(n + 1);
+  g_eoff[0] = 0;
   for (int64_t i = 0; i < n; ++i) g_eoff[i + 1] = g_eoff[i] + ntiles_g[i];
   const int64_t E = g_eoff[n];
+  // Per-tile counts and the depth-ordered scatter. A Gaussian of a SLAM map covers at most
+  // 2x2 tiles: that case is done without loops (its data-dependent trip counts mispredicted
+  // on every Gaussian), writing the slots of absent tiles to a dummy entry at index E.
   tile_off.assign(ntiles + 1, 0);
-  for (int32_t g : order) {
-    const int32_t* bb = bbox.data() + 4 * g;
-    for (int ty = bb[1] / kTile; ty <= bb[3] / kTile; ++ty)
-      for (int tx = bb[0] / kTile; tx <= bb[2] / kTile; ++tx) tile_off[ty * ntx + tx + 1]++;
+  for (int64_t i = 0; i < n; ++i) {
+    if (ntiles_g[i] == 0) continue;
+    const int32_t* bb = bbox.data() + 4 * i;
+    const int tx0 = bb[0] / kTile, tx1 = bb[2] / kTile, ty0 = bb[1] / kTile, ty1 = bb[3] / kTile;
+    if (tx1 - tx0 <= 1 && ty1 - ty0 <= 1) {
+      const int dx = tx1 - tx0, dy = ty1 - ty0;
+      int32_t* c = tile_off.data() + ty0 * ntx + tx0 + 1;
+      c[0] += 1;
+      c[dx] += dx;
+      c[dy * ntx] += dy;
+      c[dy * ntx + dx] += dx & dy;
+    } else {
+      for (int ty = ty0; ty <= ty1; ++ty)
+        for (int tx = tx0; tx <= tx1; ++tx) tile_off[ty * ntx + tx + 1]++;
+    }
   }
   for (int t = 0; t < ntiles; ++t) tile_off[t + 1] += tile_off[t];
-  tile_g.assign(E, 0);
-  tile_e.assign(E, 0);
-  e_tile.assign(E, 0);
-  {
-    std::vector<int32_t> cursor(tile_off.begin(), tile_off.end() - 1);
-    for (int32_t g : order) {
-      const int32_t* bb = bbox.data() + 4 * g;
-      int32_t e = g_eoff[g];
-      for (int ty = bb[1] / kTile; ty <= bb[3] / kTile; ++ty)
-        for (int tx = bb[0] / kTile; tx <= bb[2] / kTile; ++tx, ++e) {
+  tile_g.resize(E + 1);
+  tile_e.resize(E + 1);
+  e_tile.resize(E + 1);
+  // Candidate pairs: the tiles partition each rectangle, so this is the sum of their areas.
+  int64_t area_sum = 0;
+  for (int32_t g : order) {
+    const int32_t* bb = bbox.data() + 4 * g;
+    area_sum += static_cast<int64_t>(bb[2] - bb[0] + 1) * (bb[3] - bb[1] + 1);
+  }
+  cursor.assign(tile_off.begin(), tile_off.end() - 1);
+  for (int32_t g : order) {
+    const int32_t* bb = bbox.data() + 4 * g;
+    const int32_t e0 = g_eoff[g];
+    const int tx0 = bb[0] / kTile, tx1 = bb[2] / kTile, ty0 = bb[1] / kTile, ty1 = bb[3] / kTile;
+    if (tx1 - tx0 <= 1 && ty1 - ty0 <= 1) {
+      const int dx = tx1 - tx0, dy = ty1 - ty0, nx = dx + 1;
+      const int t0 = ty0 * ntx + tx0;
+      const int tj[4] = {t0, t0 + dx, t0 + dy * ntx, t0 + dy * ntx + dx};
+      const int ej[4] = {0, 1, nx, nx + 1};
+      const int vj[4] = {1, dx, dy, dx & dy};
+      for (int j = 0; j < 4; ++j) {
+        const int32_t c = cursor[tj[j]];
+        cursor[tj[j]] = c + vj[j];
+        const int32_t pos = vj[j] ? c : static_cast<int32_t>(E);
+        const int32_t e = vj[j] ? e0 + ej[j] : static_cast<int32_t>(E);
+        tile_g[pos] = g;
+        tile_e[pos] = e;
+        e_tile[e] = tj[j];
+      }
+    } else {
+      int32_t e = e0;
+      for (int ty = ty0; ty <= ty1; ++ty)
+        for (int tx = tx0; tx <= tx1; ++tx, ++e) {
           const int t = ty * ntx + tx;
           const int32_t pos = cursor[t]++;
           tile_g[pos] = g;
@@ -335,22 +588,18 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         }
     }
   }
-  // Candidate pairs (rect areas) and, for the feature backward, per-entry weight offsets.
+  tile_g.resize(E);
+  tile_e.resize(E);
+  e_tile.resize(E);
+  // Per-entry weight offsets for the feature backward.
   e_woff.assign(saved_w ? E + 1 : 0, 0);
-  int64_t area_sum = 0;
-  {
-    std::vector<int64_t> area(E, 0);
-#pragma omp parallel for schedule(static) num_threads(nth) if (E >= kParallelMin)
+  if (saved_w) {
     for (int64_t k = 0; k < E; ++k) {
-      const int32_t g = tile_g[k];
       const Tile tl = tile_of(e_tile[tile_e[k]], ntx, W, H);
-      const Rect rc = rect_in(bbox.data() + 4 * g, tl);
-      area[tile_e[k]] = static_cast<int64_t>(rc.x1 - rc.x0 + 1) * (rc.y1 - rc.y0 + 1);
+      const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
+      e_woff[tile_e[k] + 1] = static_cast<int64_t>(rc.x1 - rc.x0 + 1) * (rc.y1 - rc.y0 + 1);
     }
-    for (int64_t e = 0; e < E; ++e) {
-      if (saved_w) e_woff[e + 1] = e_woff[e] + area[e];
-      area_sum += area[e];
-    }
+    for (int64_t e = 0; e < E; ++e) e_woff[e + 1] += e_woff[e];
   }
   pairs = area_sum;
   if (saved_w) wbuf.assign(static_cast<size_t>(e_woff[E]), 0.f);
@@ -362,81 +611,108 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   e_count.assign(E, 0);
   e_vis.assign(E, 0);
   t_final.assign(static_cast<size_t>(W) * H, 1.f);
-  last.assign(static_cast<size_t>(W) * H, -1);
+  stop_at.resize(static_cast<size_t>(W) * H);
+  tile_kmax.resize(ntiles);
   const float s2cut = p.sigma * p.sigma;
+  const float mcap = std::min(s2cut, 174.f);
   const float amin = p.alpha_min, amax = p.alpha_max, tmin = p.t_min;
   int64_t lane_sum = 0;
-#pragma omp parallel for schedule(dynamic, 1) num_threads(nth) reduction(+ : lane_sum)
+#pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
   for (int t = 0; t < ntiles; ++t) {
     const Tile tl = tile_of(t, ntx, W, H);
     alignas(64) float T[kTile * kTile], Cr[kTile * kTile], Cg[kTile * kTile],
         Cb[kTile * kTile], Cd[kTile * kTile], wl[kTile * kTile];
-    alignas(64) int32_t lst[kTile * kTile], act[kTile * kTile];
+    // A pixel is active while the sign bit of its T is clear: a pixel that stops keeps its
+    // T with the sign flipped, pixels outside the image start at -1. stk: the tile-list
+    // index at which the pixel stopped (the first Gaussian not blended for lack of
+    // transmittance), INT32_MAX if it never did; written only in the rare rows where a pixel
+    // stops. The backward masks with k < stk, which is what "k <= the last blended index"
+    // says too: between that index and the stop nothing passed the alpha tests.
+    alignas(64) int32_t stk[kTile * kTile];
     const int32_t s = tile_off[t], e_end = tile_off[t + 1];
     int nact = 0;
+    int32_t kmax = s - 1;  // last entry blended at some pixel of the tile
     for (int j = 0; j < kTile * kTile; ++j) {
       const bool inside = (j % kTile) < tl.w && (j / kTile) < tl.h;
-      T[j] = 1.f;
+      T[j] = inside ? 1.f : -1.f;
       Cr[j] = Cg[j] = Cb[j] = Cd[j] = 0.f;
-      act[j] = inside ? -1 : 0;
-      lst[j] = s - 1;
+      stk[j] = std::numeric_limits<int32_t>::max();
       wl[j] = 0.f;
       nact += inside;
     }
     for (int32_t k = s; k < e_end && nact > 0; ++k) {
+      // The Gaussians of a tile list are scattered over proj and bbox: fetch a few entries
+      // ahead (each entry's rows take long enough to hide the miss).
+      if (k + kPrefetch < e_end) {
+        const int32_t gp = tile_g[k + kPrefetch];
+        __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
+        __builtin_prefetch(bbox.data() + 4 * static_cast<size_t>(gp));
+      }
       const int32_t g = tile_g[k];
       const float* P = proj.data() + static_cast<size_t>(g) * kProj;
       const float u = P[0], v = P[1], ca = P[2], cb2 = 2.f * P[3], cc = P[4], z = P[5];
       const float op = P[6], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
-      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op};
-      vi vcnt = splati(0), vvis = splati(0), vstop = splati(0);
-      const vi kv = splati(k);
-      // One lane group: pixels h*kLanes.. of tile row y.
-      auto group = [&](int y, int h, const ColLanes& c, float bdy, float cdy) __attribute__((always_inline)) {
-        const int base = y * kTile + h * kLanes;
-        const LaneEval e = eval_lanes(gl, c, bdy, cdy);
-        const vf Tc = vload(T + base);
-        const vi a = vloadi(act + base);
-        const vi ok = e.ok & a;
-        const vf Tn = Tc * (1.f - e.al);
-        const vi stop = ok & (Tn < tmin);
-        const vi blend = ok & ~stop;
-        const vf w = sel(blend, e.al * Tc, splat(0.f));
-        vstore(Cr + base, vload(Cr + base) + w * cr);
-        vstore(Cg + base, vload(Cg + base) + w * cg);
-        vstore(Cb + base, vload(Cb + base) + w * cbl);
-        vstore(Cd + base, vload(Cd + base) + w * z);
-        vstore(wl + base, w);
-        vstore(T + base, sel(blend, Tn, Tc));
-        vstorei(act + base, a & ~stop);
-        vstorei(lst + base, seli(blend, kv, vloadi(lst + base)));
-        vcnt -= blend;
-        vvis -= blend & (Tc > 0.5f);
-        vstop -= stop;
+      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op, mcap};
+      int cnt = 0, vis = 0, stops = 0;
+      // All rows of the entry with lane groups of one width: pixels xb.. of each tile row.
+      auto rows = [&](const auto& c, int xb) __attribute__((always_inline)) {
+        typedef std::decay_t<decltype(c.dx)> V;
+        typedef VI<V> I;
+        const I kv = splati<I>(k);
+        I vcnt = splati<I>(0), vvis = splati<I>(0);
+        const I sign = splati<I>(std::numeric_limits<int32_t>::min());
+        // Two passes over the rows. First alpha and its tests for every row: rows are
+        // independent, and without the blend in the same loop body the out-of-order core
+        // keeps several of these long exp chains in flight (interleaved, the scheduler filled
+        // up with blend instructions waiting on them; this split cut the loop time ~18%).
+        alignas(64) float alb[kTile * kTile];
+        alignas(64) int32_t okb[kTile * kTile];
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          const LaneEval<V> e = eval_lanes(gl, c, cb2 * dy, cc * dy * dy);
+          vstore(alb + y * kTile, e.al);
+          vstorei(okb + y * kTile, e.ok);
+        }
+        // Then the blend, front to back.
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const int base = y * kTile + xb;
+          const struct { V al; I ok; } e{vload<V>(alb + y * kTile), vloadi<I>(okb + y * kTile)};
+          const V Tc = vload<V>(T + base);
+          const I ok = e.ok & ((I)Tc >= 0);
+          const V Tn = Tc * (1.f - e.al);
+          const I stop = ok & (Tn < tmin);
+          const I blend = ok & ~stop;
+          const V w = sel<V>(blend, e.al * Tc, splat<V>(0.f));
+          vstore(Cr + base, vload<V>(Cr + base) + w * cr);
+          vstore(Cg + base, vload<V>(Cg + base) + w * cg);
+          vstore(Cb + base, vload<V>(Cb + base) + w * cbl);
+          vstore(Cd + base, vload<V>(Cd + base) + w * z);
+          if (f > 0) vstore(wl + base, w);
+          vstore(T + base, (V)((I)sel<V>(blend, Tn, Tc) ^ (stop & sign)));
+          if (__builtin_expect(any_lane(stop), 0)) {
+            vstorei(stk + base, seli(stop, kv, vloadi<I>(stk + base)));
+            stops -= hsum(stop);
+          }
+          vcnt -= blend;
+          vvis -= blend & (Tc > 0.5f);
+        }
+        cnt = hsum(vcnt);
+        vis = hsum(vvis);
       };
-      // With 8 lanes a rectangle covers one or both halves of the 16-pixel tile row (with 16
-      // lanes always one group); the choice is made once per entry so that the row loop has no data-dependent inner branch.
+      // A rectangle inside one 8-pixel half of the tile rows: 8-lane groups; one straddling
+      // both halves: one 16-lane group per row. Decided once per entry (no data-dependent
+      // branch in the row loop); the backward makes the same choice.
       const int h0 = rc.x0 / kLanes, h1 = rc.x1 / kLanes;
-      const ColLanes c0 = col_lanes(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1);
-      const ColLanes c1 = col_lanes(gl, tl.x0, h1 * kLanes, rc.x0, rc.x1);
-      lane_sum += static_cast<int64_t>(kLanes) * (h1 - h0 + 1) * (rc.y1 - rc.y0 + 1);
       if (h0 == h1) {
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-          group(y, h0, c0, cb2 * dy, cc * dy * dy);
-        }
+        lane_sum += static_cast<int64_t>(kLanes) * (rc.y1 - rc.y0 + 1);
+        rows(col_lanes<vf>(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1), h0 * kLanes);
       } else {
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-          const float cdy = cc * dy * dy;
-          const float bdy = cb2 * dy;
-          group(y, 0, c0, bdy, cdy);
-          group(y, 1, c1, bdy, cdy);
-        }
+        lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
+        rows(col_lanes<vf16>(gl, tl.x0, 0, rc.x0, rc.x1), 0);
       }
-      const int cnt = hsum(vcnt), vis = hsum(vvis), stops = hsum(vstop);
       nact -= stops;
+      if (cnt > 0) kmax = k;
       e_count[tile_e[k]] = cnt;
       e_vis[tile_e[k]] = vis > 0 ? 1 : 0;
       if (cnt > 0) {
@@ -460,14 +736,16 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       for (int x = 0; x < tl.w; ++x) {
         const int j = y * kTile + x;
         const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x;
-        rgb[3 * o] = Cr[j] + T[j] * p.bg[0];
-        rgb[3 * o + 1] = Cg[j] + T[j] * p.bg[1];
-        rgb[3 * o + 2] = Cb[j] + T[j] * p.bg[2];
+        const float Tj = std::fabs(T[j]);  // the sign only marks stopped pixels
+        rgb[3 * o] = Cr[j] + Tj * p.bg[0];
+        rgb[3 * o + 1] = Cg[j] + Tj * p.bg[1];
+        rgb[3 * o + 2] = Cb[j] + Tj * p.bg[2];
         depth[o] = Cd[j];
-        alpha[o] = 1.f - T[j];
-        t_final[o] = T[j];
-        last[o] = lst[j];
+        alpha[o] = 1.f - Tj;
+        t_final[o] = Tj;
+        stop_at[o] = stk[j];
       }
+    tile_kmax[t] = kmax;
   }
   lanes = lane_sum;
   // Per-Gaussian counts from the per-entry ones (no atomics in the tile loop).
@@ -485,38 +763,46 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   ms_composite = now_ms() - t2;
 }
 
-void Raster::backward_geometry(const float* means, const float* log_scales, const float* w2c,
+void Raster::backward_geometry(const float* means, const float* log_scales,
                                const float* g_rgb, const float* g_depth, const float* g_alpha,
                                float* g_means, float* g_log_scales, float* g_opacity_logits,
-                               float* g_colors, float* g_w2c) {
+                               float* g_colors, float* g_w2c0, float* g_pose_delta) {
+  const float* w2c = w_eff;
   double t0 = now_ms();
   const int W = p.width, H = p.height;
   const int ntiles = ntx * nty;
   const int nth = std::max(1, p.threads);
   const int64_t E = g_eoff.empty() ? 0 : g_eoff[n];
-  std::vector<float> eg(static_cast<size_t>(E) * kEntryGrad, 0.f);
+  // Not zero filled: the tile loop writes the slots of every entry blended somewhere
+  // (e_count > 0) and the reduction reads only those.
+  eg.resize(static_cast<size_t>(E) * kEntryGrad);
   const float s2cut = p.sigma * p.sigma;
+  const float mcap = std::min(s2cut, 174.f);
   const float amin = p.alpha_min, amax = p.alpha_max;
   const float bg0 = p.bg[0], bg1 = p.bg[1], bg2 = p.bg[2];
 
-#pragma omp parallel for schedule(dynamic, 1) num_threads(nth)
+  const int nth_short = short_loop_threads(nth);  // also for the projection backward
+#pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short)
   for (int t = 0; t < ntiles; ++t) {
     const int32_t s = tile_off[t], e_end = tile_off[t + 1];
     if (e_end == s) continue;
     const Tile tl = tile_of(t, ntx, W, H);
     constexpr int NP = kTile * kTile;
-    alignas(64) float T[NP], Ar[NP], Ag[NP], Ab[NP], Ad[NP];
+    // AG: the colour and depth composited behind the current Gaussian (normalised by the
+    // transmittance in front of it), dotted with the pixel's upstream gradient. It is all
+    // the backward needs of that accumulated colour, since the update A' = al c + (1 - al) A
+    // is linear: AG' = AG + al (c.G - AG).
+    alignas(64) float T[NP], AG[NP];
     alignas(64) float Gr[NP], Gg[NP], Gb[NP], Gd[NP], TG[NP];
     alignas(64) int32_t lst[NP];
-    int32_t kmax = s - 1;
+    const int32_t kmax = tile_kmax[t];
     for (int j = 0; j < NP; ++j) {
       const int x = j % kTile, y = j / kTile;
       const bool inside = x < tl.w && y < tl.h;
       const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x;
       T[j] = inside ? t_final[o] : 1.f;
-      lst[j] = inside ? last[o] : s - 1;
-      kmax = std::max(kmax, lst[j]);
-      Ar[j] = Ag[j] = Ab[j] = Ad[j] = 0.f;
+      lst[j] = inside ? stop_at[o] : s;  // entries k < lst[j] were blended if they passed
+      AG[j] = 0.f;
       Gr[j] = inside && g_rgb ? g_rgb[3 * o] : 0.f;
       Gg[j] = inside && g_rgb ? g_rgb[3 * o + 1] : 0.f;
       Gb[j] = inside && g_rgb ? g_rgb[3 * o + 2] : 0.f;
@@ -527,100 +813,116 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
       TG[j] = T[j] * GT;
     }
     for (int32_t k = kmax; k >= s; --k) {
+      if (k - kPrefetch >= s) {
+        const int32_t gp = tile_g[k - kPrefetch];
+        __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
+        __builtin_prefetch(bbox.data() + 4 * static_cast<size_t>(gp));
+        __builtin_prefetch(e_count.data() + tile_e[k - kPrefetch]);
+      }
       if (e_count[tile_e[k]] == 0) continue;  // blended nowhere in this tile: zero gradient
       const int32_t g = tile_g[k];
       const float* P = proj.data() + static_cast<size_t>(g) * kProj;
       const float u = P[0], v = P[1], ca = P[2], cb = P[3], cb2 = 2.f * P[3], cc = P[4];
       const float z = P[5], op = P[6], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
-      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op};
-      const vf zero = splat(0.f);
-      vf sr = zero, sg = zero, sb = zero, sz = zero, so = zero, s_dx = zero, s_dy = zero,
-         s_dx2 = zero, s_dxdy = zero, s_dy2 = zero;
-      const vi kv = splati(k);
-      auto group = [&](int y, int h, const ColLanes& c, float dy, float bdy,
-                       float cdy) __attribute__((always_inline)) {
-        const int base = y * kTile + h * kLanes;
-        const LaneEval e = eval_lanes(gl, c, bdy, cdy);
-        const vi ok = e.ok & (kv <= vloadi(lst + base));
-        const vf om = 1.f - e.al;
-        const vf inv_om = 1.f / om;
-        const vf Tb = vload(T + base) * inv_om;
-        const vf w = e.al * Tb;
-        const vf gr = vload(Gr + base), gg = vload(Gg + base), gbv = vload(Gb + base);
-        const vf gd = vload(Gd + base);
-        const vf ar = vload(Ar + base), ag = vload(Ag + base), ab = vload(Ab + base);
-        const vf ad = vload(Ad + base);
-        const vf dot = vfma(cr - ar, gr, vfma(cg - ag, gg, vfma(cbl - ab, gbv, (z - ad) * gd)));
-        const vf dal = Tb * dot - vload(TG + base) * inv_om;
-        const vf dl = sel(ok & (e.raw <= amax), dal, zero);
-        const vf dm = dl * (-0.5f * e.raw);
-        const vf wo = sel(ok, w, zero);
-        sr = vfma(wo, gr, sr);
-        sg = vfma(wo, gg, sg);
-        sb = vfma(wo, gbv, sb);
-        sz = vfma(wo, gd, sz);
-        so = vfma(dl, e.G, so);
-        // Conic and centre terms: m = a dx^2 + 2 b dx dy + c dy^2, dy constant along a row;
-        // the row scalars are applied to lane sums once per entry (see below).
-        const vf dmy = dm * dy;
-        s_dx = vfma(dm, e.dx, s_dx);
-        s_dy += dmy;
-        s_dx2 = vfma(dm, c.dx2, s_dx2);
-        s_dxdy = vfma(dmy, e.dx, s_dxdy);
-        s_dy2 = vfma(dmy, splat(dy), s_dy2);
-        vstore(Ar + base, sel(ok, vfma(e.al, splat(cr), om * ar), ar));
-        vstore(Ag + base, sel(ok, vfma(e.al, splat(cg), om * ag), ag));
-        vstore(Ab + base, sel(ok, vfma(e.al, splat(cbl), om * ab), ab));
-        vstore(Ad + base, sel(ok, vfma(e.al, splat(z), om * ad), ad));
-        vstore(T + base, sel(ok, Tb, vload(T + base)));
+      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op, mcap};
+      float* dst = eg.data() + static_cast<size_t>(tile_e[k]) * kEntryGrad;
+      // All rows of the entry with lane groups of one width (the forward's choice).
+      auto rows = [&](const auto& c, int xb) __attribute__((always_inline)) {
+        typedef std::decay_t<decltype(c.dx)> V;
+        typedef VI<V> I;
+        const V zero = splat<V>(0.f);
+        V sr = zero, sg = zero, sb = zero, sz = zero, so = zero, s_dx = zero, s_dy = zero,
+          s_dx2 = zero, s_dxdy = zero, s_dy2 = zero;
+        const I kv = splati<I>(k);
+        // Two passes, as in the forward: G and the alpha tests of every row first (the same
+        // eval_lanes, so the same decisions), then the gradient pass; raw and al are
+        // recomputed from G exactly as eval_lanes computes them.
+        alignas(64) float Gb_[kTile * kTile];
+        alignas(64) int32_t okb[kTile * kTile];
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          const LaneEval<V> e = eval_lanes(gl, c, cb2 * dy, cc * dy * dy);
+          vstore(Gb_ + y * kTile, e.G);
+          vstorei(okb + y * kTile, e.ok);
+        }
+        for (int y = rc.y0; y <= rc.y1; ++y) {
+          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          const int base = y * kTile + xb;
+          LaneEval<V> e;
+          e.dx = c.dx;
+          e.G = vload<V>(Gb_ + y * kTile);
+          e.raw = gl.op * e.G;
+          e.al = vmin(splat<V>(gl.amax), e.raw);
+          e.ok = vloadi<I>(okb + y * kTile);
+          const I ok = e.ok & (kv < vloadi<I>(lst + base));
+          const V om = 1.f - e.al;
+          const V inv_om = 1.f / om;
+          const V Tl = vload<V>(T + base);
+          const V Tb = Tl * inv_om;
+          const V w = e.al * Tb;
+          const V gr = vload<V>(Gr + base), gg = vload<V>(Gg + base), gbv = vload<V>(Gb + base);
+          const V gd = vload<V>(Gd + base);
+          const V ag = vload<V>(AG + base);
+          const V cgd = vfma(splat<V>(cr), gr, vfma(splat<V>(cg), gg, vfma(splat<V>(cbl), gbv, z * gd)));
+          const V dot = cgd - ag;
+          const V dal = (Tl * dot - vload<V>(TG + base)) * inv_om;
+          const V dl = sel<V>(ok & (e.raw <= amax), dal, zero);
+          const V dm = dl * (-0.5f * e.raw);
+          const V wo = sel<V>(ok, w, zero);
+          sr = vfma(wo, gr, sr);
+          sg = vfma(wo, gg, sg);
+          sb = vfma(wo, gbv, sb);
+          sz = vfma(wo, gd, sz);
+          so = vfma(dl, e.G, so);
+          // Conic and centre terms: m = a dx^2 + 2 b dx dy + c dy^2, dy constant along a row;
+          // the row scalars are applied to lane sums once per entry (see below).
+          const V dmy = dm * dy;
+          s_dx = vfma(dm, e.dx, s_dx);
+          s_dy += dmy;
+          s_dx2 = vfma(dm, c.dx2, s_dx2);
+          s_dxdy = vfma(dmy, e.dx, s_dxdy);
+          s_dy2 = vfma(dmy, splat<V>(dy), s_dy2);
+          vstore(AG + base, sel<V>(ok, vfma(e.al, dot, ag), ag));
+          vstore(T + base, sel<V>(ok, Tb, Tl));
+        }
+        dst[0] = hsumf(sr);
+        dst[1] = hsumf(sg);
+        dst[2] = hsumf(sb);
+        dst[3] = hsumf(sz);
+        dst[4] = hsumf(so);
+        // dm/du = -2 (a dx + b dy), dm/dv = -2 (b dx + c dy), dm/da = dx^2, dm/db = 2 dx dy
+        // (b enters m twice), dm/dc = dy^2.
+        const float t_dx = hsumf(s_dx), t_dy = hsumf(s_dy);
+        dst[5] = -2.f * (ca * t_dx + cb * t_dy);
+        dst[6] = -2.f * (cb * t_dx + cc * t_dy);
+        dst[7] = hsumf(s_dx2);
+        dst[8] = 2.f * hsumf(s_dxdy);
+        dst[9] = hsumf(s_dy2);
       };
       const int h0 = rc.x0 / kLanes, h1 = rc.x1 / kLanes;
-      const ColLanes c0 = col_lanes(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1);
-      const ColLanes c1 = col_lanes(gl, tl.x0, h1 * kLanes, rc.x0, rc.x1);
-      if (h0 == h1) {
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-          group(y, h0, c0, dy, cb2 * dy, cc * dy * dy);
-        }
-      } else {
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-          const float cdy = cc * dy * dy;
-          const float bdy = cb2 * dy;
-          group(y, 0, c0, dy, bdy, cdy);
-          group(y, 1, c1, dy, bdy, cdy);
-        }
-      }
-      float* dst = eg.data() + static_cast<size_t>(tile_e[k]) * kEntryGrad;
-      dst[0] = hsumf(sr);
-      dst[1] = hsumf(sg);
-      dst[2] = hsumf(sb);
-      dst[3] = hsumf(sz);
-      dst[4] = hsumf(so);
-      // dm/du = -2 (a dx + b dy), dm/dv = -2 (b dx + c dy), dm/da = dx^2, dm/db = 2 dx dy
-      // (b enters m twice), dm/dc = dy^2.
-      const float t_dx = hsumf(s_dx), t_dy = hsumf(s_dy);
-      dst[5] = -2.f * (ca * t_dx + cb * t_dy);
-      dst[6] = -2.f * (cb * t_dx + cc * t_dy);
-      dst[7] = hsumf(s_dx2);
-      dst[8] = 2.f * hsumf(s_dxdy);
-      dst[9] = hsumf(s_dy2);
+      if (h0 == h1) rows(col_lanes<vf>(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1), h0 * kLanes);
+      else rows(col_lanes<vf16>(gl, tl.x0, 0, rc.x0, rc.x1), 0);
     }
   }
 
   // ---- per-Gaussian reduction and projection backward ----------------------------------
   double t1 = now_ms();
   ms_back_composite = t1 - t0;
-  double gw_total[12] = {0};
-#pragma omp parallel num_threads(nth) if (n >= kParallelMin)
-  {
+  // The pose gradient is summed in double per fixed block of Gaussians and the blocks in
+  // order, so the result does not depend on the thread count.
+  constexpr int64_t kBlock = 2048;
+  const int64_t nblk = (n + kBlock - 1) / kBlock;
+  std::vector<double> gw_part(static_cast<size_t>(nblk) * 12, 0.0);
+#pragma omp parallel for schedule(static) num_threads(nth_short) if (n >= kParallelMinProject && nth_short > 1)
+  for (int64_t blk = 0; blk < nblk; ++blk) {
     double gw[12] = {0};
-#pragma omp for schedule(static)
-    for (int64_t i = 0; i < n; ++i) {
+    const int64_t i_end = std::min(n, (blk + 1) * kBlock);
+    for (int64_t i = blk * kBlock; i < i_end; ++i) {
       float acc[kEntryGrad] = {0};
       for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e)
-        for (int c = 0; c < kEntryGrad; ++c) acc[c] += eg[static_cast<size_t>(e) * kEntryGrad + c];
+        if (e_count[e] != 0)
+          for (int c = 0; c < kEntryGrad; ++c) acc[c] += eg[static_cast<size_t>(e) * kEntryGrad + c];
       float* gm = g_means + 3 * i;
       gm[0] = gm[1] = gm[2] = 0.f;
       g_log_scales[i] = 0.f;
@@ -675,11 +977,37 @@ void Raster::backward_geometry(const float* means, const float* log_scales, cons
         gw[4 * r + 3] += gp[r];
       }
     }
-#pragma omp critical
-    for (int c = 0; c < 12; ++c) gw_total[c] += gw[c];
+    std::memcpy(gw_part.data() + 12 * blk, gw, sizeof(gw));
   }
-  for (int c = 0; c < 12; ++c) g_w2c[c] = static_cast<float>(gw_total[c]);
-  for (int c = 12; c < 16; ++c) g_w2c[c] = 0.f;
+  double gw_total[12] = {0};
+  for (int64_t blk = 0; blk < nblk; ++blk)
+    for (int c = 0; c < 12; ++c) gw_total[c] += gw_part[12 * blk + c];
+  // dL/dW (bottom row zero) -> dL/dW0 = E^T dL/dW and dL/dxi = <dL/dW W0^T, dE/dxi>.
+  double gW[16] = {0};
+  for (int c = 0; c < 12; ++c) gW[c] = gw_total[c];
+  if (!has_pose) {
+    for (int c = 0; c < 16; ++c) g_w2c0[c] = static_cast<float>(gW[c]);
+  } else {
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) {
+        double acc = 0;
+        for (int k = 0; k < 4; ++k) acc += pose_E[4 * k + i] * gW[4 * k + j];
+        g_w2c0[4 * i + j] = static_cast<float>(acc);
+      }
+    double gE[16];
+    for (int i = 0; i < 4; ++i)
+      for (int j = 0; j < 4; ++j) {
+        double acc = 0;
+        for (int k = 0; k < 4; ++k) acc += gW[4 * i + k] * static_cast<double>(w0[4 * j + k]);
+        gE[4 * i + j] = acc;
+      }
+    if (g_pose_delta)
+      for (int k = 0; k < 6; ++k) {
+        double acc = 0;
+        for (int e = 0; e < 16; ++e) acc += gE[e] * pose_J[k][e];
+        g_pose_delta[k] = static_cast<float>(acc);
+      }
+  }
   ms_back_project = now_ms() - t1;
 }
 

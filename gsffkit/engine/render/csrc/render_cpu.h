@@ -39,7 +39,19 @@ struct Raster {
   std::vector<int32_t> e_count;     // [E] pixels where the entry's Gaussian was blended
   std::vector<uint8_t> e_vis;       // [E] blended there with T > 0.5 somewhere
   std::vector<float> t_final;       // [H * W]
-  std::vector<int32_t> last;        // [H * W] last blended tile-list index (or start - 1)
+  std::vector<int32_t> stop_at;     // [H * W] tile-list index where the pixel stopped, or INT32_MAX
+  std::vector<int32_t> tile_kmax;   // [tiles] last tile-list index blended in the tile (or start - 1)
+  // Scratch kept as members so that a reused Raster (the Python side keeps a small pool)
+  // allocates nothing: fresh multi-megabyte vectors cost hundreds of page faults per call.
+  std::vector<int32_t> ntiles_g, order, sort_tmp, cursor;
+  std::vector<uint32_t> sort_k, sort_ktmp;
+  std::vector<float> zkey, eg;
+  // Pose: W0 (the camera's world_to_cam), the optional delta's E = se3_exp(delta) and its
+  // Jacobian, and the effective W = E W0 the kernels use.
+  bool has_pose = false;
+  float w0[16] = {0}, w_eff[16] = {0};
+  double pose_E[16] = {0};
+  double pose_J[6][16] = {{0}};
   int64_t pairs = 0;                // candidate (Gaussian, pixel) pairs: rect areas
   int64_t lanes = 0;                // lanes evaluated by the SIMD loop (8 per row-half)
   bool saved_w = false;
@@ -49,21 +61,24 @@ struct Raster {
          ms_back_project = 0, ms_back_features = 0;
 
   // Forward. Inputs: means [n,3], log_scales [n], opacity_logits [n], colors [n,3],
-  // features [n,f] or nullptr, w2c [4,4] row major. Outputs: rgb [H,W,3], depth [H,W],
+  // features [n,f] or nullptr, w2c0 [4,4] row major, pose_delta [6] (double, rho theta) or
+  // nullptr: the pose used is se3_exp(pose_delta) @ w2c0. Outputs: rgb [H,W,3], depth [H,W],
   // alpha [H,W], feat [H,W,f] (zeroed by the caller) or nullptr, visible [n] uint8 (zeroed),
   // touched [n] int32 (zeroed), radii [n] int32.
   void forward(const Params& params, int64_t n_, int64_t f_, const float* means,
                const float* log_scales, const float* opacity_logits, const float* colors,
-               const float* features, const float* w2c, float* rgb, float* depth, float* alpha,
+               const float* features, const float* w2c0, const double* pose_delta, float* rgb,
+               float* depth, float* alpha,
                float* feat, uint8_t* visible, int32_t* touched, int32_t* radii, bool save_w);
 
   // Geometry backward (rgb, depth, alpha upstream; any may be nullptr = zero). Outputs are
   // overwritten: g_means [n,3], g_log_scales [n], g_opacity_logits [n], g_colors [n,3],
-  // g_w2c [4,4].
-  void backward_geometry(const float* means, const float* log_scales, const float* w2c,
-                         const float* g_rgb, const float* g_depth, const float* g_alpha,
-                         float* g_means, float* g_log_scales, float* g_opacity_logits,
-                         float* g_colors, float* g_w2c);
+  // g_w2c0 [4,4], g_pose_delta [6] (written only when the forward had a pose delta; may be
+  // nullptr).
+  void backward_geometry(const float* means, const float* log_scales, const float* g_rgb,
+                         const float* g_depth, const float* g_alpha, float* g_means,
+                         float* g_log_scales, float* g_opacity_logits, float* g_colors,
+                         float* g_w2c0, float* g_pose_delta);
 
   // Feature backward: g_features [n,f] overwritten from g_feat [H,W,f].
   void backward_features(const float* g_feat, float* g_features);
