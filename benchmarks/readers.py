@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gsffkit.io.associate import associate_slam80ms, greedy_pairs
+from gsffkit.io.associate import associate_slam80ms, greedy_pairs, greedy_pairs_reference
 from gsffkit.io.replica import ReplicaReader
 from gsffkit.io.sevenscenes import SevenScenesReader
 
@@ -52,18 +52,6 @@ def bare(color: Path, depth: Path, scale: float):
     return rgb, d
 
 
-def brute_tum(first, second, max_difference):
-    cands = sorted((abs(a - b), ia, ib) for ia, a in enumerate(first) for ib, b in enumerate(second)
-                   if abs(a - b) < max_difference)
-    ua, ub, out = set(), set(), []
-    for _, ia, ib in cands:
-        if ia not in ua and ib not in ub:
-            ua.add(ia)
-            ub.add(ib)
-            out.append((ia, ib))
-    return sorted(out)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
@@ -86,8 +74,8 @@ def main() -> None:
     rgb = np.cumsum(g.uniform(0.030, 0.037, 800))
     dep = rgb + g.uniform(-0.015, 0.015, 800)
     ours = median_time(lambda: greedy_pairs(rgb, dep, 0.02), a.repeats)
-    base = median_time(lambda: brute_tum(rgb.tolist(), dep.tolist(), 0.02), max(1, a.repeats // 2))
-    assert list(zip(*[x.tolist() for x in greedy_pairs(rgb, dep, 0.02)])) == brute_tum(rgb.tolist(), dep.tolist(), 0.02)
+    base = median_time(lambda: greedy_pairs_reference(rgb.tolist(), dep.tolist(), 0.02), max(1, a.repeats // 2))
+    assert list(zip(*[x.tolist() for x in greedy_pairs(rgb, dep, 0.02)])) == greedy_pairs_reference(rgb.tolist(), dep.tolist(), 0.02)
     rows.append(("tum20ms 800x800 stamps", ours, base))
     rows.append(("slam80ms 800x800 stamps", median_time(lambda: associate_slam80ms(rgb, dep), a.repeats), None))
     print("| operation | ours (median) | baseline (median) | ratio |")

@@ -113,6 +113,22 @@ def greedy_pairs(a: np.ndarray, b: np.ndarray, max_difference: float = 0.02,
     return out_a[s], out_b[s]
 
 
+def greedy_pairs_reference(a, b, max_difference: float = 0.02, offset: float = 0.0) -> list[tuple[int, int]]:
+    """The slow reference of :func:`greedy_pairs`: the TUM benchmark's documented algorithm
+    transcribed literally (every pair within the window, sorted by difference, taken greedily
+    one-to-one), O(N * M). Returns sorted (index into a, index into b) pairs. For tests and
+    benchmarks only."""
+    cands = sorted((abs(x - (y + offset)), ia, ib) for ia, x in enumerate(a)
+                   for ib, y in enumerate(b) if abs(x - (y + offset)) < max_difference)
+    used_a, used_b, out = set(), set(), []
+    for _, ia, ib in cands:
+        if ia not in used_a and ib not in used_b:
+            used_a.add(ia)
+            used_b.add(ib)
+            out.append((ia, ib))
+    return sorted(out)
+
+
 def _no_match(a: str, b: str, max_dt: float, path, method: str) -> SyncError:
     return SyncError(f"no '{a}' stamp has a '{b}' stamp within max_dt={max_dt:g} s ({method})"
                      f"{where(path, param='max_dt')}")

@@ -6,20 +6,8 @@ import numpy as np
 import pytest
 
 from gsffkit.errors import SyncError
-from gsffkit.io.associate import associate, associate_slam80ms, associate_tum20ms, greedy_pairs, nearest
-
-
-def _official_tum(first, second, max_difference, offset=0.0):
-    """Brute-force transcription of the TUM benchmark's documented algorithm."""
-    cands = sorted((abs(a - (b + offset)), ia, ib) for ia, a in enumerate(first)
-                   for ib, b in enumerate(second) if abs(a - (b + offset)) < max_difference)
-    ua, ub, out = set(), set(), []
-    for _, ia, ib in cands:
-        if ia not in ua and ib not in ub:
-            ua.add(ia)
-            ub.add(ib)
-            out.append((ia, ib))
-    return sorted(out)
+from gsffkit.io.associate import (associate, associate_slam80ms, associate_tum20ms, greedy_pairs,
+                                  greedy_pairs_reference, nearest)
 
 
 def test_nearest_matches_argmin():
@@ -55,9 +43,9 @@ def test_tum20ms_equals_official_greedy_on_random_stamps():
     rgb = np.sort(g.uniform(0, 3, 90))
     depth = np.sort(g.uniform(0, 3, 90))
     ia, ib = greedy_pairs(rgb, depth, 0.02, 0.0)
-    assert list(zip(ia.tolist(), ib.tolist())) == _official_tum(rgb, depth, 0.02)
+    assert list(zip(ia.tolist(), ib.tolist())) == greedy_pairs_reference(rgb, depth, 0.02)
     ia, ib = greedy_pairs(rgb, depth, 0.03, 0.005)
-    assert list(zip(ia.tolist(), ib.tolist())) == _official_tum(rgb, depth, 0.03, 0.005)
+    assert list(zip(ia.tolist(), ib.tolist())) == greedy_pairs_reference(rgb, depth, 0.03, 0.005)
 
 
 def test_tum20ms_is_one_to_one():
