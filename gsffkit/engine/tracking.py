@@ -358,8 +358,8 @@ class _Level:
     vert: torch.Tensor  # [h, w, 3] model vertex map (camera k), 0 where invalid
     normal: torch.Tensor  # [h, w, 3] model normals (unit, facing the camera), 0 where invalid
     geo_ok: torch.Tensor  # [h, w] bool, vertex and normal valid
-    grey_grad: torch.Tensor  # [1, 3, h, w] model intensity, d/du, d/dv (for grid_sample)
-    color_ok: torch.Tensor  # [1, 1, h, w] float: 1 where model intensity (and neighbours) valid
+    grey_grad: torch.Tensor | None  # [1, 3, h, w] model intensity, d/du, d/dv (grid_sample); None: no colour term
+    color_ok: torch.Tensor | None  # [1, 1, h, w] float: 1 where model intensity (and neighbours) valid
 
 
 def _pool_masked(x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -434,50 +434,79 @@ def _smooth_depth(z: torch.Tensor, valid: torch.Tensor, rel_jump: float, dilate:
     return valid & ~bad
 
 
-def _build_levels(obs_rgb, obs_depth, edge, out: RenderOutput, K: Intrinsics, cfg: TrackingConfig) -> list[_Level]:
+@dataclass
+class _ObsLevel:
+    """The observation's part of a pyramid level (fixed for the frame, built once)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    pts: torch.Tensor  # [P, 3] observed points, valid depth only
+    grey: torch.Tensor  # [P] observed intensity at those pixels
+    color_ok: torch.Tensor  # [P] bool: edge mask and rgb boundary at those pixels
+
+
+def _uses_color(cfg: TrackingConfig) -> bool:
+    return bool(cfg.gn_use_color and cfg.lambda_t > 0)
+
+
+def _obs_levels(obs_rgb, obs_depth, edge, K: Intrinsics, cfg: TrackingConfig) -> list[_ObsLevel]:
+    """Observation pyramid, fine to coarse (it does not depend on the render, so a frame
+    builds it once for all its renders)."""
+    obs_ok = obs_depth > 0
+    col_ok = obs_rgb.sum(-1) > cfg.rgb_boundary_threshold
+    if edge is not None:
+        col_ok = col_ok & edge
+    fx, fy, cx, cy = float(K.fx), float(K.fy), float(K.cx), float(K.cy)
+    o_stack = torch.stack([obs_depth, obs_rgb.mean(-1), col_ok.to(obs_depth.dtype)], -1)
+    o_valid = obs_ok
+    levels = []
+    for lvl in range(max(1, cfg.gn_levels)):
+        if lvl > 0:
+            if o_stack.shape[1] // 2 < cfg.gn_min_width:
+                break
+            o_stack, o_valid = _pool_masked(o_stack, o_valid)
+            # The colour mask survives pooling if any fine pixel had it (edges are thin).
+            o_stack[..., 2] = (o_stack[..., 2] > 0).to(o_stack.dtype)
+            fx, fy, cx, cy = fx / 2, fy / 2, cx / 2, cy / 2
+        pts = _backproject(o_stack[..., 0], fx, fy, cx, cy)[o_valid]
+        grey = _blur(o_stack[..., 1], cfg.gn_blur)[o_valid] if _uses_color(cfg) else pts.new_zeros(0)
+        levels.append(_ObsLevel(fx, fy, cx, cy, pts, grey, (o_stack[..., 2] > 0.5)[o_valid]))
+    return levels
+
+
+def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig) -> list[_Level]:
+    """The pyramid for one render: the model's vertex / normal maps (and, with the photometric
+    term, its intensity and gradients) at each level of ``obs``; coarse to fine."""
     alpha = out.alpha.detach()
     model_ok = alpha > cfg.alpha_mask
     # Un-normalised rendered depth, as in eq. 6: mapping fits exactly this quantity to the
     # sensor depth, so it is the model's prediction of the observation.
     model_z = torch.where(model_ok, out.depth.detach(), torch.zeros_like(alpha))
-    model_grey = out.rgb.detach().mean(-1)
-    obs_ok = obs_depth > 0
-    obs_grey = obs_rgb.mean(-1)
-    col_ok = obs_rgb.sum(-1) > cfg.rgb_boundary_threshold
-    if edge is not None:
-        col_ok = col_ok & edge
-    fx, fy, cx, cy = float(K.fx), float(K.fy), float(K.cx), float(K.cy)
+    m_stack = torch.stack([model_z, out.rgb.detach().mean(-1)], -1)
+    m_valid = model_ok
     levels = []
-    o_stack = torch.stack([obs_depth, obs_grey, col_ok.to(obs_depth.dtype)], -1)
-    m_stack = torch.stack([model_z, model_grey], -1)
-    o_valid, m_valid = obs_ok, model_ok
-    for lvl in range(max(1, cfg.gn_levels)):
+    for lvl, ol in enumerate(obs):
         if lvl > 0:
-            if o_stack.shape[1] // 2 < cfg.gn_min_width:
-                break
-            o_stack_new, o_valid = _pool_masked(o_stack, o_valid)
-            # The colour mask survives pooling if any fine pixel had it (edges are thin).
-            o_stack_new[..., 2] = (o_stack_new[..., 2] > 0).to(o_stack.dtype)
-            o_stack = o_stack_new
             m_stack, m_valid = _pool_masked(m_stack, m_valid)
-            fx, fy, cx, cy = fx / 2, fy / 2, cx / 2, cy / 2
-        oz = o_stack[..., 0]
-        pts = _backproject(oz, fx, fy, cx, cy)[o_valid]
         mz = torch.where(m_valid, m_stack[..., 0], torch.zeros_like(m_stack[..., 0]))
         smooth = m_valid & _smooth_depth(mz, m_valid, cfg.gn_depth_edge, cfg.gn_edge_dilate)
-        vert = _backproject(mz, fx, fy, cx, cy)
+        vert = _backproject(mz, ol.fx, ol.fy, ol.cx, ol.cy)
         normal, geo_ok = _normals(vert, smooth)
-        g = _blur(m_stack[..., 1], cfg.gn_blur)
-        obs_g = _blur(o_stack[..., 1], cfg.gn_blur)
-        gx, gy = image_gradient(g, dark_eps=0.0)
-        # Photometric samples need the blur + gradient stencil inside valid model pixels.
-        mv = smooth.to(g.dtype)[None, None]
-        r = 1 + 2 * max(0, cfg.gn_blur)
-        nb_ok = F.max_pool2d(1.0 - mv, 2 * r + 1, stride=1, padding=r) < 0.5
+        grey_grad = color_ok = None
+        if _uses_color(cfg):
+            g = _blur(m_stack[..., 1], cfg.gn_blur)
+            gx, gy = image_gradient(g, dark_eps=0.0)
+            # Photometric samples need the blur + gradient stencil inside valid model pixels.
+            mv = smooth.to(g.dtype)[None, None]
+            r = 1 + 2 * max(0, cfg.gn_blur)
+            color_ok = (F.max_pool2d(1.0 - mv, 2 * r + 1, stride=1, padding=r) < 0.5).to(g.dtype)
+            grey_grad = torch.stack([g, gx, gy])[None]
         levels.append(_Level(
-            fx=fx, fy=fy, cx=cx, cy=cy, obs_pts=pts, obs_grey=obs_g[o_valid],
-            obs_color_ok=(o_stack[..., 2] > 0.5)[o_valid], vert=vert, normal=normal, geo_ok=geo_ok,
-            grey_grad=torch.stack([g, gx, gy])[None], color_ok=nb_ok.to(g.dtype)))
+            fx=ol.fx, fy=ol.fy, cx=ol.cx, cy=ol.cy, obs_pts=ol.pts, obs_grey=ol.grey,
+            obs_color_ok=ol.color_ok, vert=vert, normal=normal, geo_ok=geo_ok,
+            grey_grad=grey_grad, color_ok=color_ok))
     return levels[::-1]  # coarse to fine
 
 
@@ -515,7 +544,7 @@ def _gn_level(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) -> tuple[torch.T
         # Rows [J | r] scaled by sqrt(weight): one small product A^T A gives H and g together.
         rows = [torch.cat([Jg, r_g[:, None]], -1) * wg.sqrt()[:, None]]
         # --- photometric (bilinear)
-        if cfg.gn_use_color and cfg.lambda_t > 0:
+        if _uses_color(cfg):
             grid = torch.stack([2 * u / w - 1, 2 * v / h - 1], -1)[None, None]
             smp = F.grid_sample(lv.grey_grad, grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0]
             cok = F.grid_sample(lv.color_ok, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0, 0]
@@ -551,12 +580,13 @@ def _track_gn(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settin
     iters = 0
     converged = False
     out, render_T = None, T0
+    obs = _obs_levels(obs_rgb, obs_depth, edge, K, cfg)
     for _ in range(max(1, cfg.gn_renders)):
         render_T = T.to(T0.dtype)
         with torch.no_grad():
             out = _render(gmap, K, render_T, settings)
             history.append(float(_loss(out, obs_rgb, obs_depth, edge, cfg, frame).total))
-            levels = _build_levels(obs_rgb, obs_depth, edge, out, K, cfg)
+            levels = _build_levels(obs, out, cfg)
             M = torch.eye(4, dtype=torch.float64, device=T0.device)
             for lv in levels:
                 M, n = _gn_level(lv, M, cfg)
