@@ -457,7 +457,7 @@ def test_source_bytes_that_do_not_reproduce_are_not_kept(tmp_path):
 
 
 def test_jpeg_decoder_change_is_detected(tmp_path, monkeypatch):
-    import gsffkit.io.store as store_mod
+    import gsffkit.io.store.reader as store_mod  # the reader decodes: patch it there
 
     src = ArraySource(2, jpeg=True)
     write_store(src, tmp_path / "s")
