@@ -1,4 +1,4 @@
-"""Benchmark of the built-in synthetic scene (gsffkit/io/synthetic.py).
+"""Benchmark of the built-in synthetic scene (gsffkit/io/synthetic/).
 
 1. Generation speed: construct synthetic/room and render its 100 frames at 320x240
    (median of --repeats), against a same-run baseline of the bare Open3D raycast of the
