@@ -202,6 +202,14 @@ def test_path_keeps_clearance_from_every_surface():
     assert len(src.objects) >= 8 + 6  # furniture groups plus 4 walls, floor, ceiling
 
 
+@pytest.mark.parametrize("name,seed", [("room", 3), ("room", 5), ("lab", 0), ("office", 2)])
+def test_other_seeds_find_a_layout_with_clearance(name, seed):
+    # these needed 64-238 layout draws; the old cap of 50 rejected them
+    src = open_synthetic(name, seed=seed, num_frames=10, width=32, height=24)
+    assert src.min_clearance >= src.config.clearance
+    assert src[0].depth.shape == (24, 32)
+
+
 # -- sequence content ---------------------------------------------------------------------------
 
 

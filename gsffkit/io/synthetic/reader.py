@@ -44,6 +44,13 @@ class SyntheticView:
 # The source.
 
 
+# Layouts are drawn until one passes the overlap and clearance tests. About 1 draw in 90
+# passes (scenes room/office/lab x seeds 0-7: 5-238 draws, mean ~90; the former cap of 50
+# failed most seeds), so the cap is generous; draws are cheap (box tests only), and a seed
+# that passed under the old cap gives the same scene.
+_LAYOUT_DRAWS = 2000
+
+
 def scene_seed(name: str, seed: int = 0) -> list[int]:
     """The entropy for ``numpy.random.default_rng``: [crc32(name), seed] (stable everywhere)."""
     return [zlib.crc32(name.encode("utf-8")) & 0xFFFFFFFF, int(seed) & 0xFFFFFFFF]
@@ -122,14 +129,14 @@ class SyntheticSource:
         room = ([_Group(f"wall_{i}", _C["wall"], [w], False, check_overlap=False) for i, w in enumerate(walls)]
                 + [_Group("floor", _C["floor"], [floor], False, check_overlap=False),
                    _Group("ceiling", _C["ceiling"], [ceiling], False, check_overlap=False)])
-        for attempt in range(50):
+        for attempt in range(_LAYOUT_DRAWS):
             groups = room + _layout(L, W, H, rng)
             problem = self._layout_problem(groups, samples, L, W, H)
             if problem is None:
                 break
             log.debug("synthetic/%s: layout attempt %d rejected: %s", cfg.name, attempt, problem)
         else:
-            raise DatasetError(f"synthetic scene: no valid layout after 50 draws ({problem})"
+            raise DatasetError(f"synthetic scene: no valid layout after {_LAYOUT_DRAWS} draws ({problem})"
                                f"{where(path='synthetic/' + cfg.name, param='room_size/clearance')}")
         self._set_mesh(groups)
         sc = o3d.t.geometry.RaycastingScene()
