@@ -226,6 +226,14 @@ inline ColLanes<VF> col_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int
   return c;
 }
 
+// raw = o G and alpha = min(raw, alpha_max): eval_lanes and the backward, which keeps only G
+// from its first pass, compute them with this one expression.
+template <class VF>
+inline void alpha_from_G(const GaussLanes& gl, LaneEval<VF>& e) {
+  e.raw = gl.op * e.G;
+  e.al = vmin(splat<VF>(gl.amax), e.raw);
+}
+
 // One row of lanes given its column terms and the row terms bdy = 2 b dy, cdy = c dy^2.
 template <class VF>
 inline LaneEval<VF> eval_lanes(const GaussLanes& gl, const ColLanes<VF>& c, float bdy, float cdy) {
@@ -237,8 +245,7 @@ inline LaneEval<VF> eval_lanes(const GaussLanes& gl, const ColLanes<VF>& c, floa
   // (rectangle corners, columns outside the rectangle) far from the float32 denormal range,
   // where every multiply costs a microcode assist (the old cap of 174 gave G ~ 1e-38).
   e.G = vexp_neg(-0.5f * vmin(m, splat<VF>(gl.mcap)));
-  e.raw = gl.op * e.G;
-  e.al = vmin(splat<VF>(gl.amax), e.raw);
+  alpha_from_G(gl, e);
   e.ok = c.in & (m <= gl.s2cut) & (e.al >= gl.amin);
   return e;
 }
@@ -265,6 +272,18 @@ inline Tile tile_of(int t, int ntx, int width, int height) {
 struct Rect {
   int x0, y0, x1, y1;
 };
+
+// The first pass of the compositing loops: eval_lanes on every row of an entry's rectangle
+// (tile-local rows rc.y0..rc.y1 of the tile starting at image row tile_y0), each handed to
+// store(y, e). Forward and backward both run it, so their skip decisions agree by construction.
+template <class VF, class Store>
+inline void eval_rows(const GaussLanes& gl, const ColLanes<VF>& c, const Rect& rc, int tile_y0, float v,
+                      float cb2, float cc, Store&& store) {
+  for (int y = rc.y0; y <= rc.y1; ++y) {
+    const float dy = static_cast<float>(tile_y0 + y) + 0.5f - v;
+    store(y, eval_lanes(gl, c, cb2 * dy, cc * dy * dy));
+  }
+}
 
 inline Rect rect_in(const int32_t* bb, const Tile& tl) {
   Rect r;
@@ -668,12 +687,10 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         // up with blend instructions waiting on them; this split cut the loop time ~18%).
         alignas(64) float alb[kTile * kTile];
         alignas(64) int32_t okb[kTile * kTile];
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-          const LaneEval<V> e = eval_lanes(gl, c, cb2 * dy, cc * dy * dy);
+        eval_rows(gl, c, rc, tl.y0, v, cb2, cc, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
           vstore(alb + y * kTile, e.al);
           vstorei(okb + y * kTile, e.ok);
-        }
+        });
         // Then the blend, front to back.
         for (int y = rc.y0; y <= rc.y1; ++y) {
           const int base = y * kTile + xb;
@@ -837,23 +854,20 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
         const I kv = splati<I>(k);
         // Two passes, as in the forward: G and the alpha tests of every row first (the same
         // eval_lanes, so the same decisions), then the gradient pass; raw and al are
-        // recomputed from G exactly as eval_lanes computes them.
+        // recomputed from G by alpha_from_G, as in eval_lanes.
         alignas(64) float Gb_[kTile * kTile];
         alignas(64) int32_t okb[kTile * kTile];
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
-          const LaneEval<V> e = eval_lanes(gl, c, cb2 * dy, cc * dy * dy);
+        eval_rows(gl, c, rc, tl.y0, v, cb2, cc, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
           vstore(Gb_ + y * kTile, e.G);
           vstorei(okb + y * kTile, e.ok);
-        }
+        });
         for (int y = rc.y0; y <= rc.y1; ++y) {
           const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
           const int base = y * kTile + xb;
           LaneEval<V> e;
           e.dx = c.dx;
           e.G = vload<V>(Gb_ + y * kTile);
-          e.raw = gl.op * e.G;
-          e.al = vmin(splat<V>(gl.amax), e.raw);
+          alpha_from_G(gl, e);
           e.ok = vloadi<I>(okb + y * kTile);
           const I ok = e.ok & (kv < vloadi<I>(lst + base));
           const V om = 1.f - e.al;
