@@ -97,18 +97,25 @@ def from_dict(cls: type[T], data: dict[str, Any], prefix: str = "") -> T:
     return cls(**kwargs)
 
 
+def split_override(item: str) -> tuple[str, str]:
+    """``"a.b = value"`` -> (``"a.b"``, ``" value"``): the dotted key (stripped) and the raw
+    value text of one ``--set`` string."""
+    if "=" not in item:
+        raise ConfigError(f"override '{item}' must look like key=value (param=--set)")
+    key, raw = item.split("=", 1)
+    return key.strip(), raw
+
+
 def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...]) -> T:
     """Apply ``a.b=value`` strings to a (nested, frozen) dataclass; values parse as JSON when
     they can (``3``, ``0.5``, ``true``, ``[1,2]``), else as strings."""
     for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override '{item}' must look like key=value (param=--set)")
-        key, raw = item.split("=", 1)
+        key, raw = split_override(item)
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        cfg = _set_path(cfg, key.strip().split("."), value, "")
+        cfg = _set_path(cfg, key.split("."), value, "")
     return cfg
 
 

@@ -28,6 +28,7 @@ from gsffkit.engine.keyframes import KeyframeConfig
 from gsffkit.engine.mapping import MappingConfig
 from gsffkit.engine.render.api import RenderSettings
 from gsffkit.engine.tracking import TrackingConfig
+from gsffkit.config import split_override
 from gsffkit.errors import ConfigError
 from gsffkit.structures import SequenceInfo
 
@@ -107,7 +108,7 @@ def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[s
       7-Scenes redkitchen, 300 frames at 320x240, cpu preset: ATE 3.84 cm with lambda_t 0.9,
       2.88 cm with 0.5, 1.84 cm with depth alone (benchmarks/results/slam.md).
     """
-    keys = {o.split("=", 1)[0].strip() for o in overrides}
+    keys = {split_override(o)[0] for o in overrides}
     if not info.rgb_depth_registered and "tracking.lambda_t" not in keys and cfg.tracking.lambda_t != 0.0:
         log.info("%s: colour is not registered to depth; tracking on depth alone (tracking.lambda_t=0; "
                  "--set tracking.lambda_t=... to override)", info.name)
