@@ -1,0 +1,114 @@
+"""Tracking configuration and result records (see :mod:`gsffkit.engine.tracking`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+
+from gsffkit.engine.render.api import RenderOutput
+
+
+
+Solver = Literal["adam", "gn"]
+PoseInit = Literal["constant_velocity", "previous"]
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Tracking settings. Every default names its source."""
+
+    solver: Solver = "gn"
+    """"gn" (ours, 3-4 renders and no backward; the cpu preset) or "adam" (paper/MonoGS, up to
+    ``iters`` renders with backward; more accurate on imperfect maps, see the module docstring).
+    Default gn; the engine's presets choose (paper preset: adam)."""
+    iters: int = 100
+    """adam: renders (= Adam steps) per frame at most (MonoGS tracking_itr_num 100)."""
+    lr_rot: float = 0.003
+    """adam: learning rate of the rotation part theta (MonoGS cam_rot_delta 0.003)."""
+    lr_trans: float = 0.001
+    """adam: learning rate of the translation part rho (MonoGS cam_trans_delta 0.001)."""
+    converge_eps: float = 1e-4
+    """Stop when the norm of the 6-vector update [rho, theta] is below this (MonoGS 1e-4)."""
+    lambda_t: float = 0.9
+    """Colour weight of eq. 6 (paper silent; MonoGS alpha 0.9 TUM, 0.95 Replica; we pick 0.9)."""
+    alpha_mask: float = 0.95
+    """Visibility mask m_v: rendered alpha above this (MonoGS opacity > 0.95)."""
+    rgb_boundary_threshold: float = 0.01
+    """Colour term ignores observed pixels whose rgb sum is <= this (MonoGS 0.01)."""
+    edge_threshold: float = 1.1
+    """Edge mask m_e: gradient > edge_threshold x median (MonoGS 1.1 global on TUM; 4 per block
+    on Replica)."""
+    edge_mode: Literal["global", "block"] = "global"
+    """Median over the whole image ("global", MonoGS's TUM rule, default) or per block
+    ("block", MonoGS's Replica rule)."""
+    edge_block_grid: int = 32
+    """Blocks per side in "block" mode (MonoGS 32 x 32 blocks)."""
+    use_edge_mask: bool = True
+    """Apply m_e to the colour term (paper eq. 6, MonoGS). False: all pixels (our ablation)."""
+    init: PoseInit = "constant_velocity"
+    """Initial pose rule of :func:`initial_pose`: "constant_velocity" (SplaTAM forward_prop,
+    here as an SE(3) composition) or "previous" (MonoGS)."""
+    keep_best: bool = False
+    """adam: return the rendered pose with the lowest loss instead of the last one (SplaTAM keeps
+    the min-loss candidate; MonoGS keeps the last: default False)."""
+    gn_renders: int = 4
+    """gn: renders per frame at most (our measurement: each render cuts the error ~10x; 3-4
+    reach the adam solver's accuracy from 2 cm / 1 deg)."""
+    gn_iters: int = 10
+    """gn: Gauss-Newton iterations per pyramid level and render (our measurement)."""
+    gn_levels: int = 3
+    """gn: pyramid levels (2x average pooling; levels coarser than gn_min_width are skipped)."""
+    gn_min_width: int = 40
+    """gn: a pyramid level narrower than this many pixels is not used (our choice)."""
+    gn_damping: float = 1e-4
+    """gn: Levenberg-Marquardt damping, times diag(H) (our choice; small, GN is well posed on a
+    textured, multi-plane view)."""
+    gn_depth_sigma: float = 0.01
+    """gn: scale (m) of the point-to-plane residual (our choice, ~ depth noise at 1-2 m)."""
+    gn_color_sigma: float = 0.05
+    """gn: scale of the grey-intensity residual (our choice)."""
+    gn_huber: float = 2.0
+    """gn: Huber threshold in units of the residual scale (our choice)."""
+    gn_max_depth_residual: float = 0.1
+    """gn: point-to-plane correspondences farther than this (m) are rejected (our choice)."""
+    gn_depth_edge: float = 0.05
+    """gn: model pixels next to a depth jump larger than this fraction of the depth are not
+    used (splats blend across depth edges; our measurement on the synthetic room). 0: off."""
+    gn_edge_dilate: int = 1
+    """gn: pixels by which the depth-edge band is widened (our measurement)."""
+    gn_blur: int = 0
+    """gn: passes of a [1, 2, 1] / 4 blur applied to both grey images before the photometric
+    term (2 passes ~ sigma 1 px), against the pixel-scale splat detail that bilinear resampling
+    of a fixed render does not predict. Default 0 (off): in our measurements 2 passes helped on
+    raw back-projected maps and hurt on mapped ones."""
+    gn_use_color: bool = True
+    """gn: include the photometric term (False: depth only, an ablation)."""
+
+
+@dataclass
+class TrackingResult:
+    """Outcome of :func:`track` for one frame.
+
+    world_to_cam: [4, 4] estimate (map's device/dtype, no grad).
+    iterations: adam steps, or gn Gauss-Newton iterations summed over levels and renders.
+    renders: renderer calls made.
+    converged: the final update norm fell below ``converge_eps``.
+    final_loss: eq. 6 at the last rendered pose (``render_world_to_cam``).
+    seconds: wall time of the call.
+    loss_history: eq. 6 at every render, in order.
+    render: the last render (detached), e.g. for the keyframe rule's visibility.
+    render_world_to_cam: the pose of ``render`` (equals ``world_to_cam`` up to the last, below-
+        threshold update when converged).
+    """
+
+    world_to_cam: torch.Tensor
+    iterations: int
+    renders: int
+    converged: bool
+    final_loss: float
+    seconds: float
+    loss_history: list[float] = field(default_factory=list)
+    render: RenderOutput | None = None
+    render_world_to_cam: torch.Tensor | None = None
