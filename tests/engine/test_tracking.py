@@ -172,6 +172,56 @@ def test_gn_is_deterministic(scene):
     assert a.loss_history == b.loss_history
 
 
+def _gn_levels_at(scene, T_render, use_color: bool):
+    from gsffkit.engine.render.api import Camera, render
+    from gsffkit.engine.losses import edge_mask
+    from gsffkit.engine.tracking import gn
+
+    gmap, T, rgb, depth, _ = scene
+    cfg = TrackingConfig(solver="gn", gn_use_color=use_color)
+    out = render(gmap.means, gmap.log_scales, gmap.opacity_logits, gmap.colors,
+                 Camera.from_intrinsics(K, T_render), settings=SETTINGS)
+    edge = edge_mask(rgb, cfg.edge_threshold, cfg.edge_mode, cfg.edge_block_grid) if cfg.use_edge_mask else None
+    obs = gn._obs_levels(rgb, depth, edge, K, cfg)
+    return gn._build_levels(obs, out, cfg), cfg
+
+
+@pytest.mark.parametrize("use_color", [False, True])
+def test_gn_native_normal_equations_match_torch(scene, use_color):
+    """The compiled kernel against the torch reference on every pyramid level, at the identity
+    and at a 1 cm / 0.5 deg motion: A^T A within 1e-5 of its largest entry (float32 rows in
+    both, summed in a different order; measured <= 3e-8), the same valid-row count."""
+    if not _cpu_backend():
+        pytest.skip("compiled cpu extension not available")
+    from gsffkit.engine.tracking import gn
+
+    gmap, T, rgb, depth, _ = scene
+    levels, cfg = _gn_levels_at(scene, perturb(T, 0.01, 0.5, 5), use_color)
+    for lv in levels:
+        nl = gn._native_level(lv, cfg)
+        assert nl is not None and nl.params.color == use_color
+        for M in (torch.eye(4, dtype=torch.float64), se3_exp(torch.tensor([0.01, -0.004, 0.006, 0.004, -0.006, 0.002],
+                                                                          dtype=torch.float64))):
+            ref, n_ref = gn._normal_equations_torch(lv, M, cfg)
+            got, n_got = gn._normal_equations_native(nl, M)
+            assert n_got == n_ref and n_ref > 50
+            scale = float(ref.abs().max())
+            torch.testing.assert_close(got, ref, atol=1e-5 * scale, rtol=0)
+            assert torch.equal(got, got.T)
+
+
+def test_gn_native_and_torch_paths_track_to_the_same_pose(scene):
+    if not _cpu_backend():
+        pytest.skip("compiled cpu extension not available")
+    gmap, T, rgb, depth, _ = scene
+    T0 = perturb(T, 0.02, 1.0, 4)
+    a = track(rgb, depth, K, gmap, T0, TrackingConfig(solver="gn"), SETTINGS)
+    b = track(rgb, depth, K, gmap, T0, TrackingConfig(solver="gn", gn_native=False), SETTINGS)
+    dt_, dr = pose_error(a.world_to_cam, b.world_to_cam)
+    assert dt_ < 1e-5 and dr < 1e-3, (dt_, dr)
+    assert a.renders == b.renders
+
+
 # ----------------------------------------------------------------------------- adam
 
 

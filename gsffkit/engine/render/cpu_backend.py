@@ -41,7 +41,7 @@ from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
 log = logging.getLogger(__name__)
 
 _CSRC = Path(__file__).resolve().parent / "csrc"
-_SOURCES = ("bind.cpp", "render_cpu.cpp")
+_SOURCES = ("bind.cpp", "render_cpu.cpp", "gn_track.cpp")
 _LOCK = threading.Lock()
 _STATE: dict[str, object] = {}  # "module" or "error" once the build was tried
 

@@ -85,6 +85,10 @@ class TrackingConfig:
     raw back-projected maps and hurt on mapped ones."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
+    gn_native: bool = True
+    """gn: build the normal equations with the compiled kernel on CPU when it is available
+    (same math as the torch code, which runs otherwise and is its test reference; ours:
+    tracking ~2x faster on the 7-Scenes benchmark, benchmarks/results/tracking.md)."""
 
 
 @dataclass

@@ -190,51 +190,112 @@ def _huber_weight(r: torch.Tensor, k: float) -> torch.Tensor:
     return torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
 
 
-def _gn_level(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) -> tuple[torch.Tensor, int]:
-    """Gauss-Newton iterations on one level; returns the updated M (float64) and the count."""
+def _normal_equations_torch(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) -> tuple[torch.Tensor, int]:
+    """A^T A (float64 [7, 7]: H = [:6, :6], g = [:6, 6]) of one Gauss-Newton iteration at the
+    motion estimate ``M``, and the number of valid point-to-plane rows. The reference of the
+    compiled :func:`_normal_equations_native` (any device and dtype)."""
     h, w = lv.geo_ok.shape
     X = lv.obs_pts
     dt = X.dtype
-    n_it = 0
     wd = (1.0 - cfg.lambda_t) / cfg.gn_depth_sigma ** 2
     wc = cfg.lambda_t / cfg.gn_color_sigma ** 2
+    R, t = M[:3, :3].to(dt), M[:3, 3].to(dt)
+    p = X @ R.T + t
+    z = p[:, 2]
+    zs = z.clamp_min(1e-6)
+    u = lv.fx * p[:, 0] / zs + lv.cx
+    v = lv.fy * p[:, 1] / zs + lv.cy
+    inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    # --- point-to-plane (nearest pixel association)
+    flat = v.clamp(0, h - 1).long() * w + u.clamp(0, w - 1).long()
+    ok_g = inside & lv.geo_ok.reshape(-1).index_select(0, flat)
+    nrm = lv.normal.reshape(-1, 3).index_select(0, flat)
+    vtx = lv.vert.reshape(-1, 3).index_select(0, flat)
+    r_g = (nrm * (p - vtx)).sum(-1)
+    ok_g = ok_g & (r_g.abs() < cfg.gn_max_depth_residual)
+    Jg = torch.cat([nrm, torch.cross(p, nrm, dim=-1)], -1)
+    wg = _huber_weight(r_g / cfg.gn_depth_sigma, cfg.gn_huber) * ok_g * wd
+    # Rows [J | r] scaled by sqrt(weight): one small product A^T A gives H and g together.
+    rows = [torch.cat([Jg, r_g[:, None]], -1) * wg.sqrt()[:, None]]
+    # --- photometric (bilinear)
+    if _uses_color(cfg):
+        grid = torch.stack([2 * u / w - 1, 2 * v / h - 1], -1)[None, None]
+        smp = F.grid_sample(lv.grey_grad, grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0]
+        cok = F.grid_sample(lv.color_ok, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0, 0]
+        ok_c = inside & lv.obs_color_ok & (cok > 0.999)
+        r_c = smp[0] - lv.obs_grey
+        gu, gvv = smp[1], smp[2]
+        a = torch.stack([gu * lv.fx / zs, gvv * lv.fy / zs,
+                         -(gu * lv.fx * p[:, 0] + gvv * lv.fy * p[:, 1]) / (zs * zs)], -1)
+        Jc = torch.cat([a, torch.cross(p, a, dim=-1)], -1)
+        wcol = _huber_weight(r_c / cfg.gn_color_sigma, cfg.gn_huber) * ok_c * wc
+        rows.append(torch.cat([Jc, r_c[:, None]], -1) * wcol.sqrt()[:, None])
+    A = torch.cat(rows, 0).double()
+    return A.T @ A, int(ok_g.sum())
+
+
+class _NativeLevel:
+    """A level's tensors in the layout of the compiled kernel (contiguous float32 / uint8),
+    converted once per level, and the kernel's constant parameters."""
+
+    def __init__(self, ext, lv: _Level, cfg: TrackingConfig):
+        h, w = lv.geo_ok.shape
+        f32, u8 = torch.float32, torch.uint8
+        self.ext = ext
+        self.pts = lv.obs_pts.to(f32).contiguous()
+        self.grey = lv.obs_grey.to(f32).contiguous()
+        self.cok_obs = lv.obs_color_ok.to(u8).contiguous()
+        self.vert = lv.vert.to(f32).contiguous()
+        self.normal = lv.normal.to(f32).contiguous()
+        self.geo_ok = lv.geo_ok.to(u8).contiguous()
+        color = _uses_color(cfg) and lv.grey_grad is not None and lv.color_ok is not None
+        self.grey_grad = lv.grey_grad[0].to(f32).contiguous() if color else None
+        self.color_ok = lv.color_ok[0, 0].to(f32).contiguous() if color else None
+        q = ext.GnParams()
+        q.width, q.height = w, h
+        q.fx, q.fy, q.cx, q.cy = lv.fx, lv.fy, lv.cx, lv.cy
+        q.w_depth = (1.0 - cfg.lambda_t) / cfg.gn_depth_sigma ** 2
+        q.w_color = cfg.lambda_t / cfg.gn_color_sigma ** 2
+        q.sigma_depth, q.sigma_color = cfg.gn_depth_sigma, cfg.gn_color_sigma
+        q.huber, q.max_depth_residual = cfg.gn_huber, cfg.gn_max_depth_residual
+        q.color = color
+        q.threads = torch.get_num_threads()
+        self.params = q
+
+
+def _native_level(lv: _Level, cfg: TrackingConfig) -> _NativeLevel | None:
+    """The compiled kernel's view of ``lv`` when it can run it (CPU tensors, extension built),
+    else None (the torch code runs)."""
+    if lv.obs_pts.device.type != "cpu" or not cfg.gn_native:
+        return None
+    from gsffkit.engine.render import cpu_backend
+
+    ok, _ = cpu_backend.available(lv.obs_pts.device)
+    if not ok:
+        return None
+    return _NativeLevel(cpu_backend.extension(), lv, cfg)
+
+
+def _normal_equations_native(nl: _NativeLevel, M: torch.Tensor) -> tuple[torch.Tensor, int]:
+    """:func:`_normal_equations_torch` in one compiled pass (float32 per point, float64 sums)."""
+    Md = M.detach().to(device="cpu", dtype=torch.float64).contiguous()
+    ata = torch.empty(7, 7, dtype=torch.float64)
+    ptr = (lambda t: 0 if t is None else t.data_ptr())
+    n_ok = nl.ext.gn_normal_equations(
+        nl.params, nl.pts.shape[0], ptr(nl.pts), ptr(nl.grey), ptr(nl.cok_obs), ptr(nl.vert),
+        ptr(nl.normal), ptr(nl.geo_ok), ptr(nl.grey_grad), ptr(nl.color_ok), ptr(Md), ptr(ata))
+    return ata.to(M.device), int(n_ok)
+
+
+def _gn_level(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) -> tuple[torch.Tensor, int]:
+    """Gauss-Newton iterations on one level; returns the updated M (float64) and the count."""
+    nl = _native_level(lv, cfg)
+    n_it = 0
     for _ in range(max(1, cfg.gn_iters)):
         n_it += 1
-        R, t = M[:3, :3].to(dt), M[:3, 3].to(dt)
-        p = X @ R.T + t
-        z = p[:, 2]
-        zs = z.clamp_min(1e-6)
-        u = lv.fx * p[:, 0] / zs + lv.cx
-        v = lv.fy * p[:, 1] / zs + lv.cy
-        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        # --- point-to-plane (nearest pixel association)
-        flat = v.clamp(0, h - 1).long() * w + u.clamp(0, w - 1).long()
-        ok_g = inside & lv.geo_ok.reshape(-1).index_select(0, flat)
-        nrm = lv.normal.reshape(-1, 3).index_select(0, flat)
-        vtx = lv.vert.reshape(-1, 3).index_select(0, flat)
-        r_g = (nrm * (p - vtx)).sum(-1)
-        ok_g = ok_g & (r_g.abs() < cfg.gn_max_depth_residual)
-        Jg = torch.cat([nrm, torch.cross(p, nrm, dim=-1)], -1)
-        wg = _huber_weight(r_g / cfg.gn_depth_sigma, cfg.gn_huber) * ok_g * wd
-        # Rows [J | r] scaled by sqrt(weight): one small product A^T A gives H and g together.
-        rows = [torch.cat([Jg, r_g[:, None]], -1) * wg.sqrt()[:, None]]
-        # --- photometric (bilinear)
-        if _uses_color(cfg):
-            grid = torch.stack([2 * u / w - 1, 2 * v / h - 1], -1)[None, None]
-            smp = F.grid_sample(lv.grey_grad, grid, mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0]
-            cok = F.grid_sample(lv.color_ok, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0, 0]
-            ok_c = inside & lv.obs_color_ok & (cok > 0.999)
-            r_c = smp[0] - lv.obs_grey
-            gu, gvv = smp[1], smp[2]
-            a = torch.stack([gu * lv.fx / zs, gvv * lv.fy / zs,
-                             -(gu * lv.fx * p[:, 0] + gvv * lv.fy * p[:, 1]) / (zs * zs)], -1)
-            Jc = torch.cat([a, torch.cross(p, a, dim=-1)], -1)
-            wcol = _huber_weight(r_c / cfg.gn_color_sigma, cfg.gn_huber) * ok_c * wc
-            rows.append(torch.cat([Jc, r_c[:, None]], -1) * wcol.sqrt()[:, None])
-        A = torch.cat(rows, 0).double()
-        AtA = A.T @ A
+        AtA, n_ok = _normal_equations_native(nl, M) if nl is not None else _normal_equations_torch(lv, M, cfg)
         Hm, gv = AtA[:6, :6], AtA[:6, 6]
-        if int(ok_g.sum()) < 6:
+        if n_ok < 6:
             break
         Hd = Hm + cfg.gn_damping * torch.diag(torch.diagonal(Hm)) + 1e-12 * torch.eye(6, dtype=Hm.dtype, device=Hm.device)
         try:

@@ -6,6 +6,7 @@
 #include <cstdint>
 #include <memory>
 
+#include "gn_track.h"
 #include "render_cpu.h"
 
 namespace py = pybind11;
@@ -23,7 +24,36 @@ T* ptr(std::uintptr_t a) {
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "gsffkit compiled CPU Gaussian rasterizer";
-  m.attr("ABI") = 2;
+  m.attr("ABI") = 3;
+  py::class_<gsffcpu::GnParams>(m, "GnParams")
+      .def(py::init<>())
+      .def_readwrite("width", &gsffcpu::GnParams::width)
+      .def_readwrite("height", &gsffcpu::GnParams::height)
+      .def_readwrite("fx", &gsffcpu::GnParams::fx)
+      .def_readwrite("fy", &gsffcpu::GnParams::fy)
+      .def_readwrite("cx", &gsffcpu::GnParams::cx)
+      .def_readwrite("cy", &gsffcpu::GnParams::cy)
+      .def_readwrite("w_depth", &gsffcpu::GnParams::w_depth)
+      .def_readwrite("w_color", &gsffcpu::GnParams::w_color)
+      .def_readwrite("sigma_depth", &gsffcpu::GnParams::sigma_depth)
+      .def_readwrite("sigma_color", &gsffcpu::GnParams::sigma_color)
+      .def_readwrite("huber", &gsffcpu::GnParams::huber)
+      .def_readwrite("max_depth_residual", &gsffcpu::GnParams::max_depth_residual)
+      .def_readwrite("color", &gsffcpu::GnParams::color)
+      .def_readwrite("threads", &gsffcpu::GnParams::threads);
+  m.def(
+      "gn_normal_equations",
+      [](const gsffcpu::GnParams& q, int64_t n, std::uintptr_t points, std::uintptr_t obs_grey,
+         std::uintptr_t obs_color_ok, std::uintptr_t vert, std::uintptr_t normal,
+         std::uintptr_t geo_ok, std::uintptr_t grey_grad, std::uintptr_t color_ok,
+         std::uintptr_t M, std::uintptr_t ata) {
+        return gsffcpu::gn_normal_equations(
+            q, n, ptr<const float>(points), ptr<const float>(obs_grey),
+            ptr<const uint8_t>(obs_color_ok), ptr<const float>(vert), ptr<const float>(normal),
+            ptr<const uint8_t>(geo_ok), ptr<const float>(grey_grad), ptr<const float>(color_ok),
+            ptr<const double>(M), ptr<double>(ata));
+      },
+      py::call_guard<py::gil_scoped_release>());
   py::class_<Params>(m, "Params")
       .def(py::init<>())
       .def_readwrite("width", &Params::width)

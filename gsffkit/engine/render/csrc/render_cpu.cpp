@@ -39,21 +39,6 @@
 #endif
 
 namespace gsffcpu {
-namespace {
-
-// Lane groups of 8 (one AVX2 register) and 16 (one AVX-512 register, a full tile row) pixels;
-// GCC/Clang vector extensions lower them to whatever the target has (two AVX2 or four SSE
-// registers per 16-lane group without AVX-512). An entry whose rectangle lies in one 8-pixel
-// half of the tile rows uses 8-lane groups; one that straddles the halves uses one 16-lane
-// group per row (the same lanes as two 8-lane groups, half the instructions with AVX-512).
-// Always using 16 lanes measured slower (53% more lanes for the small rectangles of SLAM maps).
-constexpr int kLanes = 8;
-static_assert(kTile == 2 * kLanes, "a tile row is one 16-lane group or two 8-lane halves");
-// Per-Gaussian loops shorter than this run on the calling thread: they take well under a
-// millisecond, and on a busy machine an OpenMP barrier can cost more than that.
-constexpr int64_t kParallelMin = 1 << 17;
-// The projection of a SLAM map (tens of thousands of Gaussians) is worth splitting.
-constexpr int64_t kParallelMinProject = 1 << 13;
 
 // Threads for a render call's parallel regions: all of them (p.threads) on an idle machine,
 // one when other tasks already keep every CPU busy (Linux: /proc/loadavg's count of runnable
@@ -72,6 +57,22 @@ int short_loop_threads(int nth) {
   const long cpus = sysconf(_SC_NPROCESSORS_ONLN);
   return (cpus > 0 && running - 1 >= cpus) ? 1 : nth;
 }
+namespace {
+
+// Lane groups of 8 (one AVX2 register) and 16 (one AVX-512 register, a full tile row) pixels;
+// GCC/Clang vector extensions lower them to whatever the target has (two AVX2 or four SSE
+// registers per 16-lane group without AVX-512). An entry whose rectangle lies in one 8-pixel
+// half of the tile rows uses 8-lane groups; one that straddles the halves uses one 16-lane
+// group per row (the same lanes as two 8-lane groups, half the instructions with AVX-512).
+// Always using 16 lanes measured slower (53% more lanes for the small rectangles of SLAM maps).
+constexpr int kLanes = 8;
+static_assert(kTile == 2 * kLanes, "a tile row is one 16-lane group or two 8-lane halves");
+// Per-Gaussian loops shorter than this run on the calling thread: they take well under a
+// millisecond, and on a busy machine an OpenMP barrier can cost more than that.
+constexpr int64_t kParallelMin = 1 << 17;
+// The projection of a SLAM map (tens of thousands of Gaussians) is worth splitting.
+constexpr int64_t kParallelMinProject = 1 << 13;
+
 constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the compositing loops
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 

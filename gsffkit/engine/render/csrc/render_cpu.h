@@ -8,6 +8,10 @@
 
 namespace gsffcpu {
 
+// Threads for a kernel's parallel regions: nth on an idle machine, 1 when other runnable
+// tasks already fill every CPU (Linux /proc/loadavg; elsewhere always nth).
+int short_loop_threads(int nth);
+
 constexpr int kTile = 16;       // internal tile edge (two 8-lane halves per row)
 constexpr int kProj = 16;       // floats per projected Gaussian (one cache line)
 constexpr int kEntryGrad = 10;  // dr dg db dz dopacity du dv da db dc per (Gaussian, tile)

@@ -1,0 +1,127 @@
+// See gn_track.h. Float32 per point (as the torch reference), double accumulation.
+#include "gn_track.h"
+
+#include "render_cpu.h"  // short_loop_threads
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace gsffcpu {
+namespace {
+
+constexpr int64_t kBlock = 4096;  // points per partial sum (fixed: thread-count independent)
+constexpr int kTri = 28;          // upper triangle of the 7x7 matrix
+
+inline float huber_weight(float r, float k) {
+  const float a = std::fabs(r);
+  return a <= k ? 1.f : k / std::max(a, 1e-12f);
+}
+
+// w [J r]^T [J r] into the upper triangle s (row-major order of (i <= j)).
+inline void accumulate(double* s, const float* J, float r, float w) {
+  double v[7];
+  for (int i = 0; i < 6; ++i) v[i] = J[i];
+  v[6] = r;
+  int k = 0;
+  for (int i = 0; i < 7; ++i) {
+    const double wi = w * v[i];
+    for (int j = i; j < 7; ++j) s[k++] += wi * v[j];
+  }
+}
+
+// Bilinear sample of an [h, w] plane at pixel-index coordinates (x, y) (pixel centres at
+// integers), as grid_sample(align_corners=False) at u = x + 0.5. border: coordinates clamped
+// into the image (padding_mode="border"); otherwise taps outside the image read 0 ("zeros").
+inline float bilinear(const float* img, int w, int h, float x, float y, bool border) {
+  if (border) {
+    x = std::min(std::max(x, 0.f), static_cast<float>(w - 1));
+    y = std::min(std::max(y, 0.f), static_cast<float>(h - 1));
+  }
+  const float fx0 = std::floor(x), fy0 = std::floor(y);
+  const int x0 = static_cast<int>(fx0), y0 = static_cast<int>(fy0);
+  const float ax = x - fx0, ay = y - fy0;
+  auto at = [&](int xx, int yy) -> float {
+    return (xx < 0 || yy < 0 || xx >= w || yy >= h) ? 0.f : img[static_cast<int64_t>(yy) * w + xx];
+  };
+  return at(x0, y0) * (1.f - ax) * (1.f - ay) + at(x0 + 1, y0) * ax * (1.f - ay) +
+         at(x0, y0 + 1) * (1.f - ax) * ay + at(x0 + 1, y0 + 1) * ax * ay;
+}
+
+}  // namespace
+
+int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* points,
+                            const float* obs_grey, const uint8_t* obs_color_ok, const float* vert,
+                            const float* normal, const uint8_t* geo_ok, const float* grey_grad,
+                            const float* color_ok, const double* M, double* ata) {
+  const int w = q.width, h = q.height;
+  float R[9], t[3];
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) R[3 * i + j] = static_cast<float>(M[4 * i + j]);
+    t[i] = static_cast<float>(M[4 * i + 3]);
+  }
+  const int64_t plane = static_cast<int64_t>(w) * h;
+  const bool color = q.color && grey_grad != nullptr && color_ok != nullptr;
+  const int64_t nblk = (n_points + kBlock - 1) / kBlock;
+  std::vector<double> part(static_cast<size_t>(nblk) * kTri, 0.0);
+  std::vector<int64_t> cnt(static_cast<size_t>(nblk), 0);
+  const int nth = nblk > 1 ? short_loop_threads(std::max(1, q.threads)) : 1;
+#pragma omp parallel for schedule(static) num_threads(nth) if (nblk > 1)
+  for (int64_t b = 0; b < nblk; ++b) {
+    double s[kTri] = {0};
+    int64_t n_ok = 0;
+    const int64_t i_end = std::min(n_points, (b + 1) * kBlock);
+    for (int64_t i = b * kBlock; i < i_end; ++i) {
+      const float* X = points + 3 * i;
+      float p[3];
+      for (int r = 0; r < 3; ++r) p[r] = (R[3 * r] * X[0] + R[3 * r + 1] * X[1] + R[3 * r + 2] * X[2]) + t[r];
+      const float z = p[2], zs = std::max(z, 1e-6f);
+      const float u = q.fx * p[0] / zs + q.cx, v = q.fy * p[1] / zs + q.cy;
+      const bool inside = z > 1e-3f && u >= 0.f && u < static_cast<float>(w) && v >= 0.f &&
+                          v < static_cast<float>(h);
+      if (!inside) continue;
+      // point-to-plane, nearest pixel
+      const int64_t pix = static_cast<int64_t>(std::min(v, static_cast<float>(h - 1))) * w +
+                          static_cast<int64_t>(std::min(u, static_cast<float>(w - 1)));
+      if (geo_ok[pix]) {
+        const float* n = normal + 3 * pix;
+        const float* V = vert + 3 * pix;
+        const float rg = (n[0] * (p[0] - V[0]) + n[1] * (p[1] - V[1])) + n[2] * (p[2] - V[2]);
+        if (std::fabs(rg) < q.max_depth_residual) {
+          const float J[6] = {n[0], n[1], n[2], p[1] * n[2] - p[2] * n[1], p[2] * n[0] - p[0] * n[2],
+                              p[0] * n[1] - p[1] * n[0]};
+          accumulate(s, J, rg, huber_weight(rg / q.sigma_depth, q.huber) * q.w_depth);
+          ++n_ok;
+        }
+      }
+      // photometric, bilinear at (u - 0.5, v - 0.5) in pixel indices
+      if (color && obs_color_ok[i]) {
+        const float x = u - 0.5f, y = v - 0.5f;
+        if (bilinear(color_ok, w, h, x, y, false) > 0.999f) {
+          const float g = bilinear(grey_grad, w, h, x, y, true);
+          const float gu = bilinear(grey_grad + plane, w, h, x, y, true);
+          const float gv = bilinear(grey_grad + 2 * plane, w, h, x, y, true);
+          const float rc = g - obs_grey[i];
+          const float a[3] = {gu * q.fx / zs, gv * q.fy / zs, -(gu * q.fx * p[0] + gv * q.fy * p[1]) / (zs * zs)};
+          const float J[6] = {a[0], a[1], a[2], p[1] * a[2] - p[2] * a[1], p[2] * a[0] - p[0] * a[2],
+                              p[0] * a[1] - p[1] * a[0]};
+          accumulate(s, J, rc, huber_weight(rc / q.sigma_color, q.huber) * q.w_color);
+        }
+      }
+    }
+    std::copy(s, s + kTri, part.begin() + b * kTri);
+    cnt[b] = n_ok;
+  }
+  double s[kTri] = {0};
+  int64_t n_ok = 0;
+  for (int64_t b = 0; b < nblk; ++b) {
+    for (int k = 0; k < kTri; ++k) s[k] += part[b * kTri + k];
+    n_ok += cnt[b];
+  }
+  int k = 0;
+  for (int i = 0; i < 7; ++i)
+    for (int j = i; j < 7; ++j, ++k) ata[7 * i + j] = ata[7 * j + i] = s[k];
+  return n_ok;
+}
+
+}  // namespace gsffcpu
