@@ -151,6 +151,40 @@ def _obs_levels(obs_rgb, obs_depth, edge, K: Intrinsics, cfg: TrackingConfig) ->
     return levels
 
 
+def _extension(t: torch.Tensor, cfg: TrackingConfig):
+    """The compiled module when ``cfg.gn_native`` and it can run on ``t`` (float32 CPU), else None."""
+    if not cfg.gn_native or t.device.type != "cpu" or t.dtype != torch.float32:
+        return None
+    from gsffkit.engine.render import cpu_backend
+
+    ok, _ = cpu_backend.available(t.device)
+    return cpu_backend.extension() if ok else None
+
+
+def _model_geometry_torch(mz, m_valid, ol: _ObsLevel, cfg: TrackingConfig):
+    """(vertex map, normals, normal ok, trusted) of one model level; the reference of
+    :func:`_model_geometry_native`."""
+    smooth = m_valid & _smooth_depth(mz, m_valid, cfg.gn_depth_edge, cfg.gn_edge_dilate)
+    vert = _backproject(mz, ol.fx, ol.fy, ol.cx, ol.cy)
+    normal, geo_ok = _normals(vert, smooth)
+    return vert, normal, geo_ok, smooth
+
+
+def _model_geometry_native(ext, mz, m_valid, ol: _ObsLevel, cfg: TrackingConfig):
+    """:func:`_model_geometry_torch` in one compiled pass (float32 CPU)."""
+    h, w = mz.shape
+    z = mz.contiguous()
+    valid = m_valid.to(torch.uint8).contiguous()
+    vert = torch.empty(h, w, 3, dtype=torch.float32)
+    normal = torch.empty(h, w, 3, dtype=torch.float32)
+    geo_ok = torch.empty(h, w, dtype=torch.uint8)
+    smooth = torch.empty(h, w, dtype=torch.uint8)
+    ext.gn_model_level(w, h, ol.fx, ol.fy, ol.cx, ol.cy, z.data_ptr(), valid.data_ptr(), cfg.gn_depth_edge,
+                       cfg.gn_edge_dilate, vert.data_ptr(), normal.data_ptr(), geo_ok.data_ptr(),
+                       smooth.data_ptr())
+    return vert, normal, geo_ok.bool(), smooth.bool()
+
+
 def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig) -> list[_Level]:
     """The pyramid for one render: the model's vertex / normal maps (and, with the photometric
     term, its intensity and gradients) at each level of ``obs``; coarse to fine."""
@@ -161,14 +195,16 @@ def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig) 
     model_z = torch.where(model_ok, out.depth.detach(), torch.zeros_like(alpha))
     m_stack = torch.stack([model_z, out.rgb.detach().mean(-1)], -1)
     m_valid = model_ok
+    ext = _extension(model_z, cfg)
     levels = []
     for lvl, ol in enumerate(obs):
         if lvl > 0:
             m_stack, m_valid = _pool_masked(m_stack, m_valid)
         mz = torch.where(m_valid, m_stack[..., 0], torch.zeros_like(m_stack[..., 0]))
-        smooth = m_valid & _smooth_depth(mz, m_valid, cfg.gn_depth_edge, cfg.gn_edge_dilate)
-        vert = _backproject(mz, ol.fx, ol.fy, ol.cx, ol.cy)
-        normal, geo_ok = _normals(vert, smooth)
+        if ext is not None:
+            vert, normal, geo_ok, smooth = _model_geometry_native(ext, mz, m_valid, ol, cfg)
+        else:
+            vert, normal, geo_ok, smooth = _model_geometry_torch(mz, m_valid, ol, cfg)
         grey_grad = color_ok = None
         if _uses_color(cfg):
             g = _blur(m_stack[..., 1], cfg.gn_blur)
@@ -266,14 +302,8 @@ class _NativeLevel:
 def _native_level(lv: _Level, cfg: TrackingConfig) -> _NativeLevel | None:
     """The compiled kernel's view of ``lv`` when it can run it (CPU tensors, extension built),
     else None (the torch code runs)."""
-    if lv.obs_pts.device.type != "cpu" or not cfg.gn_native:
-        return None
-    from gsffkit.engine.render import cpu_backend
-
-    ok, _ = cpu_backend.available(lv.obs_pts.device)
-    if not ok:
-        return None
-    return _NativeLevel(cpu_backend.extension(), lv, cfg)
+    ext = _extension(lv.obs_pts, cfg)
+    return None if ext is None else _NativeLevel(ext, lv, cfg)
 
 
 def _normal_equations_native(nl: _NativeLevel, M: torch.Tensor) -> tuple[torch.Tensor, int]:

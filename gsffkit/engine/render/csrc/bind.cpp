@@ -54,6 +54,16 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
             ptr<const double>(M), ptr<double>(ata));
       },
       py::call_guard<py::gil_scoped_release>());
+  m.def(
+      "gn_model_level",
+      [](int w, int h, float fx, float fy, float cx, float cy, std::uintptr_t z,
+         std::uintptr_t valid, float rel_jump, int dilate, std::uintptr_t vert,
+         std::uintptr_t normal, std::uintptr_t geo_ok, std::uintptr_t trusted) {
+        gsffcpu::gn_model_level(w, h, fx, fy, cx, cy, ptr<const float>(z),
+                                ptr<const uint8_t>(valid), rel_jump, dilate, ptr<float>(vert),
+                                ptr<float>(normal), ptr<uint8_t>(geo_ok), ptr<uint8_t>(trusted));
+      },
+      py::call_guard<py::gil_scoped_release>());
   py::class_<Params>(m, "Params")
       .def(py::init<>())
       .def_readwrite("width", &Params::width)

@@ -5,6 +5,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <vector>
 
 namespace gsffcpu {
@@ -122,6 +123,70 @@ int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* po
   for (int i = 0; i < 7; ++i)
     for (int j = i; j < 7; ++j, ++k) ata[7 * i + j] = ata[7 * j + i] = s[k];
   return n_ok;
+}
+
+void gn_model_level(int width, int height, float fx, float fy, float cx, float cy, const float* z,
+                    const uint8_t* valid, float rel_jump, int dilate, float* vert, float* normal,
+                    uint8_t* geo_ok, uint8_t* trusted) {
+  const int w = width, h = height;
+  const int64_t np = static_cast<int64_t>(w) * h;
+  auto zz = [&](int64_t i) { return valid[i] ? z[i] : 0.f; };
+  uint8_t* const smooth = trusted;
+  std::memcpy(smooth, valid, static_cast<size_t>(np));
+  if (rel_jump > 0.f) {
+    std::vector<uint8_t> bad(np, 0);
+    for (int y = 0; y < h; ++y)
+      for (int x = 0; x < w; ++x) {
+        const int64_t i = static_cast<int64_t>(y) * w + x;
+        const float zi = zz(i);
+        float jump = 0.f;
+        if (x > 0) jump = std::max(jump, std::fabs(zi - zz(i - 1)));
+        if (x + 1 < w) jump = std::max(jump, std::fabs(zz(i + 1) - zi));
+        if (y > 0) jump = std::max(jump, std::fabs(zi - zz(i - w)));
+        if (y + 1 < h) jump = std::max(jump, std::fabs(zz(i + w) - zi));
+        bad[i] = valid[i] && jump > rel_jump * std::max(zi, 1e-6f);
+      }
+    const int d = std::max(0, dilate);
+    for (int y = 0; y < h; ++y)
+      for (int x = 0; x < w; ++x) {
+        bool any = false;
+        for (int yy = std::max(0, y - d); yy <= std::min(h - 1, y + d) && !any; ++yy)
+          for (int xx = std::max(0, x - d); xx <= std::min(w - 1, x + d); ++xx)
+            if (bad[static_cast<int64_t>(yy) * w + xx]) { any = true; break; }
+        const int64_t i = static_cast<int64_t>(y) * w + x;
+        smooth[i] = valid[i] && !any;
+      }
+  }
+  for (int y = 0; y < h; ++y)
+    for (int x = 0; x < w; ++x) {
+      const int64_t i = static_cast<int64_t>(y) * w + x;
+      const float zi = z[i];
+      vert[3 * i] = ((static_cast<float>(x) + 0.5f) - cx) / fx * zi;
+      vert[3 * i + 1] = ((static_cast<float>(y) + 0.5f) - cy) / fy * zi;
+      vert[3 * i + 2] = zi;
+    }
+  std::memset(normal, 0, sizeof(float) * 3 * np);
+  std::memset(geo_ok, 0, static_cast<size_t>(np));
+  for (int y = 1; y + 1 < h; ++y)
+    for (int x = 1; x + 1 < w; ++x) {
+      const int64_t i = static_cast<int64_t>(y) * w + x;
+      if (!(smooth[i] && smooth[i + 1] && smooth[i - 1] && smooth[i + w] && smooth[i - w])) continue;
+      float dx[3], dy[3];
+      for (int c = 0; c < 3; ++c) {
+        dx[c] = vert[3 * (i + 1) + c] - vert[3 * (i - 1) + c];
+        dy[c] = vert[3 * (i + w) + c] - vert[3 * (i - w) + c];
+      }
+      float n[3] = {dx[1] * dy[2] - dx[2] * dy[1], dx[2] * dy[0] - dx[0] * dy[2], dx[0] * dy[1] - dx[1] * dy[0]};
+      const float norm = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+      if (!(norm > 0.f)) continue;
+      const float inv = std::max(norm, 1e-12f);
+      for (float& v : n) v /= inv;
+      const float* V = vert + 3 * i;
+      if (n[0] * V[0] + n[1] * V[1] + n[2] * V[2] > 0.f)
+        for (float& v : n) v = -v;
+      for (int c = 0; c < 3; ++c) normal[3 * i + c] = n[c];
+      geo_ok[i] = 1;
+    }
 }
 
 }  // namespace gsffcpu

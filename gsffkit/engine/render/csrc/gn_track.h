@@ -31,4 +31,15 @@ int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* po
                             const float* normal, const uint8_t* geo_ok, const float* grey_grad,
                             const float* color_ok, const double* M, double* ata);
 
+// The geometric part of a model pyramid level from its (un-normalised, masked) depth: the
+// vertex map at pixel centres, the trusted pixels (valid, and no 4-neighbour depth jump larger
+// than rel_jump x depth within `dilate` pixels; rel_jump <= 0: all valid), the normals from
+// central differences (cross product, unit, facing the camera) and where they exist (the
+// 5-point stencil trusted, non-zero cross product). z and valid [h,w]; outputs vert and
+// normal [h,w,3] (normal 0 where not ok), geo_ok and trusted [h,w]. As gn.py's _backproject,
+// _smooth_depth and _normals, its test reference.
+void gn_model_level(int width, int height, float fx, float fy, float cx, float cy, const float* z,
+                    const uint8_t* valid, float rel_jump, int dilate, float* vert, float* normal,
+                    uint8_t* geo_ok, uint8_t* trusted);
+
 }  // namespace gsffcpu
