@@ -164,11 +164,30 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
         kernel_ms = out.stats.get("kernel_ms")
         if time.perf_counter() - start > 2 * max_seconds and len(both) >= 2:
             break
+    peak_mb = _peak_rss_mb() - rss0  # before the renderer-only loop below
+    # The renderer alone: forward and backward from fixed upstream gradients, without the
+    # loss's elementwise ops (which dominate with 128 feature channels, see render.md).
+    ups = [torch.randn(height, width, 3, generator=g), torch.randn(height, width, generator=g)]
+    if n_feat:
+        ups.append(torch.randn(height, width, n_feat, generator=g))
+    render_only = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        o = render(*leaves, camera, features=fleaf, pose_delta=xi, render_features=bool(n_feat),
+                   settings=settings)
+        torch.autograd.backward([o.rgb, o.depth] + ([o.features] if n_feat else []), ups)
+        render_only.append(time.perf_counter() - t0)
+        for t in (*leaves, fleaf, xi):
+            if t is not None:
+                t.grad = None
+        if time.perf_counter() - start > 3 * max_seconds and len(render_only) >= 2:
+            break
     return {
         "res": f"{width}x{height}", "n": n, "channels": channels, "backend": backend,
         "fwd_ms": 1e3 * statistics.median(fwd), "fwdbwd_ms": 1e3 * statistics.median(both),
         "fwdbwd_cpu_ms": 1e3 * statistics.median(both_cpu),
-        "reps": [len(fwd), len(both)], "peak_mb": _peak_rss_mb() - rss0,
+        "render_fwdbwd_ms": 1e3 * statistics.median(render_only),
+        "reps": [len(fwd), len(both)], "peak_mb": peak_mb,
         "pairs": stats.get("pairs"), "lanes": stats.get("lanes"),
         "blended": int(out.touched.sum()), "kernel_ms": kernel_ms,
         "composite_ms": statistics.median(comp) if comp else None,
@@ -263,15 +282,18 @@ def main() -> None:
 
 def _pixel_scaling(rows) -> str:
     """Per-pixel cost of the cpu backend at 160x120 vs 320x240 (same scene, same N and
-    channels): a ratio <= 1 means the cost grows no faster than linearly in pixels."""
+    channels): a ratio <= 1 means the cost grows no faster than linearly in pixels. "fwd+bwd"
+    includes the benchmark's L1 loss; "renderer fwd+bwd" is the render call and its backward
+    from fixed upstream gradients."""
     by_key = {}
     for cpu, _ in rows:
         if cpu is not None:
             by_key[(cpu["res"], cpu["n"], cpu["channels"])] = cpu
     lines = ["Per-pixel cost, cpu backend, 160x120 -> 320x240 (same scene, N, channels; "
              "ns per pixel, ratio = 320x240 / 160x120):", "",
-             "| N | ch | fwd ns/px | fwd+bwd ns/px | fwd ratio | fwd+bwd ratio | lanes/px |",
-             "|---|---|---|---|---|---|---|"]
+             "| N | ch | fwd ns/px | fwd+bwd ns/px | fwd ratio | fwd+bwd ratio | "
+             "renderer fwd+bwd ns/px | renderer fwd+bwd ratio | lanes/px |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for (res, n, c), big in sorted(by_key.items()):
         small = by_key.get(("160x120", n, c))
         if res != "320x240" or small is None:
@@ -279,9 +301,11 @@ def _pixel_scaling(rows) -> str:
         px_b, px_s = 320 * 240, 160 * 120
         f_b, f_s = big["fwd_ms"] * 1e6 / px_b, small["fwd_ms"] * 1e6 / px_s
         b_b, b_s = big["fwdbwd_ms"] * 1e6 / px_b, small["fwdbwd_ms"] * 1e6 / px_s
+        r_b, r_s = big["render_fwdbwd_ms"] * 1e6 / px_b, small["render_fwdbwd_ms"] * 1e6 / px_s
         lanes = f"{small['lanes'] / px_s:.0f} -> {big['lanes'] / px_b:.0f}"
         lines.append(f"| {n // 1000}k | {c} | {f_s:.0f} -> {f_b:.0f} | {b_s:.0f} -> {b_b:.0f} | "
-                     f"{f_b / f_s:.2f} | {b_b / b_s:.2f} | {lanes} |")
+                     f"{f_b / f_s:.2f} | {b_b / b_s:.2f} | {r_s:.0f} -> {r_b:.0f} | {r_b / r_s:.2f} | "
+                     f"{lanes} |")
     return "\n".join(lines)
 
 
