@@ -74,6 +74,7 @@ constexpr int64_t kParallelMin = 1 << 17;
 constexpr int64_t kParallelMinProject = 1 << 13;
 
 constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the compositing loops
+constexpr int64_t kFeatTileOrder = 64;  // feature backward in tile order from this many channels
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
 // Forward, feature pass and backward evaluate alpha with eval_lanes(), so their skip
@@ -740,12 +741,17 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
           const int rw = rc.x1 - rc.x0 + 1;
           for (int y = rc.y0; y <= rc.y1; ++y)
             for (int x = rc.x0; x <= rc.x1; ++x) {
+              // No skip at w == 0 (a mispredicted branch on ~1 pixel in 5; adding 0 * f
+              // leaves the pixel as it is); 16 channels as one vector.
               const float w = wl[y * kTile + x];
               if (wdst) wdst[(y - rc.y0) * rw + (x - rc.x0)] = w;
-              if (w == 0.f) continue;
               float* out = feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f;
+              if (f == kTile) {
+                vstore(out, vload<vf16>(out) + w * vload<vf16>(fg));
+              } else {
 #pragma omp simd
-              for (int64_t c = 0; c < f; ++c) out[c] += w * fg[c];
+                for (int64_t c = 0; c < f; ++c) out[c] += w * fg[c];
+              }
             }
         }
       }
@@ -1030,11 +1036,31 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
   double t0 = now_ms();
   const int W = p.width, H = p.height;
   const int nth = std::max(1, p.threads);
+  // With wide features, Gaussians go in the order of their first tile (a counting sort):
+  // consecutive Gaussians then read the same tiles' g_feat rows, which stay in cache (132
+  // channels at 320x240: 21-26 -> 14 ms). With narrow ones the scattered per-Gaussian reads
+  // that order causes cost more than it saves (20 channels: 8.7 -> 10.3 ms), so index order.
+  // Each Gaussian's sum keeps its order either way, so the result is the same bit for bit.
+  const bool by_tile = f >= kFeatTileOrder;
+  if (by_tile) {
+    const int ntiles = ntx * nty;
+    cursor.assign(ntiles + 1, 0);
+    for (int64_t i = 0; i < n; ++i)
+      if (g_eoff[i + 1] > g_eoff[i]) ++cursor[e_tile[g_eoff[i]] + 1];
+    for (int t = 0; t < ntiles; ++t) cursor[t + 1] += cursor[t];
+    order.resize(n);
+    for (int64_t i = 0, tail = cursor[ntiles]; i < n; ++i)
+      order[g_eoff[i + 1] > g_eoff[i] ? cursor[e_tile[g_eoff[i]]]++ : tail++] = static_cast<int32_t>(i);
+  }
 #pragma omp parallel for schedule(dynamic, 64) num_threads(nth) if (n * std::max<int64_t>(f, 1) >= 16 * kParallelMin)
-  for (int64_t i = 0; i < n; ++i) {
+  for (int64_t j = 0; j < n; ++j) {
+    const int64_t i = by_tile ? order[j] : j;
     float* out = g_features + static_cast<size_t>(i) * f;
     for (int64_t c = 0; c < f; ++c) out[c] = 0.f;
     if (!saved_w) continue;
+    // 16 channels (the cpu preset's feature size): the sum stays in one register instead of
+    // a store-to-load chain through out[] per pixel; same operations, same order.
+    vf16 acc16 = splat<vf16>(0.f);
     const int32_t* bb = bbox.data() + 4 * i;
     for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
       if (e_count[e] == 0) continue;
@@ -1044,13 +1070,19 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
       const int rw = rc.x1 - rc.x0 + 1;
       for (int y = rc.y0; y <= rc.y1; ++y)
         for (int x = rc.x0; x <= rc.x1; ++x) {
+          // Not skipped when w == 0 (the branch mispredicted on ~1 pixel in 5): adding
+          // 0 * g leaves the sum as it is.
           const float w = wsrc[(y - rc.y0) * rw + (x - rc.x0)];
-          if (w == 0.f) continue;
           const float* gsrc = g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f;
+          if (f == kTile) {
+            acc16 = acc16 + w * vload<vf16>(gsrc);
+          } else {
 #pragma omp simd
-          for (int64_t c = 0; c < f; ++c) out[c] += w * gsrc[c];
+            for (int64_t c = 0; c < f; ++c) out[c] += w * gsrc[c];
+          }
         }
     }
+    if (f == kTile) vstore(out, acc16);
   }
   ms_back_features = now_ms() - t0;
 }
