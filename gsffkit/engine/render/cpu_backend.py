@@ -1,5 +1,8 @@
 """Compiled CPU renderer backend: C++ projection, binning, compositing and backward.
 
+The extension also carries the gn tracker's two compiled inner loops (``csrc/gn_track.cpp``,
+used by :mod:`gsffkit.engine.tracking.gn`), so one build serves both.
+
 The kernels (``csrc/render_cpu.cpp``) implement the math of :mod:`gsffkit.engine.render.api`
 in float32, parallel over 16x16 tiles with OpenMP and vectorised over 8-pixel row halves or
 16-pixel rows (AVX-512). The pose delta is applied inside the kernel (``NATIVE_POSE_DELTA``),

@@ -46,6 +46,13 @@ Two solvers share one objective family (paper eq. 6, :mod:`gsffkit.engine.losses
 ``final_loss`` is eq. 6 at the last rendered pose for both solvers, so they can be compared.
 All tensors follow the map's device and dtype; nothing random is drawn (deterministic on CPU).
 
+On float32 CPU maps, gn's two inner loops (each iteration's normal equations, each model
+level's vertex map / edge mask / normals) run as compiled kernels from the renderer's C++
+extension (``gn_native``, default on; ``csrc/gn_track.cpp``); the torch code in
+:mod:`.gn` is their test reference and runs everywhere else (other devices or dtypes, no
+compiler). Module layout: ``config`` (TrackingConfig, TrackingResult), ``api`` (initial_pose,
+track), ``adam``, ``gn``, ``common`` (input checks, render, eq. 6).
+
 Measured trade-off (benchmarks/results/tracking.md, 2-core CPU, compiled cpu renderer): on a
 map that reproduces the observation exactly, gn recovers 2 cm / 1 deg to ~0.002 mm in 3-4
 renders (adam: ~0.7 mm / 0.04 deg after 100 renders, limited by its fixed step size). On maps
