@@ -8,10 +8,20 @@ from gsffkit.cli._common import CliContext, pass_ctx, progress
 
 
 @click.command()
+@click.option("--system", "system", is_flag=True,
+              help="Show what this installation can run (render backends, CUDA, optional modules) "
+                   "instead; builds the compiled CPU renderer on first use.")
 @pass_ctx
-def info(ctx: CliContext):
+def info(ctx: CliContext, system: bool):
     """List sequences (and runs) in the workspace and what they hold."""
     from gsffkit import pipeline
+
+    if system:
+        from gsffkit.system import format_report, system_report
+
+        for line in format_report(system_report()):
+            click.echo(line)
+        return
 
     seqs = pipeline.list_sequences(ctx.ws())
     if not seqs:

@@ -29,6 +29,24 @@ def ws_two(tmp_path):
     return ws, root, tum, sc
 
 
+def test_info_system_reports_backends_and_auto_choice(tmp_path):
+    from gsffkit.engine.render.backends import backend_available
+    from gsffkit.system import system_report
+
+    rep = system_report()
+    by = {(b.name, b.device): b for b in rep.backends}
+    assert by[("torch", "cpu")].available and by[("torch", "cpu")].reason == ""
+    cpu_ok, cpu_reason = backend_available("cpu", "cpu")
+    assert by[("cpu", "cpu")].available == cpu_ok and by[("cpu", "cpu")].reason == ("" if cpu_ok else cpu_reason)
+    assert by[("cpu", "cpu")].detail.split()[0] in ("avx512", "avx2", "base")
+    assert rep.auto["cpu"] == ("cpu" if cpu_ok else "torch")
+    assert not by[("gsplat", "cpu")].available and "CUDA" in by[("gsplat", "cpu")].reason
+    assert {m.name for m in rep.modules} >= {"open3d", "gsplat", "mcap"}
+    r = ok(invoke(tmp_path / "ws", tmp_path, "info", "--system"))
+    assert "render backend cpu on cpu: " in r.stdout and f"auto picks: cpu -> {rep.auto['cpu']}" in r.stdout
+    assert not (tmp_path / "ws").exists()  # no workspace is created by the report
+
+
 def test_info_on_an_empty_workspace(tmp_path):
     r = ok(invoke(tmp_path / "ws", tmp_path, "info"))
     assert r.stdout == f"no sequences in {tmp_path / 'ws'}; try: gsffkit ingest synthetic/room\n"

@@ -112,6 +112,14 @@ def _build():
         build_directory=str(_build_dir(name)), verbose=False)
 
 
+def build_info() -> dict[str, str]:
+    """What the extension is (or would be) built as: instruction-set tag, module name, build
+    folder (nothing is compiled by this call)."""
+    tag, _ = _isa()
+    name = f"gsffkit_render_cpu_{tag}"
+    return {"isa": tag, "module": name, "build_dir": str(_build_dir(name))}
+
+
 def extension():
     """The compiled module (built on first call); raises RuntimeError with the cause if not."""
     with _LOCK:
