@@ -158,6 +158,37 @@ inline float hsumf(vf a) {
   return ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
 }
 inline float hsumf(vf16 a) { return hsumf(lo8(a) + hi8(a)); }
+// Integer lane sums of two vectors at once (AVX2 hadd tree; integer sums in any order).
+inline void hsum2(vi a, vi b, int32_t& sa, int32_t& sb) {
+#if defined(__AVX2__)
+  const __m256i t = _mm256_hadd_epi32((__m256i)a, (__m256i)b);
+  const __m256i u = _mm256_hadd_epi32(t, t);  // lanes 0, 1 (and 4, 5): half sums of a, b
+  const __m128i w = _mm_add_epi32(_mm256_castsi256_si128(u), _mm256_extracti128_si256(u, 1));
+  sa = _mm_cvtsi128_si32(w);
+  sb = _mm_extract_epi32(w, 1);
+#else
+  sa = hsum(a);
+  sb = hsum(b);
+#endif
+}
+inline void hsum2(vi16 a, vi16 b, int32_t& sa, int32_t& sb) { hsum2(lo8(a) + hi8(a), lo8(b) + hi8(b), sa, sb); }
+// The 8-lane vector hsumf folds a 16-lane one to (the same first step).
+inline vf fold8(vf a) { return a; }
+inline vf fold8(vf16 a) { return lo8(a) + hi8(a); }
+// out[i] = hsumf(v[i]) for 8 vectors at once: a transpose-and-add tree (AVX hadd) whose
+// additions are exactly hsumf's, ((a0 + a1) + (a2 + a3)) + ((a4 + a5) + (a6 + a7)), so the
+// sums are the same bit for bit; ~9 instructions instead of 8 separate reductions.
+inline void hsumf8(const vf* v, float* out) {
+#if defined(__AVX__)
+  const __m256 t0 = _mm256_hadd_ps(v[0], v[1]), t1 = _mm256_hadd_ps(v[2], v[3]);
+  const __m256 t2 = _mm256_hadd_ps(v[4], v[5]), t3 = _mm256_hadd_ps(v[6], v[7]);
+  const __m256 u0 = _mm256_hadd_ps(t0, t1), u1 = _mm256_hadd_ps(t2, t3);
+  const __m256 lo = _mm256_permute2f128_ps(u0, u1, 0x20), hi = _mm256_permute2f128_ps(u0, u1, 0x31);
+  _mm256_storeu_ps(out, _mm256_add_ps(lo, hi));
+#else
+  for (int i = 0; i < 8; ++i) out[i] = hsumf(v[i]);
+#endif
+}
 
 // a * b + c: one fused multiply-add where the target has FMA (the exp polynomial and the
 // backward's accumulations; the polynomial is the same inline code in forward and backward,
@@ -716,8 +747,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
           vcnt -= blend;
           vvis -= blend & (Tc > 0.5f);
         }
-        cnt = hsum(vcnt);
-        vis = hsum(vvis);
+        hsum2(vcnt, vvis, cnt, vis);
       };
       // A rectangle inside one 8-pixel half of the tile rows: 8-lane groups; one straddling
       // both halves: one 16-lane group per row. Decided once per entry (no data-dependent
@@ -907,17 +937,22 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
           vstore(AG + base, sel<V>(ok, vfma(e.al, dot, ag), ag));
           vstore(T + base, sel<V>(ok, Tb, Tl));
         }
-        dst[0] = hsumf(sr);
-        dst[1] = hsumf(sg);
-        dst[2] = hsumf(sb);
-        dst[3] = hsumf(sz);
-        dst[4] = hsumf(so);
+        // Lane sums, 8 of the 10 in one reduction tree (the per-entry reductions were ~20 %
+        // of the backward compositing as 10 separate ones).
+        const vf acc[8] = {fold8(sr), fold8(sg), fold8(sb), fold8(sz), fold8(so), fold8(s_dx), fold8(s_dy), fold8(s_dx2)};
+        alignas(32) float t[8];
+        hsumf8(acc, t);
+        dst[0] = t[0];
+        dst[1] = t[1];
+        dst[2] = t[2];
+        dst[3] = t[3];
+        dst[4] = t[4];
         // dm/du = -2 (a dx + b dy), dm/dv = -2 (b dx + c dy), dm/da = dx^2, dm/db = 2 dx dy
         // (b enters m twice), dm/dc = dy^2.
-        const float t_dx = hsumf(s_dx), t_dy = hsumf(s_dy);
+        const float t_dx = t[5], t_dy = t[6];
         dst[5] = -2.f * (ca * t_dx + cb * t_dy);
         dst[6] = -2.f * (cb * t_dx + cc * t_dy);
-        dst[7] = hsumf(s_dx2);
+        dst[7] = t[7];
         dst[8] = 2.f * hsumf(s_dxdy);
         dst[9] = hsumf(s_dy2);
       };
