@@ -178,7 +178,7 @@ def _gn_levels_at(scene, T_render, use_color: bool):
     from gsffkit.engine.tracking import gn
 
     gmap, T, rgb, depth, _ = scene
-    cfg = TrackingConfig(solver="gn", gn_use_color=use_color)
+    cfg = TrackingConfig(solver="gn", gn_use_color=use_color, gn_min_width=8)  # all 3 levels at 64x48
     out = render(gmap.means, gmap.log_scales, gmap.opacity_logits, gmap.colors,
                  Camera.from_intrinsics(K, T_render), settings=SETTINGS)
     edge = edge_mask(rgb, cfg.edge_threshold, cfg.edge_mode, cfg.edge_block_grid) if cfg.use_edge_mask else None
@@ -197,6 +197,7 @@ def test_gn_native_normal_equations_match_torch(scene, use_color):
 
     gmap, T, rgb, depth, _ = scene
     levels, cfg = _gn_levels_at(scene, perturb(T, 0.01, 0.5, 5), use_color)
+    assert len(levels) == 3
     for lv in levels:
         nl = gn._native_level(lv, cfg)
         assert nl is not None and nl.params.color == use_color
@@ -204,7 +205,7 @@ def test_gn_native_normal_equations_match_torch(scene, use_color):
                                                                           dtype=torch.float64))):
             ref, n_ref = gn._normal_equations_torch(lv, M, cfg)
             got, n_got = gn._normal_equations_native(nl, M)
-            assert n_got == n_ref and n_ref > 50
+            assert n_got == n_ref and n_ref > 20
             scale = float(ref.abs().max())
             torch.testing.assert_close(got, ref, atol=1e-5 * scale, rtol=0)
             assert torch.equal(got, got.T)
