@@ -120,6 +120,22 @@ def parse_frames(spec: str | None, n: int) -> list[int]:
     return out
 
 
+# The cpu preset's densities and iteration counts were chosen at 320x240 (benchmarks/results/
+# slam.md). Measured on 40 redkitchen frames: 640x480 took 3.1x the engine time of 320x240
+# (27.2 vs 8.9 s, 4x the Gaussians).
+CPU_PRESET_SIZE = (320, 240)
+
+
+def _hint_resolution(size: tuple[int, int], preset_name: str, device) -> None:
+    """Warn when the cpu preset runs on a CPU at more pixels than it was tuned for."""
+    w, h = int(size[0]), int(size[1])
+    ratio = w * h / (CPU_PRESET_SIZE[0] * CPU_PRESET_SIZE[1])
+    if preset_name == "cpu" and str(device).startswith("cpu") and ratio > 1.5:
+        log.warning("preset cpu at %dx%d on a CPU: %.1fx the pixels of %dx%d, the size it was tuned at (640x480 "
+                    "measured ~3x the time per frame); add --resolution %dx%d or --downscale for speed "
+                    "(param=resolution)", w, h, ratio, *CPU_PRESET_SIZE, *CPU_PRESET_SIZE)
+
+
 def target_size(intr: Intrinsics, resolution: tuple[int, int] | None, downscale: float | None) -> tuple[int, int] | None:
     """(width, height) to resize to, or None to keep the stored size."""
     if resolution and downscale:
@@ -308,6 +324,7 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     backend = _backend_name(cfg, device)
     log.info("run %s: %d frames of %s at %s, preset %s, priors %s, device %s, backend %s", run_id, len(positions),
              sequence or "source", size or source.info.intrinsics.size, preset_name, options.priors, device, backend)
+    _hint_resolution(size or source.info.intrinsics.size, preset_name, device)
 
     ckpt_dir = partial / "checkpoint"
     if options.resume:

@@ -50,6 +50,20 @@ def test_target_size_and_resolution():
         parse_resolution("320")
 
 
+def test_cpu_preset_above_its_resolution_warns(caplog):
+    from gsffkit.runs import _hint_resolution
+
+    with caplog.at_level("WARNING", logger="gsffkit.runs"):
+        _hint_resolution((320, 240), "cpu", "cpu")
+        _hint_resolution((640, 480), "paper", "cpu")
+        _hint_resolution((640, 480), "cpu", "cuda:0")
+        assert not caplog.records
+        _hint_resolution((640, 480), "cpu", "cpu")
+    assert len(caplog.records) == 1
+    msg = caplog.records[0].getMessage()
+    assert "640x480" in msg and "4.0x the pixels of 320x240" in msg and "--resolution 320x240" in msg
+
+
 def test_resolve_device():
     assert resolve_device("cpu").type == "cpu"
     assert resolve_device("auto").type in ("cpu", "cuda")
