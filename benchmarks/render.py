@@ -105,10 +105,10 @@ def _peak_rss_mb() -> float:
 
 
 def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
-           max_seconds: float) -> dict:
+           max_seconds: float, device: str = "cpu") -> dict:
     import torch
 
-    from gsffkit.engine.render import RenderSettings, render
+    from gsffkit.engine.render import Camera, RenderSettings, render
 
     width, height = res
     means, log_scales, opac, colors, camera = surface_scene(n, width, height)
@@ -118,10 +118,20 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
     target_rgb = torch.rand(height, width, 3, generator=g)
     target_d = torch.rand(height, width, generator=g) * 4
     target_f = torch.randn(height, width, n_feat, generator=g) if n_feat else None
+    # --device cuda (torch / gsplat backends on a GPU): the same data moved there; timings
+    # synchronise the device, peak memory is torch's peak allocation there.
+    dev = torch.device(device)
+    cuda = dev.type == "cuda"
+    to = (lambda t: None if t is None else t.to(dev))
+    means, log_scales, opac, colors, feats = map(to, (means, log_scales, opac, colors, feats))
+    target_rgb, target_d, target_f = map(to, (target_rgb, target_d, target_f))
+    camera = Camera(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height,
+                    camera.world_to_cam.to(dev))
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
     settings = RenderSettings(backend=backend)
     leaves = [t.clone().requires_grad_(True) for t in (means, log_scales, opac, colors)]
     fleaf = feats.clone().requires_grad_(True) if n_feat else None
-    xi = torch.zeros(6, requires_grad=True)
+    xi = torch.zeros(6, requires_grad=True, device=dev)
     if backend == "cpu":  # build/load outside the timed region
         from gsffkit.engine.render import cpu_backend
 
@@ -136,9 +146,12 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
                 if n_feat:
                     loss = loss + (out.features - target_f).abs().mean()
                 loss.backward()
+        sync()
         return out
 
     rss0 = _reset_peak_rss()
+    if cuda:
+        torch.cuda.reset_peak_memory_stats(dev)
     fwd, both, both_cpu = [], [], []
     start = time.perf_counter()
     out = run(False)  # warm-up
@@ -164,18 +177,21 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
         kernel_ms = out.stats.get("kernel_ms")
         if time.perf_counter() - start > 2 * max_seconds and len(both) >= 2:
             break
-    peak_mb = _peak_rss_mb() - rss0  # before the renderer-only loop below
+    # before the renderer-only loop below
+    peak_mb = torch.cuda.max_memory_allocated(dev) / 2**20 if cuda else _peak_rss_mb() - rss0
     # The renderer alone: forward and backward from fixed upstream gradients, without the
     # loss's elementwise ops (which dominate with 128 feature channels, see render.md).
     ups = [torch.randn(height, width, 3, generator=g), torch.randn(height, width, generator=g)]
     if n_feat:
         ups.append(torch.randn(height, width, n_feat, generator=g))
+    ups = [u.to(dev) for u in ups]
     render_only = []
     for _ in range(reps):
         t0 = time.perf_counter()
         o = render(*leaves, camera, features=fleaf, pose_delta=xi, render_features=bool(n_feat),
                    settings=settings)
         torch.autograd.backward([o.rgb, o.depth] + ([o.features] if n_feat else []), ups)
+        sync()
         render_only.append(time.perf_counter() - t0)
         for t in (*leaves, fleaf, xi):
             if t is not None:
@@ -191,7 +207,7 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
         "pairs": stats.get("pairs"), "lanes": stats.get("lanes"),
         "blended": int(out.touched.sum()), "kernel_ms": kernel_ms,
         "composite_ms": statistics.median(comp) if comp else None,
-        "threads": torch.get_num_threads(),
+        "threads": torch.get_num_threads(), "device": str(dev),
     }
 
 
@@ -243,6 +259,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=30_000)
     ap.add_argument("--channels", type=int, default=4)
     ap.add_argument("--backend", default="cpu")
+    ap.add_argument("--device", default="cpu", help="worker only: cpu, or cuda for the torch / gsplat backends")
     ap.add_argument("--reps", type=int, default=15)
     ap.add_argument("--torch-reps", type=int, default=3)
     ap.add_argument("--max-seconds", type=float, default=20.0)
@@ -253,7 +270,7 @@ def main() -> None:
     if args.worker:
         w, h = (int(x) for x in args.res.split("x"))
         print(json.dumps(worker((w, h), args.n, args.channels, args.backend, args.reps,
-                                args.max_seconds)))
+                                args.max_seconds, args.device)))
         return
 
     peak_mm = sgemm_gflops()
