@@ -136,7 +136,7 @@ def optimise_features(gmap: GaussianMap, views: Sequence[LabelledView], num_clas
         for i in chosen:
             v = views[i]
             out = render(means, log_scales, opac, colors, Camera.from_intrinsics(v.intrinsics, v.world_to_cam),
-                         features=feats, render_features=True, settings=settings)
+                         features=feats, render_features=True, per_gaussian=False, settings=settings)
             loss = loss + semantic_loss(out.features, v.labels, num_classes)
             renders += 1
         loss = loss / len(chosen)

@@ -282,7 +282,7 @@ def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, setti
             v = views[i]
             delta = torch.cat(deltas[i]) if i in deltas else None
             out = render(means, log_scales, opac, colors, camera(v.intrinsics, v.world_to_cam), pose_delta=delta,
-                         settings=settings)
+                         per_gaussian=False, settings=settings)
             loss = loss + view_loss(out, v, cfg)
             renders += 1
         loss = loss / len(chosen) + cfg.lambda_r * global_scale_reg(log_scales)

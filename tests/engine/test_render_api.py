@@ -216,3 +216,43 @@ def test_backend_gets_the_effective_pose(monkeypatch):
     render(camera=_camera(world_to_cam=w2c), pose_delta=xi, settings=RenderSettings(backend="cpu"),
            **_inputs())
     torch.testing.assert_close(calls[0], se3_exp(xi) @ w2c, atol=1e-15, rtol=0)
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_per_gaussian_false_drops_only_the_per_gaussian_outputs(backend):
+    if not backends.backend_available(backend, "cpu")[0]:
+        pytest.skip(f"{backend} backend not available")
+    settings = RenderSettings(backend=backend)
+    outs, grads = [], []
+    for flag in (True, False):
+        leaves = {k: v.clone().requires_grad_(True) for k, v in _inputs(n=12).items()}
+        out = render(camera=_camera(), per_gaussian=flag, settings=settings, **leaves)
+        (out.rgb.sum() + out.depth.sum() + out.alpha.sum()).backward()
+        outs.append(out)
+        grads.append({k: v.grad for k, v in leaves.items()})
+    full, lean = outs
+    assert full.visible is not None and full.touched is not None and full.radii is not None
+    assert lean.visible is None and lean.touched is None and lean.radii is None
+    for name in ("rgb", "depth", "alpha"):
+        assert torch.equal(getattr(full, name), getattr(lean, name))
+    for k in grads[0]:
+        assert torch.equal(grads[0][k], grads[1][k])
+    assert backends.per_gaussian_is_free(settings, "cpu")
+
+
+def test_optional_per_gaussian_backend_gets_the_flag(monkeypatch):
+    fake, _ = _fake_backend("gsplat")
+    seen = []
+
+    def render_with_flag(*args, per_gaussian=True):
+        seen.append(per_gaussian)
+        return fake.render(*args)
+
+    module = types.SimpleNamespace(available=fake.available, render=render_with_flag, OPTIONAL_PER_GAUSSIAN=True)
+    monkeypatch.setattr(backends, "_module", lambda name: module)
+    settings = RenderSettings(backend="gsplat")
+    out = render(camera=_camera(), per_gaussian=False, settings=settings, **_inputs())
+    assert seen == [False] and out.visible is None
+    render(camera=_camera(), settings=settings, **_inputs())
+    assert seen == [False, True]
+    assert not backends.per_gaussian_is_free(settings, "cpu")

@@ -97,6 +97,18 @@ def test_gsplat_feature_gradient_reaches_only_features(gsplat_ok):
         assert a.grad is None or not a.grad.any()
 
 
+@pytest.mark.gpu
+def test_gsplat_per_gaussian_false_skips_only_the_auxiliary_pass(gsplat_ok):
+    scene, logits = _cuda_scene(4, 300, 1)
+    args = (scene.means, scene.log_scales, logits, scene.colors, scene.camera)
+    full = render(*args, settings=RenderSettings(backend="gsplat"))
+    lean = render(*args, per_gaussian=False, settings=RenderSettings(backend="gsplat"))
+    assert lean.visible is None and lean.touched is None and lean.radii is None
+    assert full.visible is not None and "pairs" in full.stats and "pairs" not in lean.stats
+    for name in ("rgb", "depth", "alpha"):
+        assert torch.equal(getattr(full, name), getattr(lean, name))
+
+
 def test_gsplat_not_available_on_cpu():
     from gsffkit.engine.render import gsplat_backend
 

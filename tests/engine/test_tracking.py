@@ -249,6 +249,26 @@ def test_gn_native_and_torch_paths_track_to_the_same_pose(scene):
     assert a.renders == b.renders
 
 
+@pytest.mark.parametrize("solver", ["gn", "adam"])
+def test_solvers_render_per_gaussian_outputs_once_when_they_are_not_free(scene, solver, monkeypatch):
+    """With a backend whose visibility costs an extra pass (gsplat), the iterations skip it and
+    one no-grad render at the returned render's pose supplies it: same pose, same visibility."""
+    if solver == "adam" and not _cpu_backend():
+        pytest.skip("100 Adam steps need the compiled cpu backend")
+    from gsffkit.engine.tracking import adam, gn
+
+    gmap, T, rgb, depth, _ = scene
+    T0 = perturb(T, 0.01, 0.5, 6)
+    cfg = TrackingConfig(solver=solver, iters=8)
+    ref = track(rgb, depth, K, gmap, T0, cfg, SETTINGS)
+    monkeypatch.setattr(adam if solver == "adam" else gn, "per_gaussian_is_free", lambda settings, device: False)
+    res = track(rgb, depth, K, gmap, T0, cfg, SETTINGS)
+    assert torch.equal(res.world_to_cam, ref.world_to_cam)
+    assert torch.equal(res.render.visible, ref.render.visible) and torch.equal(res.render.touched, ref.render.touched)
+    assert torch.equal(res.render.rgb, ref.render.rgb)
+    assert res.renders == ref.renders + 1 == len(res.loss_history) + 1
+
+
 # ----------------------------------------------------------------------------- adam
 
 

@@ -93,9 +93,10 @@ class RenderOutput:
     depth: torch.Tensor  # [H, W] sum of z * alpha * T, differentiable
     alpha: torch.Tensor  # [H, W] accumulated opacity 1 - T, differentiable
     features: torch.Tensor | None  # [H, W, F] when render_features, grads reach features only
-    visible: torch.Tensor  # [N] bool, T before the Gaussian > 0.5 at some pixel (no grad)
-    touched: torch.Tensor  # [N] int32, pixels where the Gaussian was blended (no grad)
-    radii: torch.Tensor  # [N] int32 screen radius in pixels, 0 if culled (no grad)
+    # Per-Gaussian outputs (no grad); None when render(..., per_gaussian=False).
+    visible: torch.Tensor | None  # [N] bool, T before the Gaussian > 0.5 at some pixel
+    touched: torch.Tensor | None  # [N] int32, pixels where the Gaussian was blended
+    radii: torch.Tensor | None  # [N] int32 screen radius in pixels, 0 if culled
     stats: dict = field(default_factory=dict)  # backend name, pairs evaluated, timings
 
 
@@ -109,6 +110,7 @@ def render(
     features: torch.Tensor | None = None,
     pose_delta: torch.Tensor | None = None,
     render_features: bool = False,
+    per_gaussian: bool = True,
     settings: RenderSettings = RenderSettings(),
 ) -> RenderOutput:
     """Render isotropic Gaussians.
@@ -123,9 +125,14 @@ def render(
         pose_delta: [6] twist [rho, theta] applied on the left of world_to_cam in torch,
             so the pose gets gradients on every backend.
         render_features: produce ``features`` output (and its backward).
+        per_gaussian: produce ``visible``, ``touched`` and ``radii`` (False: they are None).
+            The cpu and torch backends get them from compositing for free; the gsplat backend
+            needs an extra no-grad pass for them, which False skips (mapping's and the
+            feature pass's renders never read them).
         settings: rasterization constants and the backend.
     """
     from gsffkit.engine.render.backends import dispatch
 
     return dispatch(means, log_scales, opacity_logits, colors, camera, features=features,
-                    pose_delta=pose_delta, render_features=render_features, settings=settings)
+                    pose_delta=pose_delta, render_features=render_features,
+                    per_gaussian=per_gaussian, settings=settings)

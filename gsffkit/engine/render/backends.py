@@ -98,6 +98,15 @@ def select_backend(settings: RenderSettings, device: torch.device) -> str:
     return "torch"
 
 
+def per_gaussian_is_free(settings: RenderSettings, device: torch.device | str) -> bool:
+    """Whether ``render(..., per_gaussian=True)`` costs nothing extra with these settings on
+    ``device`` (cpu and torch backends: the compositing produces visible/touched/radii anyway;
+    gsplat: they need an extra pass). Loops that need them only from their last render ask
+    for them there when they are not free."""
+    name = select_backend(settings, torch.device(device))
+    return not getattr(_module(name), "OPTIONAL_PER_GAUSSIAN", False)
+
+
 def _check_tensor(value, param: str, device: torch.device | None = None,
                   dtype: torch.dtype | None = None) -> torch.Tensor:
     at = where(param=param)
@@ -170,7 +179,7 @@ def _check_camera(camera: Camera, device, dtype) -> torch.Tensor:
 def dispatch(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.Tensor,
              colors: torch.Tensor, camera: Camera, *, features: torch.Tensor | None = None,
              pose_delta: torch.Tensor | None = None, render_features: bool = False,
-             settings: RenderSettings = RenderSettings()) -> RenderOutput:
+             per_gaussian: bool = True, settings: RenderSettings = RenderSettings()) -> RenderOutput:
     """Validate, normalise, apply ``pose_delta`` and call the selected backend.
 
     Raises :class:`RenderError` naming the parameter for bad shapes, dtypes, devices or an
@@ -203,6 +212,10 @@ def dispatch(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torc
     # the cpu backend does, which saves ~40 small torch ops per call.
     native_pose = getattr(module, "NATIVE_POSE_DELTA", False)
     extra = {}
+    # A backend with OPTIONAL_PER_GAUSSIAN can skip work for visible/touched/radii (gsplat's
+    # extra pass); the others compute them anyway and they are dropped below.
+    if getattr(module, "OPTIONAL_PER_GAUSSIAN", False):
+        extra["per_gaussian"] = per_gaussian
     if pose_delta is not None:
         pose_delta = _check_tensor(pose_delta, "pose_delta", device)
         if tuple(pose_delta.shape) != (6,):
@@ -221,4 +234,6 @@ def dispatch(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torc
     out = module.render(means, log_scales, opacity_logits, colors, camera_eff, features,
                         render_features, settings, **extra)
     out.stats.setdefault("backend", name)
+    if not per_gaussian:
+        out.visible = out.touched = out.radii = None
     return out

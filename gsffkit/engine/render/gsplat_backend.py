@@ -20,7 +20,8 @@ Known differences from the api math, all inside gsplat's compiled kernels:
   opacities below ~0.35 render identically to the torch backend up to float32 rounding.
 - gsplat does not report the T > 0.5 visibility or per-Gaussian pixel counts, so
   ``visible``, ``touched`` and ``radii`` come from one no-grad pass of the torch backend
-  (exactly the api definitions; it costs about one extra forward of the torch backend).
+  (exactly the api definitions; it costs about one extra forward of the torch backend), only
+  when the caller asks for them (``per_gaussian``; mapping and the feature pass do not).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
 from gsffkit.errors import require
 
 _GSPLAT = None
+OPTIONAL_PER_GAUSSIAN = True  # dispatch passes per_gaussian: the auxiliary pass is skippable
 
 
 def _gsplat():
@@ -61,7 +63,7 @@ def available(device: torch.device) -> tuple[bool, str]:
 
 def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.Tensor,
            colors: torch.Tensor, camera: Camera, features: torch.Tensor | None,
-           render_features: bool, settings: RenderSettings) -> RenderOutput:
+           render_features: bool, settings: RenderSettings, per_gaussian: bool = True) -> RenderOutput:
     """Render validated, normalised CUDA inputs (see :func:`gsffkit.engine.render.api.render`)."""
     t0 = time.perf_counter()
     gsplat = _gsplat()
@@ -96,19 +98,22 @@ def render(means: torch.Tensor, log_scales: torch.Tensor, opacity_logits: torch.
                                           render_mode="RGB", **common)
         feat = fout[0].to(dtype)
 
-    # Per-Gaussian outputs exactly as the api defines them (gsplat has no T > 0.5 test).
-    from gsffkit.engine.render import torch_backend
+    # Per-Gaussian outputs exactly as the api defines them (gsplat has no T > 0.5 test), from
+    # one no-grad torch-backend pass, only when asked for (render(per_gaussian=...)).
+    visible = touched = radii = None
+    stats = {"backend": "gsplat", "gsplat_version": getattr(gsplat, "__version__", "?")}
+    if per_gaussian:
+        from gsffkit.engine.render import torch_backend
 
-    with torch.no_grad():
-        aux = torch_backend.render(means.detach(), log_scales.detach(), opacity_logits.detach(),
-                                   colors.detach(), _camera_detached(camera), None, False,
-                                   settings)
+        with torch.no_grad():
+            aux = torch_backend.render(means.detach(), log_scales.detach(), opacity_logits.detach(),
+                                       colors.detach(), _camera_detached(camera), None, False,
+                                       settings)
+        visible, touched, radii = aux.visible, aux.touched, aux.radii
+        stats["pairs"] = aux.stats.get("pairs")
+    stats["seconds_forward"] = time.perf_counter() - t0
     return RenderOutput(rgb=rgb.to(dtype), depth=depth.to(dtype), alpha=alpha.to(dtype),
-                        features=feat, visible=aux.visible, touched=aux.touched,
-                        radii=aux.radii,
-                        stats={"backend": "gsplat", "pairs": aux.stats.get("pairs"),
-                               "gsplat_version": getattr(gsplat, "__version__", "?"),
-                               "seconds_forward": time.perf_counter() - t0})
+                        features=feat, visible=visible, touched=touched, radii=radii, stats=stats)
 
 
 def _camera_detached(camera: Camera) -> Camera:

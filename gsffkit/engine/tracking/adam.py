@@ -9,7 +9,8 @@ import torch
 from gsffkit.engine.lie import se3_exp
 
 from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
-from gsffkit.engine.tracking.common import _detached, _loss, _render
+from gsffkit.engine.render.backends import per_gaussian_is_free
+from gsffkit.engine.tracking.common import _detached, _loss, _render, _with_per_gaussian
 
 
 def _track_adam(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settings, frame) -> TrackingResult:
@@ -23,8 +24,9 @@ def _track_adam(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, sett
     converged = False
     last_out, last_T = None, T
     steps = 0
+    per_gaussian = per_gaussian_is_free(settings, dev)  # else only for the returned render
     for _ in range(max(1, cfg.iters)):
-        out = _render(gmap, K, T, settings, pose_delta=torch.cat([rho, theta]))
+        out = _render(gmap, K, T, settings, pose_delta=torch.cat([rho, theta]), per_gaussian=per_gaussian)
         loss = _loss(out, obs_rgb, obs_depth, edge, cfg, frame)
         value = float(loss.total.detach())
         history.append(value)
@@ -49,7 +51,8 @@ def _track_adam(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, sett
     else:
         T_out, out, render_T = T, last_out, last_T
         final_loss = history[-1]
-    return TrackingResult(world_to_cam=T_out.detach(), iterations=steps, renders=len(history), converged=converged,
-                          final_loss=final_loss, seconds=0.0, loss_history=history, render=_detached(out),
-                          render_world_to_cam=render_T.detach())
+    out, extra = _with_per_gaussian(_detached(out), gmap, K, render_T, settings)
+    return TrackingResult(world_to_cam=T_out.detach(), iterations=steps, renders=len(history) + extra,
+                          converged=converged, final_loss=final_loss, seconds=0.0, loss_history=history,
+                          render=out, render_world_to_cam=render_T.detach())
 

@@ -40,10 +40,23 @@ def _check_inputs(rgb, depth, K: Intrinsics, gmap: GaussianMap, T0, frame, dev, 
 
 
 def _render(gmap: GaussianMap, K: Intrinsics, T: torch.Tensor, settings: RenderSettings,
-            pose_delta: torch.Tensor | None = None) -> RenderOutput:
+            pose_delta: torch.Tensor | None = None, per_gaussian: bool = True) -> RenderOutput:
     cam = Camera.from_intrinsics(K, T)
     return render(gmap.means.detach(), gmap.log_scales.detach(), gmap.opacity_logits.detach(),
-                  gmap.colors.detach(), cam, pose_delta=pose_delta, render_features=False, settings=settings)
+                  gmap.colors.detach(), cam, pose_delta=pose_delta, render_features=False,
+                  per_gaussian=per_gaussian, settings=settings)
+
+
+def _with_per_gaussian(out: RenderOutput, gmap: GaussianMap, K: Intrinsics, T: torch.Tensor,
+                       settings: RenderSettings) -> tuple[RenderOutput, int]:
+    """``out`` with visible/touched/radii: as it is when it has them, else a no-grad render
+    at ``T`` (the solvers skip them in their iterations where they cost an extra pass, i.e.
+    with gsplat). Returns the output and the number of renders made (0 or 1)."""
+    if out.visible is not None:
+        return out, 0
+    with torch.no_grad():
+        full = _render(gmap, K, T, settings)
+    return _detached(full), 1
 
 
 def _detached(out: RenderOutput) -> RenderOutput:

@@ -97,7 +97,8 @@ class TrackingResult:
 
     world_to_cam: [4, 4] estimate (map's device/dtype, no grad).
     iterations: adam steps, or gn Gauss-Newton iterations summed over levels and renders.
-    renders: renderer calls made.
+    renders: renderer calls made (with a backend whose per-Gaussian outputs cost an extra pass,
+        gsplat, one more no-grad render gives the returned ``render`` its visibility).
     converged: the final update norm fell below ``converge_eps``.
     final_loss: eq. 6 at the last rendered pose (``render_world_to_cam``).
     seconds: wall time of the call.

@@ -14,7 +14,8 @@ from gsffkit.engine.losses import image_gradient
 from gsffkit.engine.render.api import RenderOutput
 from gsffkit.structures import Intrinsics
 from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
-from gsffkit.engine.tracking.common import _detached, _loss, _render
+from gsffkit.engine.render.backends import per_gaussian_is_free
+from gsffkit.engine.tracking.common import _detached, _loss, _render, _with_per_gaussian
 
 log = logging.getLogger(__name__)
 
@@ -347,10 +348,11 @@ def _track_gn(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settin
     converged = False
     out, render_T = None, T0
     obs = _obs_levels(obs_rgb, obs_depth, edge, K, cfg)
+    per_gaussian = per_gaussian_is_free(settings, T0.device)  # else only for the returned render
     for _ in range(max(1, cfg.gn_renders)):
         render_T = T.to(T0.dtype)
         with torch.no_grad():
-            out = _render(gmap, K, render_T, settings)
+            out = _render(gmap, K, render_T, settings, per_gaussian=per_gaussian)
             history.append(float(_loss(out, obs_rgb, obs_depth, edge, cfg, frame).total))
             levels = _build_levels(obs, out, cfg)
             M = torch.eye(4, dtype=torch.float64, device=T0.device)
@@ -363,6 +365,7 @@ def _track_gn(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settin
         if step < cfg.converge_eps:
             converged = True
             break
-    return TrackingResult(world_to_cam=T.to(T0.dtype), iterations=iters, renders=len(history), converged=converged,
-                          final_loss=history[-1], seconds=0.0, loss_history=history, render=_detached(out),
-                          render_world_to_cam=render_T.detach())
+    out, extra = _with_per_gaussian(_detached(out), gmap, K, render_T, settings)
+    return TrackingResult(world_to_cam=T.to(T0.dtype), iterations=iters, renders=len(history) + extra,
+                          converged=converged, final_loss=history[-1], seconds=0.0, loss_history=history,
+                          render=out, render_world_to_cam=render_T.detach())
