@@ -137,6 +137,11 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
 
         cpu_backend.extension()
 
+    def clear_grads():
+        for t in (*leaves, fleaf, xi):
+            if t is not None:
+                t.grad = None
+
     def run(backward: bool):
         with torch.set_grad_enabled(backward):
             out = render(*leaves, camera, features=fleaf, pose_delta=xi,
@@ -171,9 +176,7 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
         out = run(True)
         both.append(time.perf_counter() - t0)
         both_cpu.append(time.process_time() - c0)
-        for t in (*leaves, fleaf, xi):
-            if t is not None:
-                t.grad = None
+        clear_grads()
         kernel_ms = out.stats.get("kernel_ms")
         if time.perf_counter() - start > 2 * max_seconds and len(both) >= 2:
             break
@@ -193,9 +196,7 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
         torch.autograd.backward([o.rgb, o.depth] + ([o.features] if n_feat else []), ups)
         sync()
         render_only.append(time.perf_counter() - t0)
-        for t in (*leaves, fleaf, xi):
-            if t is not None:
-                t.grad = None
+        clear_grads()
         if time.perf_counter() - start > 3 * max_seconds and len(render_only) >= 2:
             break
     return {

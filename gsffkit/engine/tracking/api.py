@@ -92,5 +92,3 @@ def track(rgb, depth, camera_intrinsics: Intrinsics, gmap: GaussianMap, init_wor
               cfg.solver, res.renders, res.iterations, res.final_loss, res.converged, res.seconds)
     return res
 
-
-# ----------------------------------------------------------------------------- helpers

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 
@@ -68,5 +67,3 @@ def _loss(out: RenderOutput, obs_rgb, obs_depth, edge, cfg: TrackingConfig, fram
     return tracking_loss(out.rgb, out.depth, out.alpha, obs_rgb, obs_depth, edge, lambda_t=cfg.lambda_t,
                          alpha_mask=cfg.alpha_mask, rgb_boundary_threshold=cfg.rgb_boundary_threshold, frame=frame)
 
-
-# ----------------------------------------------------------------------------- adam

@@ -227,6 +227,12 @@ def _huber_weight(r: torch.Tensor, k: float) -> torch.Tensor:
     return torch.where(a <= k, torch.ones_like(a), k / a.clamp_min(1e-12))
 
 
+def _term_weights(cfg: TrackingConfig) -> tuple[float, float]:
+    """(point-to-plane, photometric) weights of the objective: (1 - lambda_t) / sigma_d^2 and
+    lambda_t / sigma_c^2."""
+    return (1.0 - cfg.lambda_t) / cfg.gn_depth_sigma ** 2, cfg.lambda_t / cfg.gn_color_sigma ** 2
+
+
 def _normal_equations_torch(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) -> tuple[torch.Tensor, int]:
     """A^T A (float64 [7, 7]: H = [:6, :6], g = [:6, 6]) of one Gauss-Newton iteration at the
     motion estimate ``M``, and the number of valid point-to-plane rows. The reference of the
@@ -234,8 +240,7 @@ def _normal_equations_torch(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) ->
     h, w = lv.geo_ok.shape
     X = lv.obs_pts
     dt = X.dtype
-    wd = (1.0 - cfg.lambda_t) / cfg.gn_depth_sigma ** 2
-    wc = cfg.lambda_t / cfg.gn_color_sigma ** 2
+    wd, wc = _term_weights(cfg)
     R, t = M[:3, :3].to(dt), M[:3, 3].to(dt)
     p = X @ R.T + t
     z = p[:, 2]
@@ -291,8 +296,7 @@ class _NativeLevel:
         q = ext.GnParams()
         q.width, q.height = w, h
         q.fx, q.fy, q.cx, q.cy = lv.fx, lv.fy, lv.cx, lv.cy
-        q.w_depth = (1.0 - cfg.lambda_t) / cfg.gn_depth_sigma ** 2
-        q.w_color = cfg.lambda_t / cfg.gn_color_sigma ** 2
+        q.w_depth, q.w_color = _term_weights(cfg)
         q.sigma_depth, q.sigma_color = cfg.gn_depth_sigma, cfg.gn_color_sigma
         q.huber, q.max_depth_residual = cfg.gn_huber, cfg.gn_max_depth_residual
         q.color = color

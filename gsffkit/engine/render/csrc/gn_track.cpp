@@ -31,22 +31,42 @@ inline void accumulate(double* s, const float* J, float r, float w) {
   }
 }
 
-// Bilinear sample of an [h, w] plane at pixel-index coordinates (x, y) (pixel centres at
-// integers), as grid_sample(align_corners=False) at u = x + 0.5. border: coordinates clamped
-// into the image (padding_mode="border"); otherwise taps outside the image read 0 ("zeros").
-inline float bilinear(const float* img, int w, int h, float x, float y, bool border) {
-  if (border) {
-    x = std::min(std::max(x, 0.f), static_cast<float>(w - 1));
-    y = std::min(std::max(y, 0.f), static_cast<float>(h - 1));
+// The four taps of a bilinear sample of [h, w] planes at pixel-index coordinates (x, y)
+// (pixel centres at integers), as grid_sample(align_corners=False) at u = x + 0.5. border:
+// coordinates clamped into the image (padding_mode="border"); otherwise taps outside the
+// image read 0 ("zeros"). Computed once per point and applied to every plane sampled there.
+struct Bilinear {
+  int w, h, x0, y0;
+  float ax, ay;
+  Bilinear(int w_, int h_, float x, float y, bool border) : w(w_), h(h_) {
+    if (border) {
+      x = std::min(std::max(x, 0.f), static_cast<float>(w - 1));
+      y = std::min(std::max(y, 0.f), static_cast<float>(h - 1));
+    }
+    const float fx0 = std::floor(x), fy0 = std::floor(y);
+    x0 = static_cast<int>(fx0);
+    y0 = static_cast<int>(fy0);
+    ax = x - fx0;
+    ay = y - fy0;
   }
-  const float fx0 = std::floor(x), fy0 = std::floor(y);
-  const int x0 = static_cast<int>(fx0), y0 = static_cast<int>(fy0);
-  const float ax = x - fx0, ay = y - fy0;
-  auto at = [&](int xx, int yy) -> float {
-    return (xx < 0 || yy < 0 || xx >= w || yy >= h) ? 0.f : img[static_cast<int64_t>(yy) * w + xx];
-  };
-  return at(x0, y0) * (1.f - ax) * (1.f - ay) + at(x0 + 1, y0) * ax * (1.f - ay) +
-         at(x0, y0 + 1) * (1.f - ax) * ay + at(x0 + 1, y0 + 1) * ax * ay;
+  float operator()(const float* img) const {
+    auto at = [&](int xx, int yy) -> float {
+      return (xx < 0 || yy < 0 || xx >= w || yy >= h) ? 0.f : img[static_cast<int64_t>(yy) * w + xx];
+    };
+    return at(x0, y0) * (1.f - ax) * (1.f - ay) + at(x0 + 1, y0) * ax * (1.f - ay) +
+           at(x0, y0 + 1) * (1.f - ax) * ay + at(x0 + 1, y0 + 1) * ax * ay;
+  }
+};
+
+// A Jacobian row [d, p x d] of the left increment (d / d delta of a residual whose gradient
+// with respect to the point p is d).
+inline void jacobian_row(const float* p, const float* d, float* J) {
+  J[0] = d[0];
+  J[1] = d[1];
+  J[2] = d[2];
+  J[3] = p[1] * d[2] - p[2] * d[1];
+  J[4] = p[2] * d[0] - p[0] * d[2];
+  J[5] = p[0] * d[1] - p[1] * d[0];
 }
 
 }  // namespace
@@ -89,8 +109,8 @@ int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* po
         const float* V = vert + 3 * pix;
         const float rg = (n[0] * (p[0] - V[0]) + n[1] * (p[1] - V[1])) + n[2] * (p[2] - V[2]);
         if (std::fabs(rg) < q.max_depth_residual) {
-          const float J[6] = {n[0], n[1], n[2], p[1] * n[2] - p[2] * n[1], p[2] * n[0] - p[0] * n[2],
-                              p[0] * n[1] - p[1] * n[0]};
+          float J[6];
+          jacobian_row(p, n, J);
           accumulate(s, J, rg, huber_weight(rg / q.sigma_depth, q.huber) * q.w_depth);
           ++n_ok;
         }
@@ -98,14 +118,13 @@ int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* po
       // photometric, bilinear at (u - 0.5, v - 0.5) in pixel indices
       if (color && obs_color_ok[i]) {
         const float x = u - 0.5f, y = v - 0.5f;
-        if (bilinear(color_ok, w, h, x, y, false) > 0.999f) {
-          const float g = bilinear(grey_grad, w, h, x, y, true);
-          const float gu = bilinear(grey_grad + plane, w, h, x, y, true);
-          const float gv = bilinear(grey_grad + 2 * plane, w, h, x, y, true);
+        if (Bilinear(w, h, x, y, false)(color_ok) > 0.999f) {
+          const Bilinear tap(w, h, x, y, true);
+          const float g = tap(grey_grad), gu = tap(grey_grad + plane), gv = tap(grey_grad + 2 * plane);
           const float rc = g - obs_grey[i];
           const float a[3] = {gu * q.fx / zs, gv * q.fy / zs, -(gu * q.fx * p[0] + gv * q.fy * p[1]) / (zs * zs)};
-          const float J[6] = {a[0], a[1], a[2], p[1] * a[2] - p[2] * a[1], p[2] * a[0] - p[0] * a[2],
-                              p[0] * a[1] - p[1] * a[0]};
+          float J[6];
+          jacobian_row(p, a, J);
           accumulate(s, J, rc, huber_weight(rc / q.sigma_color, q.huber) * q.w_color);
         }
       }
