@@ -81,6 +81,11 @@ def _build_dir(name: str) -> Path:
     return path
 
 
+def _module_name(tag: str) -> str:
+    """The extension's module (and build folder) name for an instruction-set tag."""
+    return f"gsffkit_render_cpu_{tag}"
+
+
 def _source_hash() -> str:
     """Hash of every file in csrc/ (headers included).
 
@@ -103,7 +108,7 @@ def _build():
     from torch.utils import cpp_extension
 
     tag, isa_flags = _isa()
-    name = f"gsffkit_render_cpu_{tag}"
+    name = _module_name(tag)
     cflags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi", *isa_flags,
               f"-DGSFF_SRC_HASH={_source_hash()}"]
     return cpp_extension.load(
@@ -116,7 +121,7 @@ def build_info() -> dict[str, str]:
     """What the extension is (or would be) built as: instruction-set tag, module name, build
     folder (nothing is compiled by this call)."""
     tag, _ = _isa()
-    name = f"gsffkit_render_cpu_{tag}"
+    name = _module_name(tag)
     return {"isa": tag, "module": name, "build_dir": str(_build_dir(name))}
 
 
