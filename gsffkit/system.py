@@ -82,10 +82,9 @@ def system_report() -> SystemReport:
     if not cuda_ok:
         ok, reason = backends.backend_available("gsplat", "cuda")
         rows.append(BackendStatus("gsplat", "cuda", ok, reason))
-    auto = {}
-    for dev in devices:
-        preferred = "gsplat" if dev == "cuda" else "cpu"
-        auto[dev] = preferred if backends.backend_available(preferred, dev)[0] else "torch"
+    from gsffkit.engine.render.api import RenderSettings
+
+    auto = {dev: backends.select_backend(RenderSettings(), torch.device(dev)) for dev in devices}
     dists = importlib.metadata.packages_distributions()
     modules = tuple(ModuleStatus(m, _version(m, dists)) for m in OPTIONAL_MODULES)
     return SystemReport(python=sys.version.split()[0], platform=f"{platform.system()} {platform.machine()}",
