@@ -77,7 +77,7 @@ constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the composit
 constexpr int64_t kFeatTileOrder = 64;  // feature backward in tile order from this many channels
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
-// Forward, feature pass and backward evaluate alpha with eval_lanes(), so their skip
+// Forward, feature pass and backward evaluate alpha with eval_rows(), so their skip
 // decisions agree bit for bit (an entry uses the same group width in every pass).
 typedef float vf __attribute__((vector_size(4 * kLanes)));
 typedef int32_t vi __attribute__((vector_size(4 * kLanes)));
@@ -210,41 +210,155 @@ inline vf16 vfma(vf16 a, vf16 b, vf16 c) {
 #endif
 }
 
-// exp(x) for -87 <= x <= 0 (Cephes expf polynomial, ~1 ulp); callers clamp the argument.
-template <class VF>
-inline VF vexp_neg(VF x) {
-  const VF magic = splat<VF>(12582912.f);  // 1.5 * 2^23: round to nearest integer
-  const VF n = vfma(x, splat<VF>(1.44269504088896341f), magic) - magic;
-  VF r = vfma(n, splat<VF>(-0.693359375f), x);
-  r = vfma(n, splat<VF>(2.12194440e-4f), r);
-  // Estrin's scheme (shorter dependency chain than Horner's)
-  const VF r2 = r * r;
-  const VF q01 = vfma(splat<VF>(1.6666665459E-1f), r, splat<VF>(5.0000001201E-1f));
-  const VF q23 = vfma(splat<VF>(8.3334519073E-3f), r, splat<VF>(4.1665795894E-2f));
-  const VF q45 = vfma(splat<VF>(1.9875691500E-4f), r, splat<VF>(1.3981999507E-3f));
-  const VF r4 = r2 * r2;
-  VF p = vfma(q45, r4, vfma(q23, r2, q01));
-  p = vfma(p, r2, r) + 1.f;
-  const VI<VF> bits = (__builtin_convertvector(n, VI<VF>) + 127) << 23;
-  return p * (VF)bits;  // same-size vector cast: a bit cast
+// Lane masks for the blend loops. Portable: a vector of all-ones / all-zeros lanes (VI<V>),
+// combined with bit operations. With AVX-512 (VL for the 8-lane groups) the same operations
+// on mask registers, which saves the mask-to-vector moves and the blends GCC emits for the
+// portable form (the forward blend pass: 41 -> 29 instructions per 16-lane row). Both give
+// the same lanes and values.
+template <class V>
+struct Masks {
+  typedef VI<V> M;
+  static M gt(V a, float b) { return a > b; }
+  static M and_gt(M m, V a, float b) { return m & (a > b); }
+  static M and_lt(M m, V a, float b) { return m & (a < b); }
+  static M and_sign_clear(M m, V a) { return m & ((VI<V>)a >= 0); }
+  static M and_not(M m, M n) { return m & ~n; }
+  static V zero_unless(M m, V a) { return sel<V>(m, a, splat<V>(0.f)); }
+  static V pick(M m, V a, V b) { return sel<V>(m, a, b); }  // m ? a : b
+  static V flip_sign(M m, V a) { return (V)((VI<V>)a ^ (m & splati<VI<V>>(std::numeric_limits<int32_t>::min()))); }
+  static bool any(M m) { return any_lane(m); }
+  static int count(M m) { return -hsum(m); }
+  static VI<V> inc(M m, VI<V> c) { return c - m; }  // +1 where m
+  static void store_where(M m, int32_t* p, int32_t k) { vstorei(p, seli(m, splati<VI<V>>(k), vloadi<VI<V>>(p))); }
+};
+#if defined(__AVX512F__) && defined(__AVX512VL__)
+template <>
+struct Masks<vf16> {
+  typedef __mmask16 M;
+  static M gt(vf16 a, float b) { return _mm512_cmp_ps_mask(a, _mm512_set1_ps(b), _CMP_GT_OQ); }
+  static M and_gt(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_GT_OQ); }
+  static M and_lt(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_LT_OQ); }
+  static M and_sign_clear(M m, vf16 a) {
+    return _mm512_mask_cmpge_epi32_mask(m, _mm512_castps_si512(a), _mm512_setzero_si512());
+  }
+  static M and_not(M m, M n) { return _kandn_mask16(n, m); }
+  static vf16 zero_unless(M m, vf16 a) { return _mm512_maskz_mov_ps(m, a); }
+  static vf16 pick(M m, vf16 a, vf16 b) { return _mm512_mask_mov_ps(b, m, a); }
+  static vf16 flip_sign(M m, vf16 a) {
+    const __m512i s = _mm512_set1_epi32(std::numeric_limits<int32_t>::min());
+    const __m512i ai = _mm512_castps_si512(a);
+    return _mm512_castsi512_ps(_mm512_mask_xor_epi32(ai, m, ai, s));
+  }
+  static bool any(M m) { return m != 0; }
+  static int count(M m) { return __builtin_popcount(m); }
+  static vi16 inc(M m, vi16 c) { return (vi16)_mm512_mask_sub_epi32((__m512i)c, m, (__m512i)c, _mm512_set1_epi32(-1)); }
+  static void store_where(M m, int32_t* p, int32_t k) { _mm512_mask_storeu_epi32(p, m, _mm512_set1_epi32(k)); }
+};
+template <>
+struct Masks<vf> {
+  typedef __mmask8 M;
+  static M gt(vf a, float b) { return _mm256_cmp_ps_mask(a, _mm256_set1_ps(b), _CMP_GT_OQ); }
+  static M and_gt(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_GT_OQ); }
+  static M and_lt(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_LT_OQ); }
+  static M and_sign_clear(M m, vf a) {
+    return _mm256_mask_cmpge_epi32_mask(m, _mm256_castps_si256(a), _mm256_setzero_si256());
+  }
+  static M and_not(M m, M n) { return static_cast<M>(m & ~n); }
+  static vf zero_unless(M m, vf a) { return _mm256_maskz_mov_ps(m, a); }
+  static vf pick(M m, vf a, vf b) { return _mm256_mask_mov_ps(b, m, a); }
+  static vf flip_sign(M m, vf a) {
+    const __m256i s = _mm256_set1_epi32(std::numeric_limits<int32_t>::min());
+    const __m256i ai = _mm256_castps_si256(a);
+    return _mm256_castsi256_ps(_mm256_mask_xor_epi32(ai, m, ai, s));
+  }
+  static bool any(M m) { return m != 0; }
+  static int count(M m) { return __builtin_popcount(m); }
+  static vi inc(M m, vi c) { return (vi)_mm256_mask_sub_epi32((__m256i)c, m, (__m256i)c, _mm256_set1_epi32(-1)); }
+  static void store_where(M m, int32_t* p, int32_t k) { _mm256_mask_storeu_epi32(p, m, _mm256_set1_epi32(k)); }
+};
+#endif
+
+// a > b ? a : b lane-wise (exactly what maxps computes).
+inline vf vmax(vf a, vf b) {
+#if defined(__AVX__)
+  return _mm256_max_ps(a, b);
+#else
+  return sel<vf>(a > b, a, b);
+#endif
+}
+inline vf16 vmax(vf16 a, vf16 b) {
+#if defined(__AVX512F__)
+  return _mm512_max_ps(a, b);
+#else
+  return sel<vf16>(a > b, a, b);
+#endif
 }
 
-// Per-Gaussian constants of the lane loop.
+// 2^t for -126 < t <= 1: t = n + f with n = rint(t), |f| <= 1/2, 2^f by a degree-6 minimax
+// polynomial (relative error 2e-9 in exact arithmetic; with float32 Horner steps at most
+// 0.93 ulp on [-1/2, 1/2], fitted with tools outside the repo, Lawson's reweighted least squares)
+// and the product with 2^n exact. AVX-512 computes f in one instruction (vreduceps) and
+// applies 2^n with vscalefps; both give exactly what the portable version computes, so every
+// build gives the same G for the same t.
+template <class VF>
+inline VF vexp2_poly(VF f) {
+  VF p = vfma(splat<VF>(1.535336196e-04f), f, splat<VF>(1.339887502e-03f));
+  p = vfma(p, f, splat<VF>(9.618436918e-03f));
+  p = vfma(p, f, splat<VF>(5.550332367e-02f));
+  p = vfma(p, f, splat<VF>(2.402264774e-01f));
+  p = vfma(p, f, splat<VF>(6.931471825e-01f));
+  return vfma(p, f, splat<VF>(1.f));
+}
+template <class VF>
+inline VF vexp2(VF t) {
+#if defined(__AVX512DQ__) && defined(__AVX512VL__)
+  if constexpr (sizeof(VF) == 64) {
+    const __m512 f = _mm512_reduce_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    return _mm512_scalef_ps(vexp2_poly<VF>(f), t - (VF)f);
+  } else {
+    const __m256 f = _mm256_reduce_ps(t, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    return _mm256_scalef_ps(vexp2_poly<VF>(f), t - (VF)f);
+  }
+#else
+  const VF magic = splat<VF>(12582912.f);  // 1.5 * 2^23: t + magic rounds t to an integer
+  const VF n = (t + magic) - magic;
+  const VI<VF> bits = (__builtin_convertvector(n, VI<VF>) + 127) << 23;
+  return vexp2_poly<VF>(t - n) * (VF)bits;  // same-size vector cast: a bit cast
+#endif
+}
+
+// The compositing loops work in the base-2 exponent t = -m log2(e) / 2, so that G = 2^t:
+// the per-Gaussian constants fold the factor into the conic once, and the exp is the
+// cheap base-2 one. -m/2 log2(e): a, b, c below are conic entries times it.
+constexpr float kHalfLog2e = -0.72134752044448170f;  // -log2(e) / 2
+
+// Per-Gaussian constants of the lane loop: the centre's u, the scaled conic (t = ta dx^2 +
+// tb dx dy + tc dy^2), the 3-sigma cut and the exp argument cap in t (tcut, tcap), opacity and
+// the alpha limits.
 struct GaussLanes {
-  float u, ca, cb2, amin, amax, s2cut, op, mcap;
+  float u, ta, tb, tc, tcut, tcap, op, amin, amax;
 };
+
+inline GaussLanes gauss_lanes(const float* P, float s2cut, float mcap, float amin, float amax) {
+  // Only lanes with m <= sigma^2 are used, so m is capped at mcap = min(sigma^2, 174): that
+  // keeps the exponent in range and, more to the point, keeps G and alpha of the unused
+  // lanes (rectangle corners, columns outside the rectangle) far from the float32 denormal
+  // range, where every multiply costs a microcode assist.
+  return GaussLanes{P[0], kHalfLog2e * P[2], 2.f * kHalfLog2e * P[3], kHalfLog2e * P[4],
+                    kHalfLog2e * s2cut, kHalfLog2e * mcap, P[6], amin, amax};
+}
 
 template <class VF>
 struct LaneEval {
-  VF dx, G, raw, al;
+  VF G, raw, al;
   VI<VF> ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
 };
 
-// Column terms of pixels xb..xb+L-1 (tile-local) of any row: dx and "inside the rectangle's
-// column range". They do not depend on the row, so each entry computes them once.
+// Column terms of pixels xb..xb+L-1 (tile-local) of any row: dx, the row-independent parts
+// of t (ta dx^2 and tb dx) and "inside the rectangle's column range". Computed once per entry.
 template <class VF>
 struct ColLanes {
-  VF dx, adx2, dx2;  // dx, a dx^2 (the first term of m) and dx^2
+  VF dx, dx2, tA, tB;
   VI<VF> in;
 };
 
@@ -253,13 +367,14 @@ inline ColLanes<VF> col_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int
   ColLanes<VF> c;
   const VI<VF> xi = splati<VI<VF>>(xb) + lane_index<VI<VF>>();
   c.dx = (splat<VF>(static_cast<float>(x0 + xb)) + lane_index<VF>()) + 0.5f - gl.u;
-  c.adx2 = gl.ca * c.dx * c.dx;
   c.dx2 = c.dx * c.dx;
+  c.tA = gl.ta * c.dx2;
+  c.tB = gl.tb * c.dx;
   c.in = (xi >= rx0) & (xi <= rx1);
   return c;
 }
 
-// raw = o G and alpha = min(raw, alpha_max): eval_lanes and the backward, which keeps only G
+// raw = o G and alpha = min(raw, alpha_max): eval_t and the backward, which keeps only G
 // from its first pass, compute them with this one expression.
 template <class VF>
 inline void alpha_from_G(const GaussLanes& gl, LaneEval<VF>& e) {
@@ -267,19 +382,13 @@ inline void alpha_from_G(const GaussLanes& gl, LaneEval<VF>& e) {
   e.al = vmin(splat<VF>(gl.amax), e.raw);
 }
 
-// One row of lanes given its column terms and the row terms bdy = 2 b dy, cdy = c dy^2.
+// One row of lanes given its exponent t.
 template <class VF>
-inline LaneEval<VF> eval_lanes(const GaussLanes& gl, const ColLanes<VF>& c, float bdy, float cdy) {
+inline LaneEval<VF> eval_t(const GaussLanes& gl, const ColLanes<VF>& c, VF t) {
   LaneEval<VF> e;
-  e.dx = c.dx;
-  const VF m = c.adx2 + bdy * e.dx + cdy;
-  // Only lanes with m <= sigma^2 are used, so m is capped at mcap = min(sigma^2, 174): that
-  // keeps exp's argument >= -87 and, more to the point, keeps G and alpha of the unused lanes
-  // (rectangle corners, columns outside the rectangle) far from the float32 denormal range,
-  // where every multiply costs a microcode assist (the old cap of 174 gave G ~ 1e-38).
-  e.G = vexp_neg(-0.5f * vmin(m, splat<VF>(gl.mcap)));
+  e.G = vexp2(vmax(t, splat<VF>(gl.tcap)));
   alpha_from_G(gl, e);
-  e.ok = c.in & (m <= gl.s2cut) & (e.al >= gl.amin);
+  e.ok = c.in & (t >= gl.tcut) & (e.al >= gl.amin);
   return e;
 }
 
@@ -306,15 +415,19 @@ struct Rect {
   int x0, y0, x1, y1;
 };
 
-// The first pass of the compositing loops: eval_lanes on every row of an entry's rectangle
-// (tile-local rows rc.y0..rc.y1 of the tile starting at image row tile_y0), each handed to
-// store(y, e). Forward and backward both run it, so their skip decisions agree by construction.
+// The first pass of the compositing loops: alpha and its tests on every row of an entry's
+// rectangle (tile-local rows rc.y0..rc.y1 of the tile starting at image row tile_y0), each
+// handed to store(y, e). Forward and backward both run it, so their skip decisions agree by
+// construction. dy steps by 1 per row (exact for the usual pixel coordinates, and the same
+// sequence in every pass); t = ta dx^2 + dy (tb dx + tc dy).
 template <class VF, class Store>
 inline void eval_rows(const GaussLanes& gl, const ColLanes<VF>& c, const Rect& rc, int tile_y0, float v,
-                      float cb2, float cc, Store&& store) {
+                      Store&& store) {
+  VF dy = splat<VF>(static_cast<float>(tile_y0 + rc.y0) + 0.5f - v);
+  const VF tc = splat<VF>(gl.tc);
   for (int y = rc.y0; y <= rc.y1; ++y) {
-    const float dy = static_cast<float>(tile_y0 + y) + 0.5f - v;
-    store(y, eval_lanes(gl, c, cb2 * dy, cc * dy * dy));
+    store(y, eval_t(gl, c, vfma(vfma(tc, dy, c.tB), dy, c.tA)));
+    dy += 1.f;
   }
 }
 
@@ -702,50 +815,48 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       }
       const int32_t g = tile_g[k];
       const float* P = proj.data() + static_cast<size_t>(g) * kProj;
-      const float u = P[0], v = P[1], ca = P[2], cb2 = 2.f * P[3], cc = P[4], z = P[5];
-      const float op = P[6], cr = P[7], cg = P[8], cbl = P[9];
+      const float v = P[1], z = P[5], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
-      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op, mcap};
+      const GaussLanes gl = gauss_lanes(P, s2cut, mcap, amin, amax);
       int cnt = 0, vis = 0, stops = 0;
       // All rows of the entry with lane groups of one width: pixels xb.. of each tile row.
-      auto rows = [&](const auto& c, int xb) __attribute__((always_inline)) {
+      auto rows = [&](const auto& c, int xb, auto keep_w) __attribute__((always_inline)) {
         typedef std::decay_t<decltype(c.dx)> V;
         typedef VI<V> I;
-        const I kv = splati<I>(k);
         I vcnt = splati<I>(0), vvis = splati<I>(0);
-        const I sign = splati<I>(std::numeric_limits<int32_t>::min());
         // Two passes over the rows. First alpha and its tests for every row: rows are
         // independent, and without the blend in the same loop body the out-of-order core
-        // keeps several of these long exp chains in flight (interleaved, the scheduler filled
-        // up with blend instructions waiting on them; this split cut the loop time ~18%).
+        // keeps several of these exp chains in flight (interleaved, the scheduler filled up
+        // with blend instructions waiting on them; this split cut the loop time ~18%). A lane
+        // that fails a test gets alpha 0, so the blend needs no second array: alpha >=
+        // alpha_min > 0 wherever the tests pass.
         alignas(64) float alb[kTile * kTile];
-        alignas(64) int32_t okb[kTile * kTile];
-        eval_rows(gl, c, rc, tl.y0, v, cb2, cc, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
-          vstore(alb + y * kTile, e.al);
-          vstorei(okb + y * kTile, e.ok);
+        eval_rows(gl, c, rc, tl.y0, v, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
+          vstore(alb + y * kTile, sel<V>(e.ok, e.al, splat<V>(0.f)));
         });
         // Then the blend, front to back.
+        typedef Masks<V> K;
         for (int y = rc.y0; y <= rc.y1; ++y) {
           const int base = y * kTile + xb;
-          const struct { V al; I ok; } e{vload<V>(alb + y * kTile), vloadi<I>(okb + y * kTile)};
+          const V al = vload<V>(alb + y * kTile);
           const V Tc = vload<V>(T + base);
-          const I ok = e.ok & ((I)Tc >= 0);
-          const V Tn = Tc * (1.f - e.al);
-          const I stop = ok & (Tn < tmin);
-          const I blend = ok & ~stop;
-          const V w = sel<V>(blend, e.al * Tc, splat<V>(0.f));
-          vstore(Cr + base, vload<V>(Cr + base) + w * cr);
-          vstore(Cg + base, vload<V>(Cg + base) + w * cg);
-          vstore(Cb + base, vload<V>(Cb + base) + w * cbl);
-          vstore(Cd + base, vload<V>(Cd + base) + w * z);
-          if (f > 0) vstore(wl + base, w);
-          vstore(T + base, (V)((I)sel<V>(blend, Tn, Tc) ^ (stop & sign)));
-          if (__builtin_expect(any_lane(stop), 0)) {
-            vstorei(stk + base, seli(stop, kv, vloadi<I>(stk + base)));
-            stops -= hsum(stop);
+          const typename K::M ok = K::and_sign_clear(K::gt(al, 0.f), Tc);
+          const V Tn = Tc * (1.f - al);
+          const typename K::M stop = K::and_lt(ok, Tn, tmin);
+          const typename K::M blend = K::and_not(ok, stop);
+          const V w = K::zero_unless(blend, al * Tc);
+          vstore(Cr + base, vfma(w, splat<V>(cr), vload<V>(Cr + base)));
+          vstore(Cg + base, vfma(w, splat<V>(cg), vload<V>(Cg + base)));
+          vstore(Cb + base, vfma(w, splat<V>(cbl), vload<V>(Cb + base)));
+          vstore(Cd + base, vfma(w, splat<V>(z), vload<V>(Cd + base)));
+          if constexpr (decltype(keep_w)::value) vstore(wl + base, w);
+          vstore(T + base, K::flip_sign(stop, K::pick(blend, Tn, Tc)));
+          if (__builtin_expect(K::any(stop), 0)) {
+            K::store_where(stop, stk + base, k);
+            stops += K::count(stop);
           }
-          vcnt -= blend;
-          vvis -= blend & (Tc > 0.5f);
+          vcnt = K::inc(blend, vcnt);
+          vvis = K::inc(K::and_gt(blend, Tc, 0.5f), vvis);
         }
         hsum2(vcnt, vvis, cnt, vis);
       };
@@ -753,13 +864,17 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       // both halves: one 16-lane group per row. Decided once per entry (no data-dependent
       // branch in the row loop); the backward makes the same choice.
       const int h0 = rc.x0 / kLanes, h1 = rc.x1 / kLanes;
-      if (h0 == h1) {
-        lane_sum += static_cast<int64_t>(kLanes) * (rc.y1 - rc.y0 + 1);
-        rows(col_lanes<vf>(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1), h0 * kLanes);
-      } else {
-        lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
-        rows(col_lanes<vf16>(gl, tl.x0, 0, rc.x0, rc.x1), 0);
-      }
+      auto entry = [&](auto keep_w) __attribute__((always_inline)) {
+        if (h0 == h1) {
+          lane_sum += static_cast<int64_t>(kLanes) * (rc.y1 - rc.y0 + 1);
+          rows(col_lanes<vf>(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1), h0 * kLanes, keep_w);
+        } else {
+          lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
+          rows(col_lanes<vf16>(gl, tl.x0, 0, rc.x0, rc.x1), 0, keep_w);
+        }
+      };
+      if (f > 0) entry(std::true_type{});
+      else entry(std::false_type{});
       nact -= stops;
       if (cnt > 0) kmax = k;
       e_count[tile_e[k]] = cnt;
@@ -876,10 +991,10 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
       if (e_count[tile_e[k]] == 0) continue;  // blended nowhere in this tile: zero gradient
       const int32_t g = tile_g[k];
       const float* P = proj.data() + static_cast<size_t>(g) * kProj;
-      const float u = P[0], v = P[1], ca = P[2], cb = P[3], cb2 = 2.f * P[3], cc = P[4];
+      const float v = P[1], ca = P[2], cb = P[3], cc = P[4];
       const float z = P[5], op = P[6], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
-      const GaussLanes gl{u, ca, cb2, amin, amax, s2cut, op, mcap};
+      const GaussLanes gl = gauss_lanes(P, s2cut, mcap, amin, amax);
       float* dst = eg.data() + static_cast<size_t>(tile_e[k]) * kEntryGrad;
       // All rows of the entry with lane groups of one width (the forward's choice).
       auto rows = [&](const auto& c, int xb) __attribute__((always_inline)) {
@@ -890,23 +1005,20 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
           s_dx2 = zero, s_dxdy = zero, s_dy2 = zero;
         const I kv = splati<I>(k);
         // Two passes, as in the forward: G and the alpha tests of every row first (the same
-        // eval_lanes, so the same decisions), then the gradient pass; raw and al are
-        // recomputed from G by alpha_from_G, as in eval_lanes.
+        // eval_t, so the same decisions; G is stored as 0 where a test fails, and G > 0
+        // elsewhere), then the gradient pass; raw and al are recomputed from G by
+        // alpha_from_G, as in eval_t.
         alignas(64) float Gb_[kTile * kTile];
-        alignas(64) int32_t okb[kTile * kTile];
-        eval_rows(gl, c, rc, tl.y0, v, cb2, cc, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
-          vstore(Gb_ + y * kTile, e.G);
-          vstorei(okb + y * kTile, e.ok);
+        eval_rows(gl, c, rc, tl.y0, v, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
+          vstore(Gb_ + y * kTile, sel<V>(e.ok, e.G, zero));
         });
         for (int y = rc.y0; y <= rc.y1; ++y) {
           const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
           const int base = y * kTile + xb;
           LaneEval<V> e;
-          e.dx = c.dx;
           e.G = vload<V>(Gb_ + y * kTile);
           alpha_from_G(gl, e);
-          e.ok = vloadi<I>(okb + y * kTile);
-          const I ok = e.ok & (kv < vloadi<I>(lst + base));
+          const I ok = (e.G > 0.f) & (kv < vloadi<I>(lst + base));
           const V om = 1.f - e.al;
           const V inv_om = 1.f / om;
           const V Tl = vload<V>(T + base);
@@ -929,10 +1041,10 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
           // Conic and centre terms: m = a dx^2 + 2 b dx dy + c dy^2, dy constant along a row;
           // the row scalars are applied to lane sums once per entry (see below).
           const V dmy = dm * dy;
-          s_dx = vfma(dm, e.dx, s_dx);
+          s_dx = vfma(dm, c.dx, s_dx);
           s_dy += dmy;
           s_dx2 = vfma(dm, c.dx2, s_dx2);
-          s_dxdy = vfma(dmy, e.dx, s_dxdy);
+          s_dxdy = vfma(dmy, c.dx, s_dxdy);
           s_dy2 = vfma(dmy, splat<V>(dy), s_dy2);
           vstore(AG + base, sel<V>(ok, vfma(e.al, dot, ag), ag));
           vstore(T + base, sel<V>(ok, Tb, Tl));
