@@ -332,6 +332,29 @@ inline VF vexp2(VF t) {
 // cheap base-2 one. -m/2 log2(e): a, b, c below are conic entries times it.
 constexpr float kHalfLog2e = -0.72134752044448170f;  // -log2(e) / 2
 
+// rgb of 16 consecutive pixels, interleaved: dst[3 i + c] = (r, g, b)[c][i].
+inline void store_rgb16(float* dst, vf16 r, vf16 g, vf16 b) {
+#if defined(__AVX512F__)
+  // Each output vector takes its r and g lanes in one permute and its b lanes in a second.
+  static const __m512i rg[3] = {
+      _mm512_setr_epi32(0, 16, 0, 1, 17, 0, 2, 18, 0, 3, 19, 0, 4, 20, 0, 5),
+      _mm512_setr_epi32(21, 0, 6, 22, 0, 7, 23, 0, 8, 24, 0, 9, 25, 0, 10, 26),
+      _mm512_setr_epi32(0, 11, 27, 0, 12, 28, 0, 13, 29, 0, 14, 30, 0, 15, 31, 0)};
+  static const __m512i pb[3] = {
+      _mm512_setr_epi32(0, 1, 16, 3, 4, 17, 6, 7, 18, 9, 10, 19, 12, 13, 20, 15),
+      _mm512_setr_epi32(0, 21, 2, 3, 22, 5, 6, 23, 8, 9, 24, 11, 12, 25, 14, 15),
+      _mm512_setr_epi32(26, 1, 2, 27, 4, 5, 28, 7, 8, 29, 10, 11, 30, 13, 14, 31)};
+  for (int k = 0; k < 3; ++k)
+    _mm512_storeu_ps(dst + 16 * k, _mm512_permutex2var_ps(_mm512_permutex2var_ps(r, rg[k], g), pb[k], b));
+#else
+  for (int i = 0; i < kTile; ++i) {
+    dst[3 * i] = r[i];
+    dst[3 * i + 1] = g[i];
+    dst[3 * i + 2] = b[i];
+  }
+#endif
+}
+
 // Per-Gaussian constants of the lane loop: the centre's u, the scaled conic (t = ta dx^2 +
 // tb dx dy + tc dy^2), the 3-sigma cut and the exp argument cap in t (tcut, tcap), opacity and
 // the alpha limits.
@@ -773,14 +796,18 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   // ---- compositing -----------------------------------------------------------------------
   double t2 = now_ms();
   ms_bin = t2 - t1;
-  e_count.assign(E, 0);
-  e_vis.assign(E, 0);
-  t_final.assign(static_cast<size_t>(W) * H, 1.f);
+  // Not zero filled (serial fills were ~10% of the compositing time at 2 threads): the tile
+  // loop writes every entry's count (zero for those after a tile's last active pixel
+  // stopped) and every pixel of t_final and stop_at.
+  e_count.resize(E);
+  e_vis.resize(E);
+  t_final.resize(static_cast<size_t>(W) * H);
   stop_at.resize(static_cast<size_t>(W) * H);
   tile_kmax.resize(ntiles);
   const float s2cut = p.sigma * p.sigma;
   const float mcap = std::min(s2cut, 174.f);
   const float amin = p.alpha_min, amax = p.alpha_max, tmin = p.t_min;
+  const float bg0 = p.bg[0], bg1 = p.bg[1], bg2 = p.bg[2];
   int64_t lane_sum = 0;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
   for (int t = 0; t < ntiles; ++t) {
@@ -797,15 +824,29 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     const int32_t s = tile_off[t], e_end = tile_off[t + 1];
     int nact = 0;
     int32_t kmax = s - 1;  // last entry blended at some pixel of the tile
-    for (int j = 0; j < kTile * kTile; ++j) {
-      const bool inside = (j % kTile) < tl.w && (j / kTile) < tl.h;
-      T[j] = inside ? 1.f : -1.f;
-      Cr[j] = Cg[j] = Cb[j] = Cd[j] = 0.f;
-      stk[j] = std::numeric_limits<int32_t>::max();
-      wl[j] = 0.f;
-      nact += inside;
+    {
+      const vi16 in_x = lane_index<vi16>() < tl.w;
+      for (int y = 0; y < kTile; ++y) {
+        const vi16 in = y < tl.h ? in_x : splati<vi16>(0);
+        vstore(T + y * kTile, sel<vf16>(in, splat<vf16>(1.f), splat<vf16>(-1.f)));
+        for (float* a : {Cr, Cg, Cb, Cd, wl}) vstore(a + y * kTile, splat<vf16>(0.f));
+        vstorei(stk + y * kTile, splati<vi16>(std::numeric_limits<int32_t>::max()));
+      }
+      nact = tl.w * tl.h;
     }
-    for (int32_t k = s; k < e_end && nact > 0; ++k) {
+    // Software-pipelined over the tile list: alpha of entry k + 1 is computed before the
+    // blend of entry k. An entry's alpha rows are long dependency chains (the exponent,
+    // the polynomial, the tests: ~60 cycles) and there are only ~6 of them per entry; in
+    // program order just before the blend that waits on them, their latency was exposed
+    // once per entry. One entry ahead, the out-of-order core runs them under the previous
+    // entry's blend. A lane that fails a test gets alpha 0, so the blend needs no second
+    // array: alpha >= alpha_min > 0 wherever the tests pass.
+    struct Staged {
+      int32_t k, g;
+      Rect rc;
+    };
+    alignas(64) float alb[2][kTile * kTile];
+    auto stage_alpha = [&](int32_t k, float* buf) __attribute__((always_inline)) {
       // The Gaussians of a tile list are scattered over proj and bbox: fetch a few entries
       // ahead (each entry's rows take long enough to hide the miss).
       if (k + kPrefetch < e_end) {
@@ -813,112 +854,129 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
         __builtin_prefetch(bbox.data() + 4 * static_cast<size_t>(gp));
       }
-      const int32_t g = tile_g[k];
-      const float* P = proj.data() + static_cast<size_t>(g) * kProj;
-      const float v = P[1], z = P[5], cr = P[7], cg = P[8], cbl = P[9];
-      const Rect rc = rect_in(bbox.data() + 4 * g, tl);
+      Staged st{k, tile_g[k], {}};
+      const float* P = proj.data() + static_cast<size_t>(st.g) * kProj;
+      st.rc = rect_in(bbox.data() + 4 * st.g, tl);
       const GaussLanes gl = gauss_lanes(P, s2cut, mcap, amin, amax);
+      // Whole 16-pixel tile rows whatever the rectangle's width: with the 8-lane groups
+      // the backward uses for rectangles inside one half, the forward was slower (3.5 vs
+      // 3.3 ms single-threaded on the benchmark scene, for 35% fewer lanes): the
+      // unpredictable width choice cost more than the lanes it saved. Every lane computes
+      // the same operations at either width, so the passes still agree bit for bit.
+      eval_rows(gl, col_lanes<vf16>(gl, tl.x0, 0, st.rc.x0, st.rc.x1), st.rc, tl.y0, P[1],
+                [&](int y, const LaneEval<vf16>& e) __attribute__((always_inline)) {
+                  vstore(buf + y * kTile, sel<vf16>(e.ok, e.al, splat<vf16>(0.f)));
+                });
+      return st;
+    };
+    // The blend of a staged entry, front to back; returns its blended-pixel count.
+    auto stage_blend = [&](const Staged& st, const float* buf, auto keep_w) __attribute__((always_inline)) {
+      const float* P = proj.data() + static_cast<size_t>(st.g) * kProj;
+      const float z = P[5], cr = P[7], cg = P[8], cbl = P[9];
+      const Rect& rc = st.rc;
       int cnt = 0, vis = 0, stops = 0;
-      // All rows of the entry with lane groups of one width: pixels xb.. of each tile row.
-      auto rows = [&](const auto& c, int xb, auto keep_w) __attribute__((always_inline)) {
-        typedef std::decay_t<decltype(c.dx)> V;
-        typedef VI<V> I;
-        I vcnt = splati<I>(0), vvis = splati<I>(0);
-        // Two passes over the rows. First alpha and its tests for every row: rows are
-        // independent, and without the blend in the same loop body the out-of-order core
-        // keeps several of these exp chains in flight (interleaved, the scheduler filled up
-        // with blend instructions waiting on them; this split cut the loop time ~18%). A lane
-        // that fails a test gets alpha 0, so the blend needs no second array: alpha >=
-        // alpha_min > 0 wherever the tests pass.
-        alignas(64) float alb[kTile * kTile];
-        eval_rows(gl, c, rc, tl.y0, v, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
-          vstore(alb + y * kTile, sel<V>(e.ok, e.al, splat<V>(0.f)));
-        });
-        // Then the blend, front to back.
-        typedef Masks<V> K;
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const int base = y * kTile + xb;
-          const V al = vload<V>(alb + y * kTile);
-          const V Tc = vload<V>(T + base);
-          const typename K::M ok = K::and_sign_clear(K::gt(al, 0.f), Tc);
-          const V Tn = Tc * (1.f - al);
-          const typename K::M stop = K::and_lt(ok, Tn, tmin);
-          const typename K::M blend = K::and_not(ok, stop);
-          const V w = K::zero_unless(blend, al * Tc);
-          vstore(Cr + base, vfma(w, splat<V>(cr), vload<V>(Cr + base)));
-          vstore(Cg + base, vfma(w, splat<V>(cg), vload<V>(Cg + base)));
-          vstore(Cb + base, vfma(w, splat<V>(cbl), vload<V>(Cb + base)));
-          vstore(Cd + base, vfma(w, splat<V>(z), vload<V>(Cd + base)));
-          if constexpr (decltype(keep_w)::value) vstore(wl + base, w);
-          vstore(T + base, K::flip_sign(stop, K::pick(blend, Tn, Tc)));
-          if (__builtin_expect(K::any(stop), 0)) {
-            K::store_where(stop, stk + base, k);
-            stops += K::count(stop);
-          }
-          vcnt = K::inc(blend, vcnt);
-          vvis = K::inc(K::and_gt(blend, Tc, 0.5f), vvis);
+      typedef vf16 V;
+      typedef Masks<V> K;
+      VI<V> vcnt = splati<VI<V>>(0), vvis = splati<VI<V>>(0);
+      for (int y = rc.y0; y <= rc.y1; ++y) {
+        const int base = y * kTile;
+        const V al = vload<V>(buf + base);
+        const V Tc = vload<V>(T + base);
+        const typename K::M ok = K::and_sign_clear(K::gt(al, 0.f), Tc);
+        const V Tn = Tc * (1.f - al);
+        const typename K::M stop = K::and_lt(ok, Tn, tmin);
+        const typename K::M blend = K::and_not(ok, stop);
+        const V w = K::zero_unless(blend, al * Tc);
+        vstore(Cr + base, vfma(w, splat<V>(cr), vload<V>(Cr + base)));
+        vstore(Cg + base, vfma(w, splat<V>(cg), vload<V>(Cg + base)));
+        vstore(Cb + base, vfma(w, splat<V>(cbl), vload<V>(Cb + base)));
+        vstore(Cd + base, vfma(w, splat<V>(z), vload<V>(Cd + base)));
+        if constexpr (decltype(keep_w)::value) vstore(wl + base, w);
+        vstore(T + base, K::flip_sign(stop, K::pick(blend, Tn, Tc)));
+        if (__builtin_expect(K::any(stop), 0)) {
+          K::store_where(stop, stk + base, st.k);
+          stops += K::count(stop);
         }
-        hsum2(vcnt, vvis, cnt, vis);
-      };
-      // A rectangle inside one 8-pixel half of the tile rows: 8-lane groups; one straddling
-      // both halves: one 16-lane group per row. Decided once per entry (no data-dependent
-      // branch in the row loop); the backward makes the same choice.
-      const int h0 = rc.x0 / kLanes, h1 = rc.x1 / kLanes;
-      auto entry = [&](auto keep_w) __attribute__((always_inline)) {
-        if (h0 == h1) {
-          lane_sum += static_cast<int64_t>(kLanes) * (rc.y1 - rc.y0 + 1);
-          rows(col_lanes<vf>(gl, tl.x0, h0 * kLanes, rc.x0, rc.x1), h0 * kLanes, keep_w);
-        } else {
-          lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
-          rows(col_lanes<vf16>(gl, tl.x0, 0, rc.x0, rc.x1), 0, keep_w);
-        }
-      };
-      if (f > 0) entry(std::true_type{});
-      else entry(std::false_type{});
+        vcnt = K::inc(blend, vcnt);
+        vvis = K::inc(K::and_gt(blend, Tc, 0.5f), vvis);
+      }
+      hsum2(vcnt, vvis, cnt, vis);
+      lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
       nact -= stops;
-      if (cnt > 0) kmax = k;
-      e_count[tile_e[k]] = cnt;
-      e_vis[tile_e[k]] = vis > 0 ? 1 : 0;
-      if (cnt > 0) {
-        if (f > 0) {
-          const float* fg = features + static_cast<size_t>(g) * f;
-          float* wdst = saved_w ? wbuf.data() + e_woff[tile_e[k]] : nullptr;
-          const int rw = rc.x1 - rc.x0 + 1;
-          for (int y = rc.y0; y <= rc.y1; ++y)
-            for (int x = rc.x0; x <= rc.x1; ++x) {
-              // No skip at w == 0 (a mispredicted branch on ~1 pixel in 5; adding 0 * f
-              // leaves the pixel as it is); 16 channels as one vector.
-              const float w = wl[y * kTile + x];
-              if (wdst) wdst[(y - rc.y0) * rw + (x - rc.x0)] = w;
-              float* out = feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f;
-              if (f == kTile) {
-                vstore(out, vload<vf16>(out) + w * vload<vf16>(fg));
-              } else {
+      if (cnt > 0) kmax = st.k;
+      e_count[tile_e[st.k]] = cnt;
+      e_vis[tile_e[st.k]] = vis > 0 ? 1 : 0;
+      return cnt;
+    };
+    auto feature_blend = [&](const Staged& st) {
+      const Rect& rc = st.rc;
+      const float* fg = features + static_cast<size_t>(st.g) * f;
+      float* wdst = saved_w ? wbuf.data() + e_woff[tile_e[st.k]] : nullptr;
+      const int rw = rc.x1 - rc.x0 + 1;
+      for (int y = rc.y0; y <= rc.y1; ++y)
+        for (int x = rc.x0; x <= rc.x1; ++x) {
+          // No skip at w == 0 (a mispredicted branch on ~1 pixel in 5; adding 0 * f
+          // leaves the pixel as it is); 16 channels as one vector.
+          const float w = wl[y * kTile + x];
+          if (wdst) wdst[(y - rc.y0) * rw + (x - rc.x0)] = w;
+          float* out = feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f;
+          if (f == kTile) {
+            vstore(out, vload<vf16>(out) + w * vload<vf16>(fg));
+          } else {
 #pragma omp simd
-                for (int64_t c = 0; c < f; ++c) out[c] += w * fg[c];
-              }
-            }
+            for (int64_t c = 0; c < f; ++c) out[c] += w * fg[c];
+          }
+        }
+    };
+    auto entries = [&](auto keep_w) __attribute__((always_inline)) {
+      if (s == e_end) return;
+      Staged cur = stage_alpha(s, alb[0]);
+      int32_t k = s;
+      for (; k < e_end && nact > 0; ++k) {
+        Staged next = cur;
+        if (k + 1 < e_end) next = stage_alpha(k + 1, alb[(k + 1 - s) & 1]);
+        const int cnt = stage_blend(cur, alb[(k - s) & 1], keep_w);
+        if constexpr (decltype(keep_w)::value)
+          if (cnt > 0) feature_blend(cur);
+        cur = next;
+      }
+      for (; k < e_end; ++k) {  // after every pixel stopped: blended nowhere
+        e_count[tile_e[k]] = 0;
+        e_vis[tile_e[k]] = 0;
+      }
+    };
+    if (f > 0) entries(std::true_type{});
+    else entries(std::false_type{});
+    for (int y = 0; y < tl.h; ++y) {
+      const int j = y * kTile;
+      const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0;
+      // The sign of T only marks stopped pixels.
+      const vf16 Tj = (vf16)((vi16)vload<vf16>(T + j) & splati<vi16>(std::numeric_limits<int32_t>::max()));
+      const vf16 r = vload<vf16>(Cr + j) + Tj * bg0, g = vload<vf16>(Cg + j) + Tj * bg1;
+      const vf16 b = vload<vf16>(Cb + j) + Tj * bg2, a = 1.f - Tj;
+      if (tl.w == kTile) {
+        store_rgb16(rgb + 3 * o, r, g, b);
+        vstore(depth + o, vload<vf16>(Cd + j));
+        vstore(alpha + o, a);
+        vstore(t_final.data() + o, Tj);
+        vstorei(stop_at.data() + o, vloadi<vi16>(stk + j));
+      } else {
+        for (int x = 0; x < tl.w; ++x) {
+          rgb[3 * (o + x)] = r[x];
+          rgb[3 * (o + x) + 1] = g[x];
+          rgb[3 * (o + x) + 2] = b[x];
+          depth[o + x] = Cd[j + x];
+          alpha[o + x] = a[x];
+          t_final[o + x] = Tj[x];
+          stop_at[o + x] = stk[j + x];
         }
       }
     }
-    for (int y = 0; y < tl.h; ++y)
-      for (int x = 0; x < tl.w; ++x) {
-        const int j = y * kTile + x;
-        const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x;
-        const float Tj = std::fabs(T[j]);  // the sign only marks stopped pixels
-        rgb[3 * o] = Cr[j] + Tj * p.bg[0];
-        rgb[3 * o + 1] = Cg[j] + Tj * p.bg[1];
-        rgb[3 * o + 2] = Cb[j] + Tj * p.bg[2];
-        depth[o] = Cd[j];
-        alpha[o] = 1.f - Tj;
-        t_final[o] = Tj;
-        stop_at[o] = stk[j];
-      }
     tile_kmax[t] = kmax;
   }
   lanes = lane_sum;
   // Per-Gaussian counts from the per-entry ones (no atomics in the tile loop).
-#pragma omp parallel for schedule(static) num_threads(nth) if (n >= kParallelMin)
+#pragma omp parallel for schedule(static) num_threads(nth_short) if (n >= kParallelMinProject && nth_short > 1)
   for (int64_t i = 0; i < n; ++i) {
     int32_t c = 0;
     uint8_t vis = 0;
