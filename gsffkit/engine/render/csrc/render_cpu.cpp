@@ -814,12 +814,15 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     const Tile tl = tile_of(t, ntx, W, H);
     alignas(64) float T[kTile * kTile], Cr[kTile * kTile], Cg[kTile * kTile],
         Cb[kTile * kTile], Cd[kTile * kTile], wl[kTile * kTile];
-    // A pixel is active while the sign bit of its T is clear: a pixel that stops keeps its
-    // T with the sign flipped, pixels outside the image start at -1. stk: the tile-list
-    // index at which the pixel stopped (the first Gaussian not blended for lack of
-    // transmittance), INT32_MAX if it never did; written only in the rare rows where a pixel
-    // stops. The backward masks with k < stk, which is what "k <= the last blended index"
-    // says too: between that index and the stop nothing passed the alpha tests.
+    // T is the transmittance of an active pixel (>= t_min > 0) and exactly 0 for a pixel
+    // that stopped or lies outside the image, so those take no part in any later blend
+    // (alpha * 0 and T * (1 - alpha) are 0) without a mask. Tst keeps a stopped pixel's
+    // transmittance and stk the tile-list index at which it stopped (the first Gaussian not
+    // blended for lack of transmittance), INT32_MAX if it never did; both are written only
+    // in the rare rows where a pixel stops. The backward masks with k < stk, which is what
+    // "k <= the last blended index" says too: between that index and the stop nothing
+    // passed the alpha tests.
+    alignas(64) float Tst[kTile * kTile];
     alignas(64) int32_t stk[kTile * kTile];
     const int32_t s = tile_off[t], e_end = tile_off[t + 1];
     int nact = 0;
@@ -828,7 +831,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       const vi16 in_x = lane_index<vi16>() < tl.w;
       for (int y = 0; y < kTile; ++y) {
         const vi16 in = y < tl.h ? in_x : splati<vi16>(0);
-        vstore(T + y * kTile, sel<vf16>(in, splat<vf16>(1.f), splat<vf16>(-1.f)));
+        vstore(T + y * kTile, sel<vf16>(in, splat<vf16>(1.f), splat<vf16>(0.f)));
         for (float* a : {Cr, Cg, Cb, Cd, wl}) vstore(a + y * kTile, splat<vf16>(0.f));
         vstorei(stk + y * kTile, splati<vi16>(std::numeric_limits<int32_t>::max()));
       }
@@ -878,29 +881,48 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       typedef vf16 V;
       typedef Masks<V> K;
       VI<V> vcnt = splati<VI<V>>(0), vvis = splati<VI<V>>(0);
+      // Blended, speculatively, wherever alpha * T > 0, i.e. the tests passed at an active
+      // pixel; the rare rows where some pixel stops (T (1 - alpha) < t_min: that Gaussian
+      // is not blended there) are put right afterwards from the old values. This keeps
+      // the chain through T from one entry to the next at a load, a multiply and a store
+      // (with the stop decision in it, it was the blend's critical path).
       for (int y = rc.y0; y <= rc.y1; ++y) {
         const int base = y * kTile;
         const V al = vload<V>(buf + base);
         const V Tc = vload<V>(T + base);
-        const typename K::M ok = K::and_sign_clear(K::gt(al, 0.f), Tc);
+        const V w = al * Tc;
         const V Tn = Tc * (1.f - al);
-        const typename K::M stop = K::and_lt(ok, Tn, tmin);
-        const typename K::M blend = K::and_not(ok, stop);
-        const V w = K::zero_unless(blend, al * Tc);
-        vstore(Cr + base, vfma(w, splat<V>(cr), vload<V>(Cr + base)));
-        vstore(Cg + base, vfma(w, splat<V>(cg), vload<V>(Cg + base)));
-        vstore(Cb + base, vfma(w, splat<V>(cbl), vload<V>(Cb + base)));
-        vstore(Cd + base, vfma(w, splat<V>(z), vload<V>(Cd + base)));
+        const V cr0 = vload<V>(Cr + base), cg0 = vload<V>(Cg + base);
+        const V cb0 = vload<V>(Cb + base), cd0 = vload<V>(Cd + base);
+        vstore(T + base, Tn);
+        vstore(Cr + base, vfma(w, splat<V>(cr), cr0));
+        vstore(Cg + base, vfma(w, splat<V>(cg), cg0));
+        vstore(Cb + base, vfma(w, splat<V>(cbl), cb0));
+        vstore(Cd + base, vfma(w, splat<V>(z), cd0));
         if constexpr (decltype(keep_w)::value) vstore(wl + base, w);
-        vstore(T + base, K::flip_sign(stop, K::pick(blend, Tn, Tc)));
+        const typename K::M on = K::gt(w, 0.f);
+        const typename K::M stop = K::and_lt(on, Tn, tmin);
+        vcnt = K::inc(on, vcnt);
+        vvis = K::inc(K::and_gt(on, Tc, 0.5f), vvis);
         if (__builtin_expect(K::any(stop), 0)) {
+          vstore(T + base, K::pick(stop, splat<V>(0.f), Tn));
+          vstore(Cr + base, K::pick(stop, cr0, vload<V>(Cr + base)));
+          vstore(Cg + base, K::pick(stop, cg0, vload<V>(Cg + base)));
+          vstore(Cb + base, K::pick(stop, cb0, vload<V>(Cb + base)));
+          vstore(Cd + base, K::pick(stop, cd0, vload<V>(Cd + base)));
+          if constexpr (decltype(keep_w)::value) vstore(wl + base, K::zero_unless(K::and_not(on, stop), w));
+          vstore(Tst + base, K::pick(stop, Tc, vload<V>(Tst + base)));
           K::store_where(stop, stk + base, st.k);
-          stops += K::count(stop);
+          const int ns = K::count(stop);
+          stops += ns;
+          cnt -= ns;
+          vis -= K::count(K::and_gt(stop, Tc, 0.5f));
         }
-        vcnt = K::inc(blend, vcnt);
-        vvis = K::inc(K::and_gt(blend, Tc, 0.5f), vvis);
       }
-      hsum2(vcnt, vvis, cnt, vis);
+      int32_t c2, v2;
+      hsum2(vcnt, vvis, c2, v2);
+      cnt += c2;
+      vis += v2;
       lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
       nact -= stops;
       if (cnt > 0) kmax = st.k;
@@ -950,8 +972,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     for (int y = 0; y < tl.h; ++y) {
       const int j = y * kTile;
       const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0;
-      // The sign of T only marks stopped pixels.
-      const vf16 Tj = (vf16)((vi16)vload<vf16>(T + j) & splati<vi16>(std::numeric_limits<int32_t>::max()));
+      const vi16 sk = vloadi<vi16>(stk + j);
+      const vf16 Tj = sel<vf16>(sk < std::numeric_limits<int32_t>::max(), vload<vf16>(Tst + j), vload<vf16>(T + j));
       const vf16 r = vload<vf16>(Cr + j) + Tj * bg0, g = vload<vf16>(Cg + j) + Tj * bg1;
       const vf16 b = vload<vf16>(Cb + j) + Tj * bg2, a = 1.f - Tj;
       if (tl.w == kTile) {
@@ -959,7 +981,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         vstore(depth + o, vload<vf16>(Cd + j));
         vstore(alpha + o, a);
         vstore(t_final.data() + o, Tj);
-        vstorei(stop_at.data() + o, vloadi<vi16>(stk + j));
+        vstorei(stop_at.data() + o, sk);
       } else {
         for (int x = 0; x < tl.w; ++x) {
           rgb[3 * (o + x)] = r[x];
