@@ -221,6 +221,8 @@ struct Masks {
   static M gt(V a, float b) { return a > b; }
   static M and_gt(M m, V a, float b) { return m & (a > b); }
   static M and_lt(M m, V a, float b) { return m & (a < b); }
+  static M and_ge(M m, V a, float b) { return m & (a >= b); }
+  static M in_range(VI<V> x, int lo, int hi) { return (x >= lo) & (x <= hi); }
   static M and_sign_clear(M m, V a) { return m & ((VI<V>)a >= 0); }
   static M and_not(M m, M n) { return m & ~n; }
   static V zero_unless(M m, V a) { return sel<V>(m, a, splat<V>(0.f)); }
@@ -238,6 +240,10 @@ struct Masks<vf16> {
   static M gt(vf16 a, float b) { return _mm512_cmp_ps_mask(a, _mm512_set1_ps(b), _CMP_GT_OQ); }
   static M and_gt(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_GT_OQ); }
   static M and_lt(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_LT_OQ); }
+  static M and_ge(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_GE_OQ); }
+  static M in_range(vi16 x, int lo, int hi) {
+    return _mm512_mask_cmple_epi32_mask(_mm512_cmpge_epi32_mask((__m512i)x, _mm512_set1_epi32(lo)), (__m512i)x, _mm512_set1_epi32(hi));
+  }
   static M and_sign_clear(M m, vf16 a) {
     return _mm512_mask_cmpge_epi32_mask(m, _mm512_castps_si512(a), _mm512_setzero_si512());
   }
@@ -260,6 +266,10 @@ struct Masks<vf> {
   static M gt(vf a, float b) { return _mm256_cmp_ps_mask(a, _mm256_set1_ps(b), _CMP_GT_OQ); }
   static M and_gt(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_GT_OQ); }
   static M and_lt(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_LT_OQ); }
+  static M and_ge(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_GE_OQ); }
+  static M in_range(vi x, int lo, int hi) {
+    return _mm256_mask_cmple_epi32_mask(_mm256_cmpge_epi32_mask((__m256i)x, _mm256_set1_epi32(lo)), (__m256i)x, _mm256_set1_epi32(hi));
+  }
   static M and_sign_clear(M m, vf a) {
     return _mm256_mask_cmpge_epi32_mask(m, _mm256_castps_si256(a), _mm256_setzero_si256());
   }
@@ -374,7 +384,7 @@ inline GaussLanes gauss_lanes(const float* P, float s2cut, float mcap, float ami
 template <class VF>
 struct LaneEval {
   VF G, raw, al;
-  VI<VF> ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
+  typename Masks<VF>::M ok;  // inside the rectangle, within sigma_extent, alpha >= alpha_min
 };
 
 // Column terms of pixels xb..xb+L-1 (tile-local) of any row: dx, the row-independent parts
@@ -382,7 +392,7 @@ struct LaneEval {
 template <class VF>
 struct ColLanes {
   VF dx, dx2, tA, tB;
-  VI<VF> in;
+  typename Masks<VF>::M in;
 };
 
 template <class VF>
@@ -393,7 +403,7 @@ inline ColLanes<VF> col_lanes(const GaussLanes& gl, int x0, int xb, int rx0, int
   c.dx2 = c.dx * c.dx;
   c.tA = gl.ta * c.dx2;
   c.tB = gl.tb * c.dx;
-  c.in = (xi >= rx0) & (xi <= rx1);
+  c.in = Masks<VF>::in_range(xi, rx0, rx1);
   return c;
 }
 
@@ -411,7 +421,7 @@ inline LaneEval<VF> eval_t(const GaussLanes& gl, const ColLanes<VF>& c, VF t) {
   LaneEval<VF> e;
   e.G = vexp2(vmax(t, splat<VF>(gl.tcap)));
   alpha_from_G(gl, e);
-  e.ok = c.in & (t >= gl.tcut) & (e.al >= gl.amin);
+  e.ok = Masks<VF>::and_ge(Masks<VF>::and_ge(c.in, t, gl.tcut), e.al, gl.amin);
   return e;
 }
 
@@ -811,6 +821,15 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   int64_t lane_sum = 0;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
   for (int t = 0; t < ntiles; ++t) {
+    // The members' data pointers as locals: reached through `this`, they were reloaded
+    // after every store that might alias them, on the per-entry dependency chain.
+    const float* const proj_ = proj.data();
+    const int32_t* const bbox_ = bbox.data();
+    const int32_t* const tile_g_ = tile_g.data();
+    const int32_t* const tile_e_ = tile_e.data();
+    const int32_t* const tile_off_ = tile_off.data();
+    int32_t* const e_count_ = e_count.data();
+    uint8_t* const e_vis_ = e_vis.data();
     const Tile tl = tile_of(t, ntx, W, H);
     alignas(64) float T[kTile * kTile], Cr[kTile * kTile], Cg[kTile * kTile],
         Cb[kTile * kTile], Cd[kTile * kTile], wl[kTile * kTile];
@@ -824,7 +843,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     // passed the alpha tests.
     alignas(64) float Tst[kTile * kTile];
     alignas(64) int32_t stk[kTile * kTile];
-    const int32_t s = tile_off[t], e_end = tile_off[t + 1];
+    const int32_t s = tile_off_[t], e_end = tile_off_[t + 1];
     int nact = 0;
     int32_t kmax = s - 1;  // last entry blended at some pixel of the tile
     {
@@ -853,13 +872,13 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       // The Gaussians of a tile list are scattered over proj and bbox: fetch a few entries
       // ahead (each entry's rows take long enough to hide the miss).
       if (k + kPrefetch < e_end) {
-        const int32_t gp = tile_g[k + kPrefetch];
-        __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
-        __builtin_prefetch(bbox.data() + 4 * static_cast<size_t>(gp));
+        const int32_t gp = tile_g_[k + kPrefetch];
+        __builtin_prefetch(proj_ + static_cast<size_t>(gp) * kProj);
+        __builtin_prefetch(bbox_ + 4 * static_cast<size_t>(gp));
       }
-      Staged st{k, tile_g[k], {}};
-      const float* P = proj.data() + static_cast<size_t>(st.g) * kProj;
-      st.rc = rect_in(bbox.data() + 4 * st.g, tl);
+      Staged st{k, tile_g_[k], {}};
+      const float* P = proj_ + static_cast<size_t>(st.g) * kProj;
+      st.rc = rect_in(bbox_ + 4 * st.g, tl);
       const GaussLanes gl = gauss_lanes(P, s2cut, mcap, amin, amax);
       // Whole 16-pixel tile rows whatever the rectangle's width: with the 8-lane groups
       // the backward uses for rectangles inside one half, the forward was slower (3.5 vs
@@ -868,13 +887,13 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       // the same operations at either width, so the passes still agree bit for bit.
       eval_rows(gl, col_lanes<vf16>(gl, tl.x0, 0, st.rc.x0, st.rc.x1), st.rc, tl.y0, P[1],
                 [&](int y, const LaneEval<vf16>& e) __attribute__((always_inline)) {
-                  vstore(buf + y * kTile, sel<vf16>(e.ok, e.al, splat<vf16>(0.f)));
+                  vstore(buf + y * kTile, Masks<vf16>::zero_unless(e.ok, e.al));
                 });
       return st;
     };
     // The blend of a staged entry, front to back; returns its blended-pixel count.
     auto stage_blend = [&](const Staged& st, const float* buf, auto keep_w) __attribute__((always_inline)) {
-      const float* P = proj.data() + static_cast<size_t>(st.g) * kProj;
+      const float* P = proj_ + static_cast<size_t>(st.g) * kProj;
       const float z = P[5], cr = P[7], cg = P[8], cbl = P[9];
       const Rect& rc = st.rc;
       int cnt = 0, vis = 0, stops = 0;
@@ -926,14 +945,14 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
       nact -= stops;
       if (cnt > 0) kmax = st.k;
-      e_count[tile_e[st.k]] = cnt;
-      e_vis[tile_e[st.k]] = vis > 0 ? 1 : 0;
+      e_count_[tile_e_[st.k]] = cnt;
+      e_vis_[tile_e_[st.k]] = vis > 0 ? 1 : 0;
       return cnt;
     };
     auto feature_blend = [&](const Staged& st) {
       const Rect& rc = st.rc;
       const float* fg = features + static_cast<size_t>(st.g) * f;
-      float* wdst = saved_w ? wbuf.data() + e_woff[tile_e[st.k]] : nullptr;
+      float* wdst = saved_w ? wbuf.data() + e_woff[tile_e_[st.k]] : nullptr;
       const int rw = rc.x1 - rc.x0 + 1;
       for (int y = rc.y0; y <= rc.y1; ++y)
         for (int x = rc.x0; x <= rc.x1; ++x) {
@@ -963,8 +982,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         cur = next;
       }
       for (; k < e_end; ++k) {  // after every pixel stopped: blended nowhere
-        e_count[tile_e[k]] = 0;
-        e_vis[tile_e[k]] = 0;
+        e_count_[tile_e_[k]] = 0;
+        e_vis_[tile_e_[k]] = 0;
       }
     };
     if (f > 0) entries(std::true_type{});
@@ -1090,7 +1109,7 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
         // alpha_from_G, as in eval_t.
         alignas(64) float Gb_[kTile * kTile];
         eval_rows(gl, c, rc, tl.y0, v, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
-          vstore(Gb_ + y * kTile, sel<V>(e.ok, e.G, zero));
+          vstore(Gb_ + y * kTile, Masks<V>::zero_unless(e.ok, e.G));
         });
         for (int y = rc.y0; y <= rc.y1; ++y) {
           const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
