@@ -75,7 +75,7 @@ def system_report() -> SystemReport:
         for name in backends.BACKENDS:
             ok, reason = backends.backend_available(name, dev)
             detail = ""
-            if name == "cpu" and dev == "cpu":
+            if name == "cpu" and dev == "cpu" and ok:
                 info = cpu_backend.build_info()
                 detail = f"{info['isa']} build in {info['build_dir']}"
             rows.append(BackendStatus(name, dev, ok, "" if ok else reason, detail))

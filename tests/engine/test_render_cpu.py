@@ -72,8 +72,7 @@ def _scene(seed, n, w, h, f):
     return make_scene(seed, n=n, width=w, height=h, n_features=max(f, 1))
 
 
-@pytest.mark.parametrize("seed,n,w,h,f", SCENES)
-def test_forward_matches_oracle(seed, n, w, h, f):
+def _check_forward(seed, n, w, h, f):
     scene = _scene(seed, n, w, h, f)
     xi = torch.tensor(XI, dtype=torch.float64)
     out = render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
@@ -99,6 +98,11 @@ def test_forward_matches_oracle(seed, n, w, h, f):
     assert out.stats["backend"] == "cpu" and out.stats["pairs"] >= int(ref.touched.sum())
 
 
+@pytest.mark.parametrize("seed,n,w,h,f", SCENES)
+def test_forward_matches_oracle(seed, n, w, h, f):
+    _check_forward(seed, n, w, h, f)
+
+
 def _assert_grad_close(name, got, want):
     scale = want.abs().max().item()
     err = (got - want).abs()
@@ -107,8 +111,7 @@ def _assert_grad_close(name, got, want):
     assert worst <= 0, f"{name}: max err {err.max().item():.3e} (scale {scale:.3e})"
 
 
-@pytest.mark.parametrize("seed,n,w,h,f", SCENES)
-def test_gradients_match_torch_backend(seed, n, w, h, f):
+def _check_gradients(seed, n, w, h, f):
     scene = _scene(seed, n, w, h, f)
     out_c, g_cpu = _render_with_grads(scene, CPU, f)
     out_t, g_ref = _render_with_grads(scene, TORCH, f)
@@ -120,6 +123,45 @@ def test_gradients_match_torch_backend(seed, n, w, h, f):
         _assert_grad_close("features", g_cpu["features"], g_ref["features"])
     else:
         assert g_cpu["features"] is None
+
+
+@pytest.mark.parametrize("seed,n,w,h,f", SCENES)
+def test_gradients_match_torch_backend(seed, n, w, h, f):
+    _check_gradients(seed, n, w, h, f)
+
+
+@pytest.mark.parametrize("isa", ["avx2", "base"])
+def test_portable_builds_match_oracle_and_torch(isa, monkeypatch):
+    """The code paths an AVX-512 build does not take (the vector-mask form of Masks, vexp2's
+    rounding by a magic number, the scalar rgb write-out, two ymm or four xmm registers per
+    16-lane group): every scene's forward against the oracle and gradients against torch.
+    One build per instruction set (about a minute the first time, cached after)."""
+    if not cpu_backend._ISA_NEEDS[isa] <= cpu_backend._cpu_flags():
+        pytest.skip(f"this CPU cannot run the {isa} build")
+    monkeypatch.setenv("GSFFKIT_CPU_ISA", isa)
+    cpu_backend.reset_build_cache()
+    backends.reset_backend_cache()
+    try:
+        ok, reason = cpu_backend.available(torch.device("cpu"))
+        assert ok, reason
+        assert cpu_backend.build_info()["isa"] == isa
+        for params in SCENES:
+            _check_forward(*params)
+            _check_gradients(*params)
+    finally:
+        monkeypatch.undo()
+        cpu_backend.reset_build_cache()
+        backends.reset_backend_cache()
+
+
+def test_isa_override_rejects_unknown_and_unsupported(monkeypatch):
+    monkeypatch.setenv("GSFFKIT_CPU_ISA", "sse9")
+    with pytest.raises(RuntimeError, match="GSFFKIT_CPU_ISA='sse9': expected one of"):
+        cpu_backend.build_info()
+    monkeypatch.setattr(cpu_backend, "_cpu_flags", lambda: {"sse2"})
+    monkeypatch.setenv("GSFFKIT_CPU_ISA", "avx2")
+    with pytest.raises(RuntimeError, match="this CPU lacks avx2, fma"):
+        cpu_backend.build_info()
 
 
 def test_float32_inputs_match_torch_float32():

@@ -60,15 +60,32 @@ def _cpu_flags() -> set[str]:
     return set()
 
 
+_ISA_FLAGS = {
+    # 32 vector registers and mask registers (render_cpu.cpp's Masks), 16-lane groups.
+    "avx512": ["-mavx512f", "-mavx512vl", "-mavx512bw", "-mavx512dq", "-mavx2", "-mfma"],
+    "avx2": ["-mavx2", "-mfma"],
+    "base": [],
+}
+_ISA_NEEDS = {"avx512": {"avx512f", "avx512vl", "avx512bw", "avx512dq", "avx2", "fma"},
+              "avx2": {"avx2", "fma"}, "base": set()}
+
+
 def _isa() -> tuple[str, list[str]]:
-    """(tag, extra compiler flags) for the SIMD level this CPU supports."""
+    """(tag, extra compiler flags): the best SIMD level this CPU supports, or the one named
+    by ``GSFFKIT_CPU_ISA`` (avx512, avx2 or base; for a toolchain that mis-compiles a level,
+    and for the tests of the portable code paths)."""
     flags = _cpu_flags()
-    if {"avx512f", "avx512vl", "avx512bw", "avx512dq", "avx2", "fma"} <= flags:
-        # 32 vector registers (the loops keep 8 lanes, see render_cpu.cpp).
-        return "avx512", ["-mavx512f", "-mavx512vl", "-mavx512bw", "-mavx512dq", "-mavx2",
-                          "-mfma"]
-    if {"avx2", "fma"} <= flags:
-        return "avx2", ["-mavx2", "-mfma"]
+    want = os.environ.get("GSFFKIT_CPU_ISA", "").strip().lower()
+    if want:
+        if want not in _ISA_FLAGS:
+            raise RuntimeError(f"GSFFKIT_CPU_ISA={want!r}: expected one of {', '.join(_ISA_FLAGS)}")
+        if not _ISA_NEEDS[want] <= flags:
+            raise RuntimeError(f"GSFFKIT_CPU_ISA={want!r}: this CPU lacks "
+                               f"{', '.join(sorted(_ISA_NEEDS[want] - flags))}")
+        return want, _ISA_FLAGS[want]
+    for tag in ("avx512", "avx2"):
+        if _ISA_NEEDS[tag] <= flags:
+            return tag, _ISA_FLAGS[tag]
     return "base", []
 
 

@@ -25,7 +25,8 @@ T* ptr(std::uintptr_t a) {
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "gsffkit compiled CPU Gaussian rasterizer";
   m.attr("ABI") = 3;
-  py::class_<gsffcpu::GnParams>(m, "GnParams")
+  // module_local: builds for two instruction sets can be loaded in one process (the tests do).
+  py::class_<gsffcpu::GnParams>(m, "GnParams", py::module_local())
       .def(py::init<>())
       .def_readwrite("width", &gsffcpu::GnParams::width)
       .def_readwrite("height", &gsffcpu::GnParams::height)
@@ -64,7 +65,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
                                 ptr<float>(normal), ptr<uint8_t>(geo_ok), ptr<uint8_t>(trusted));
       },
       py::call_guard<py::gil_scoped_release>());
-  py::class_<Params>(m, "Params")
+  py::class_<Params>(m, "Params", py::module_local())
       .def(py::init<>())
       .def_readwrite("width", &Params::width)
       .def_readwrite("height", &Params::height)
@@ -85,7 +86,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         p.bg[1] = g;
         p.bg[2] = b;
       });
-  py::class_<Raster, std::shared_ptr<Raster>>(m, "Raster")
+  py::class_<Raster, std::shared_ptr<Raster>>(m, "Raster", py::module_local())
       .def(py::init<>())
       .def_readonly("pairs", &Raster::pairs)
       .def_readonly("lanes", &Raster::lanes)
