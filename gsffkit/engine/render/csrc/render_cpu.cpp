@@ -222,7 +222,9 @@ struct Masks {
   static M and_gt(M m, V a, float b) { return m & (a > b); }
   static M and_lt(M m, V a, float b) { return m & (a < b); }
   static M and_ge(M m, V a, float b) { return m & (a >= b); }
+  static M and_le(M m, V a, float b) { return m & (a <= b); }
   static M in_range(VI<V> x, int lo, int hi) { return (x >= lo) & (x <= hi); }
+  static M and_lt_i(M m, VI<V> a, VI<V> b) { return m & (a < b); }
   static M and_sign_clear(M m, V a) { return m & ((VI<V>)a >= 0); }
   static M and_not(M m, M n) { return m & ~n; }
   static V zero_unless(M m, V a) { return sel<V>(m, a, splat<V>(0.f)); }
@@ -241,6 +243,8 @@ struct Masks<vf16> {
   static M and_gt(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_GT_OQ); }
   static M and_lt(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_LT_OQ); }
   static M and_ge(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_GE_OQ); }
+  static M and_le(M m, vf16 a, float b) { return _mm512_mask_cmp_ps_mask(m, a, _mm512_set1_ps(b), _CMP_LE_OQ); }
+  static M and_lt_i(M m, vi16 a, vi16 b) { return _mm512_mask_cmplt_epi32_mask(m, (__m512i)a, (__m512i)b); }
   static M in_range(vi16 x, int lo, int hi) {
     return _mm512_mask_cmple_epi32_mask(_mm512_cmpge_epi32_mask((__m512i)x, _mm512_set1_epi32(lo)), (__m512i)x, _mm512_set1_epi32(hi));
   }
@@ -267,6 +271,8 @@ struct Masks<vf> {
   static M and_gt(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_GT_OQ); }
   static M and_lt(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_LT_OQ); }
   static M and_ge(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_GE_OQ); }
+  static M and_le(M m, vf a, float b) { return _mm256_mask_cmp_ps_mask(m, a, _mm256_set1_ps(b), _CMP_LE_OQ); }
+  static M and_lt_i(M m, vi a, vi b) { return _mm256_mask_cmplt_epi32_mask(m, (__m256i)a, (__m256i)b); }
   static M in_range(vi x, int lo, int hi) {
     return _mm256_mask_cmple_epi32_mask(_mm256_cmpge_epi32_mask((__m256i)x, _mm256_set1_epi32(lo)), (__m256i)x, _mm256_set1_epi32(hi));
   }
@@ -1111,13 +1117,16 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
         eval_rows(gl, c, rc, tl.y0, v, [&](int y, const LaneEval<V>& e) __attribute__((always_inline)) {
           vstore(Gb_ + y * kTile, Masks<V>::zero_unless(e.ok, e.G));
         });
+        typedef Masks<V> K;
+        V yc = splat<V>(static_cast<float>(tl.y0 + rc.y0) + 0.5f);  // as in eval_rows
         for (int y = rc.y0; y <= rc.y1; ++y) {
-          const float dy = static_cast<float>(tl.y0 + y) + 0.5f - v;
+          const V dy = yc - v;
+          yc += 1.f;
           const int base = y * kTile + xb;
           LaneEval<V> e;
           e.G = vload<V>(Gb_ + y * kTile);
           alpha_from_G(gl, e);
-          const I ok = (e.G > 0.f) & (kv < vloadi<I>(lst + base));
+          const typename K::M ok = K::and_lt_i(K::gt(e.G, 0.f), kv, vloadi<I>(lst + base));
           const V om = 1.f - e.al;
           const V inv_om = 1.f / om;
           const V Tl = vload<V>(T + base);
@@ -1129,9 +1138,9 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
           const V cgd = vfma(splat<V>(cr), gr, vfma(splat<V>(cg), gg, vfma(splat<V>(cbl), gbv, z * gd)));
           const V dot = cgd - ag;
           const V dal = (Tl * dot - vload<V>(TG + base)) * inv_om;
-          const V dl = sel<V>(ok & (e.raw <= amax), dal, zero);
+          const V dl = K::zero_unless(K::and_le(ok, e.raw, amax), dal);
           const V dm = dl * (-0.5f * e.raw);
-          const V wo = sel<V>(ok, w, zero);
+          const V wo = K::zero_unless(ok, w);
           sr = vfma(wo, gr, sr);
           sg = vfma(wo, gg, sg);
           sb = vfma(wo, gbv, sb);
@@ -1144,9 +1153,9 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
           s_dy += dmy;
           s_dx2 = vfma(dm, c.dx2, s_dx2);
           s_dxdy = vfma(dmy, c.dx, s_dxdy);
-          s_dy2 = vfma(dmy, splat<V>(dy), s_dy2);
-          vstore(AG + base, sel<V>(ok, vfma(e.al, dot, ag), ag));
-          vstore(T + base, sel<V>(ok, Tb, Tl));
+          s_dy2 = vfma(dmy, dy, s_dy2);
+          vstore(AG + base, K::pick(ok, vfma(e.al, dot, ag), ag));
+          vstore(T + base, K::pick(ok, Tb, Tl));
         }
         // Lane sums, 8 of the 10 in one reduction tree (the per-entry reductions were ~20 %
         // of the backward compositing as 10 separate ones).
