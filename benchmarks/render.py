@@ -339,12 +339,15 @@ def _row_cells(cpu, ref, peak_mm):
     comp_ms = cpu.get("composite_ms")
     pairs_s = cpu["pairs"] / (comp_ms or cpu["fwd_ms"]) * 1e3
     gflops = cpu["lanes"] * FLOPS_PER_PAIR / (comp_ms * 1e-3) / 1e9 if comp_ms else math.nan
+    # The same rate counting only the candidate pairs (inside the 3-sigma rectangles): the
+    # lanes outside them are evaluated too (whole 16-pixel tile rows), but do no useful work.
+    gflops_pairs = cpu["pairs"] * FLOPS_PER_PAIR / (comp_ms * 1e-3) / 1e9 if comp_ms else math.nan
     cells = [cpu["res"], f"{cpu['n'] // 1000}k", str(cpu["channels"]),
              f"{cpu['fwd_ms']:.1f}", f"{cpu['fwdbwd_ms']:.1f}", f"{cpu['fwdbwd_cpu_ms']:.1f}",
              f"{cpu['peak_mb']:.0f}",
              f"{cpu['pairs'] / 1e6:.2f}",
              f"{cpu['lanes'] / 1e6:.2f} ({100 * cpu['blended'] / max(cpu['lanes'], 1):.0f}%)",
-             f"{pairs_s / 1e6:.0f}", f"{peak_mm / gflops:.1f}x"]
+             f"{pairs_s / 1e6:.0f}", f"{peak_mm / gflops:.1f}x", f"{peak_mm / gflops_pairs:.1f}x"]
     if ref:
         cells += [f"{ref['fwd_ms']:.0f}", f"{ref['fwdbwd_ms']:.0f}", f"{ref['peak_mb']:.0f}",
                   f"{ref['fwd_ms'] / cpu['fwd_ms']:.0f}x", f"{ref['fwdbwd_ms'] / cpu['fwdbwd_ms']:.0f}x"]
@@ -356,7 +359,7 @@ def _row_cells(cpu, ref, peak_mm):
 def _table(rows, peak_mm) -> str:
     head = ["res", "N", "ch", "cpu fwd ms", "cpu fwd+bwd ms", "cpu fwd+bwd CPU-time ms",
             "cpu peak MB", "cand. pairs M", "lanes M (blended %)",
-            "pairs/s M (fwd)", "composite vs sgemm", "torch fwd ms", "torch fwd+bwd ms",
+            "pairs/s M (fwd)", "composite vs sgemm", "composite vs sgemm, cand. pairs", "torch fwd ms", "torch fwd+bwd ms",
             "torch peak MB", "speed-up fwd", "speed-up fwd+bwd"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for cpu, ref in rows:

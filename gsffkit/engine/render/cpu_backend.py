@@ -4,8 +4,9 @@ The extension also carries the gn tracker's two compiled inner loops (``csrc/gn_
 used by :mod:`gsffkit.engine.tracking.gn`), so one build serves both.
 
 The kernels (``csrc/render_cpu.cpp``) implement the math of :mod:`gsffkit.engine.render.api`
-in float32, parallel over 16x16 tiles with OpenMP and vectorised over 8-pixel row halves or
-16-pixel rows (AVX-512). The pose delta is applied inside the kernel (``NATIVE_POSE_DELTA``),
+in float32, parallel over 16x16 tiles with OpenMP and vectorised over 16-pixel tile rows (the
+backward also over 8-pixel row halves), with AVX-512 mask registers where the CPU has them.
+The pose delta is applied inside the kernel (``NATIVE_POSE_DELTA``),
 and the ``Raster`` objects that hold the state between forward and backward are pooled, so a
 render allocates nothing on the C++ side once warm.
 They are compiled on first use with ``torch.utils.cpp_extension.load`` (ninja) into
@@ -13,7 +14,8 @@ They are compiled on first use with ``torch.utils.cpp_extension.load`` (ninja) i
 file baton in the build folder serialises concurrent builds across processes, a lock here
 within the process; a hash of every csrc file (headers included) is passed as a define, so any
 source change rebuilds. ``-mavx512f -mavx512vl -mavx512bw -mavx512dq`` (32 vector registers) or
-``-mavx2 -mfma`` (8 lanes) are added only when ``/proc/cpuinfo`` lists them, and the
+``-mavx2 -mfma`` (8 lanes) are added only when ``/proc/cpuinfo`` lists them (or
+``GSFFKIT_CPU_ISA=avx512|avx2|base`` picks a level the CPU supports), and the
 build folder name includes the instruction set, so machines sharing a home folder never load a
 library built for another CPU. If there is no compiler or the build fails, :func:`available`
 returns ``(False, reason)`` and the dispatch falls back to the torch backend with one warning.

@@ -3,22 +3,24 @@
 // Layout: each 16x16 tile is composited Gaussian-major: for every Gaussian of the tile's
 // depth-sorted list, the rows of its pixel rectangle are processed as lane groups whose
 // per-pixel state (T, colour, depth, stop index) lives in tile-local arrays, so the lane loop
-// is branch-free and vectorises. A rectangle inside one 8-pixel half of the tile rows uses
-// 8-lane groups, one straddling both halves one 16-lane group per row (decided once per
-// (Gaussian, tile) entry); the row-independent column terms (dx, a dx^2, the column mask)
-// are computed once per entry too. Each entry's rows are done in two passes: alpha and its
-// tests for all rows first (independent long exp chains the out-of-order core overlaps),
-// then the blend (forward) or gradient (backward) pass. Lane selects are bit operations
-// (sel()), not vector ternaries, which GCC lowers through scalar mask code with AVX-512.
+// is branch-free and vectorises. The forward uses one 16-lane group per tile row for every
+// entry; the backward uses 8-lane groups for a rectangle inside one 8-pixel half of the tile
+// rows and 16-lane groups for one straddling both halves (decided once per (Gaussian, tile)
+// entry). The row-independent column terms (dx, a dx^2, the column mask) are computed once
+// per entry. Each entry's rows are done in two passes: alpha and its tests for all rows
+// first (independent long exp chains the out-of-order core overlaps; in the forward one
+// entry ahead of its blend), then the blend (forward) or gradient (backward) pass. Alpha is
+// computed in base 2 (t = -m log2(e) / 2 from a pre-scaled conic, 2^t by vexp2()). Lane
+// masks are mask registers with AVX-512 and vectors of all-ones lanes elsewhere (Masks<V>).
 // Projection, binning and compositing allocate nothing when the Raster is reused (the Python
 // side keeps a small pool); tile lists are prefetched a few entries ahead.
 //
 // The file must be compiled with -ffp-contract=off: the forward, the feature pass and the
-// backward recompute alpha with the same inline function and their skip decisions must agree
-// bit for bit. Fused multiply-adds appear only where written out (vfma(): the exp polynomial,
-// which is the same inline code in every pass, and the backward's accumulations, which no
-// skip decision reads). 8- and 16-lane groups compute the same lane-wise operations, so the
-// group width never changes a value.
+// backward recompute alpha with the same inline functions and their skip decisions must agree
+// bit for bit. Fused multiply-adds appear only where written out (vfma(): the exponent and
+// its polynomial, which are the same inline code in every pass, and accumulations no skip
+// decision reads). 8- and 16-lane groups compute the same lane-wise operations, so the group
+// width never changes a value.
 #include "render_cpu.h"
 
 #include <algorithm>
@@ -61,10 +63,12 @@ namespace {
 
 // Lane groups of 8 (one AVX2 register) and 16 (one AVX-512 register, a full tile row) pixels;
 // GCC/Clang vector extensions lower them to whatever the target has (two AVX2 or four SSE
-// registers per 16-lane group without AVX-512). An entry whose rectangle lies in one 8-pixel
-// half of the tile rows uses 8-lane groups; one that straddles the halves uses one 16-lane
-// group per row (the same lanes as two 8-lane groups, half the instructions with AVX-512).
-// Always using 16 lanes measured slower (53% more lanes for the small rectangles of SLAM maps).
+// registers per 16-lane group without AVX-512). In the forward, whole 16-lane tile rows
+// measured faster than choosing 8-lane groups for narrow rectangles (3.0 against 3.3 ms
+// single-threaded on the benchmark scene, for 53% more lanes: the width choice is an
+// unpredictable branch per entry); so did they than row pairs of one half in one 16-lane
+// group (3.1 against 3.3 ms: two loops per entry). The backward, with more work per lane,
+// keeps the choice (4.5 against 4.9 ms).
 constexpr int kLanes = 8;
 static_assert(kTile == 2 * kLanes, "a tile row is one 16-lane group or two 8-lane halves");
 // Per-Gaussian loops shorter than this run on the calling thread: they take well under a
@@ -863,12 +867,11 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       nact = tl.w * tl.h;
     }
     // Software-pipelined over the tile list: alpha of entry k + 1 is computed before the
-    // blend of entry k. An entry's alpha rows are long dependency chains (the exponent,
-    // the polynomial, the tests: ~60 cycles) and there are only ~6 of them per entry; in
-    // program order just before the blend that waits on them, their latency was exposed
-    // once per entry. One entry ahead, the out-of-order core runs them under the previous
-    // entry's blend. A lane that fails a test gets alpha 0, so the blend needs no second
-    // array: alpha >= alpha_min > 0 wherever the tests pass.
+    // blend of entry k, so that its long dependency chains (the exponent, the polynomial,
+    // the tests) run under the previous entry's blend instead of in front of the blend
+    // that waits on them (a few per cent: 3.2-3.3 against 3.3-3.4 ms single-threaded on
+    // the benchmark scene). A lane that fails a test gets alpha 0, so the blend needs no
+    // second array: alpha >= alpha_min > 0 wherever the tests pass.
     struct Staged {
       int32_t k, g;
       Rect rc;
@@ -886,11 +889,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       const float* P = proj_ + static_cast<size_t>(st.g) * kProj;
       st.rc = rect_in(bbox_ + 4 * st.g, tl);
       const GaussLanes gl = gauss_lanes(P, s2cut, mcap, amin, amax);
-      // Whole 16-pixel tile rows whatever the rectangle's width: with the 8-lane groups
-      // the backward uses for rectangles inside one half, the forward was slower (3.5 vs
-      // 3.3 ms single-threaded on the benchmark scene, for 35% fewer lanes): the
-      // unpredictable width choice cost more than the lanes it saved. Every lane computes
-      // the same operations at either width, so the passes still agree bit for bit.
+      // Whole 16-pixel tile rows whatever the rectangle's width (see kLanes). Every lane
+      // computes the same operations at either width, so the passes still agree bit for bit.
       eval_rows(gl, col_lanes<vf16>(gl, tl.x0, 0, st.rc.x0, st.rc.x1), st.rc, tl.y0, P[1],
                 [&](int y, const LaneEval<vf16>& e) __attribute__((always_inline)) {
                   vstore(buf + y * kTile, Masks<vf16>::zero_unless(e.ok, e.al));
