@@ -316,7 +316,7 @@ inline vf16 vmax(vf16 a, vf16 b) {
 
 // 2^t for -126 < t <= 1: t = n + f with n = rint(t), |f| <= 1/2, 2^f by a degree-6 minimax
 // polynomial (relative error 2e-9 in exact arithmetic; with float32 Horner steps at most
-// 0.93 ulp on [-1/2, 1/2], fitted with tools outside the repo, Lawson's reweighted least squares)
+// 0.93 ulp on [-1/2, 1/2]; benchmarks/experiments/fit_exp2.py fits and checks them)
 // and the product with 2^n exact. AVX-512 computes f in one instruction (vreduceps) and
 // applies 2^n with vscalefps; both give exactly what the portable version computes, so every
 // build gives the same G for the same t.

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# A/B of render_cpu.cpp versions with the standalone harness (no torch rebuilds, no Python
+# between calls). Usage, from the repository root:
+#   bash benchmarks/experiments/composite_ab/ab.sh ROUNDS THREADS OLD.cpp NEW.cpp [...]
+# e.g. OLD.cpp from `git show <commit>:gsffkit/engine/render/csrc/render_cpu.cpp > old.cpp`.
+# Each round runs every version once (40 forward+backward calls, single-threaded runs pinned
+# to CPU 1); prints, per version, the median over rounds of each run's minimum forward and
+# backward compositing time. T_MIN=0 in the environment makes every entry count (no stops).
+set -euo pipefail
+here="$(cd "$(dirname "$0")" && pwd)"
+root="$(cd "$here/../../.." && pwd)"
+rounds=$1; threads=$2; shift 2
+work="${AB_WORK:-/tmp/gsff_composite_ab}"
+mkdir -p "$work"
+[ -f "$work/scene.bin" ] || "$root/.venv/bin/python" "$here/dump_scene.py" 30000 320 240 "$work/scene.bin"
+flags="-O3 -fopenmp -ffp-contract=off -fno-math-errno -Wno-psabi -mavx512f -mavx512vl -mavx512bw -mavx512dq -mavx2 -mfma"
+bins=()
+for src in "$@"; do
+  b="$work/$(basename "$src" .cpp)"
+  g++ $flags -I"$root/gsffkit/engine/render/csrc" -o "$b" "$here/harness.cpp" "$src"
+  bins+=("$b")
+done
+for _ in $(seq "$rounds"); do
+  for b in "${bins[@]}"; do
+    if [ "$threads" = 1 ]; then out=$(taskset -c 1 "$b" "$work/scene.bin" 1 40 "${T_MIN:-1e-4}")
+    else out=$("$b" "$work/scene.bin" "$threads" 40 "${T_MIN:-1e-4}"); fi
+    echo "$(basename "$b") $(echo "$out" | awk '{print $3, $9}')"
+  done
+done | python3 -c "
+import collections, statistics, sys
+fwd, bwd = collections.defaultdict(list), collections.defaultdict(list)
+for line in sys.stdin:
+    name, f, b = line.split()
+    fwd[name].append(float(f)); bwd[name].append(float(b))
+for name in fwd:
+    print(f'{name:24s} forward composite {statistics.median(fwd[name]):.3f} ms (runs {min(fwd[name]):.3f}-{max(fwd[name]):.3f})  backward {statistics.median(bwd[name]):.3f} ms')
+"
