@@ -318,8 +318,8 @@ inline vf16 vmax(vf16 a, vf16 b) {
 // polynomial (relative error 2e-9 in exact arithmetic; with float32 Horner steps at most
 // 0.93 ulp on [-1/2, 1/2]; benchmarks/experiments/fit_exp2.py fits and checks them)
 // and the product with 2^n exact. AVX-512 computes f in one instruction (vreduceps) and
-// applies 2^n with vscalefps; both give exactly what the portable version computes, so every
-// build gives the same G for the same t.
+// applies 2^n with vscalefps; both give exactly what the portable version computes (so the
+// AVX2 and AVX-512 builds give the same G for the same t; without FMA, vfma rounds twice).
 template <class VF>
 inline VF vexp2_poly(VF f) {
   VF p = vfma(splat<VF>(1.535336196e-04f), f, splat<VF>(1.339887502e-03f));
