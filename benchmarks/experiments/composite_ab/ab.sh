@@ -5,7 +5,8 @@
 # e.g. OLD.cpp from `git show <commit>:gsffkit/engine/render/csrc/render_cpu.cpp > old.cpp`.
 # Each round runs every version once (40 forward+backward calls, single-threaded runs pinned
 # to CPU 1); prints, per version, the median over rounds of each run's minimum forward and
-# backward compositing time. T_MIN=0 in the environment makes every entry count (no stops).
+# backward compositing time. T_MIN=0 in the environment makes every entry count (no stops);
+# FEATURES=16 renders 16 feature channels too (the backward time then includes their pass).
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../../.." && pwd)"
@@ -22,8 +23,8 @@ for src in "$@"; do
 done
 for _ in $(seq "$rounds"); do
   for b in "${bins[@]}"; do
-    if [ "$threads" = 1 ]; then out=$(taskset -c 1 "$b" "$work/scene.bin" 1 40 "${T_MIN:-1e-4}")
-    else out=$("$b" "$work/scene.bin" "$threads" 40 "${T_MIN:-1e-4}"); fi
+    if [ "$threads" = 1 ]; then out=$(taskset -c 1 "$b" "$work/scene.bin" 1 40 "${T_MIN:-1e-4}" "${FEATURES:-0}")
+    else out=$("$b" "$work/scene.bin" "$threads" 40 "${T_MIN:-1e-4}" "${FEATURES:-0}"); fi
     echo "$(basename "$b") $(echo "$out" | awk '{print $3, $9}')"
   done
 done | python3 -c "

@@ -1,9 +1,13 @@
 // Standalone timing of the cpu render kernels (no torch, no Python): loads a scene written
 // by dump_scene.py, runs forward + backward REPS times with the given thread count and
 // prints the min and median of the forward and backward compositing times (the kernels' own
-// timers), the lane count and a checksum of the rgb image (equal checksums: same output).
+// timers; "back" includes the feature backward), the lane count and checksums of the rgb
+// and feature images and of the feature gradients.
 //
-//   harness SCENE THREADS REPS [T_MIN]
+//   harness SCENE THREADS REPS [T_MIN [FEATURES]]
+//
+// With FEATURES > 0, that many random feature channels are rendered too (weights saved) and
+// the feature backward runs; its time and the forward composite's are printed as well.
 //
 // Build one binary per version of render_cpu.cpp (see ab.sh) and alternate them: the
 // compiler flags are those of gsffkit/engine/render/cpu_backend.py on an AVX-512 CPU.
@@ -50,35 +54,43 @@ int main(int argc, char** argv) {
   p.threads = std::atoi(argv[2]);
   const int reps = std::atoi(argv[3]);
   if (argc > 4) p.t_min = static_cast<float>(std::atof(argv[4]));
+  const int64_t nf = argc > 5 ? std::atoi(argv[5]) : 0;
   const size_t px = static_cast<size_t>(p.width) * p.height;
   std::vector<float> rgb(3 * px), depth(px), alpha(px), g_rgb(3 * px), g_depth(px);
   std::vector<uint8_t> visible(n);
   std::vector<int32_t> touched(n), radii(n);
   std::vector<float> g_means(3 * n), g_ls(n), g_op(n), g_col(3 * n), g_w2c(16);
+  std::vector<float> feats(n * nf), feat(px * nf), g_feat(px * nf), g_feats(n * nf);
   std::mt19937 rng(0);
   std::normal_distribution<float> normal;
   for (float& x : g_rgb) x = normal(rng);
   for (float& x : g_depth) x = normal(rng);
+  for (float& x : feats) x = normal(rng);
+  for (float& x : g_feat) x = normal(rng);
   Raster r;
   std::vector<double> fwd, bwd;
   for (int i = 0; i < reps; ++i) {
     std::fill(visible.begin(), visible.end(), 0);
     std::fill(touched.begin(), touched.end(), 0);
-    r.forward(p, n, 0, means.data(), ls.data(), ol.data(), col.data(), nullptr, w2c.data(),
-              nullptr, rgb.data(), depth.data(), alpha.data(), nullptr, visible.data(),
-              touched.data(), radii.data(), false);
+    r.forward(p, n, nf, means.data(), ls.data(), ol.data(), col.data(), nf ? feats.data() : nullptr,
+              w2c.data(), nullptr, rgb.data(), depth.data(), alpha.data(), nf ? feat.data() : nullptr,
+              visible.data(), touched.data(), radii.data(), nf > 0);
     r.backward_geometry(means.data(), ls.data(), g_rgb.data(), g_depth.data(), nullptr,
                         g_means.data(), g_ls.data(), g_op.data(), g_col.data(), g_w2c.data(),
                         nullptr);
+    if (nf) r.backward_features(g_feat.data(), g_feats.data());
     fwd.push_back(r.ms_composite);
-    bwd.push_back(r.ms_back_composite);
+    bwd.push_back(r.ms_back_composite + r.ms_back_features);
   }
   std::sort(fwd.begin(), fwd.end());
   std::sort(bwd.begin(), bwd.end());
   double checksum = 0;
   for (float x : rgb) checksum += x;
-  std::printf("composite min %.3f med %.3f | back min %.3f med %.3f | lanes %lld pairs %lld checksum %.6f\n",
+  for (float x : feat) checksum += x;
+  double gsum = 0;
+  for (float x : g_feats) gsum += x;
+  std::printf("composite min %.3f med %.3f | back min %.3f med %.3f | lanes %lld pairs %lld checksum %.6f gfeat %.6f\n",
               fwd[0], fwd[fwd.size() / 2], bwd[0], bwd[bwd.size() / 2],
-              static_cast<long long>(r.lanes), static_cast<long long>(r.pairs), checksum);
+              static_cast<long long>(r.lanes), static_cast<long long>(r.pairs), checksum, gsum);
   return 0;
 }

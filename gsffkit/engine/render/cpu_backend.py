@@ -229,7 +229,7 @@ class _CpuRender(torch.autograd.Function):
         rgb = torch.empty(h, w, 3, dtype=torch.float32)
         depth = torch.empty(h, w, dtype=torch.float32)
         alpha = torch.empty(h, w, dtype=torch.float32)
-        feat = torch.zeros(h, w, f, dtype=torch.float32) if f else rgb.new_empty(h, w, 0)
+        feat = torch.empty(h, w, f, dtype=torch.float32) if f else rgb.new_empty(h, w, 0)
         # Written for every Gaussian by the kernel (bool is one byte, 0 or 1).
         visible = torch.empty(n, dtype=torch.bool)
         touched = torch.empty(n, dtype=torch.int32)

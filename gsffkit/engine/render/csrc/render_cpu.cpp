@@ -61,6 +61,15 @@ int short_loop_threads(int nth) {
 }
 namespace {
 
+// The calling thread's index in the current parallel region (0 without OpenMP).
+inline int thread_index() {
+#ifdef _OPENMP
+  return omp_get_thread_num();
+#else
+  return 0;
+#endif
+}
+
 // Lane groups of 8 (one AVX2 register) and 16 (one AVX-512 register, a full tile row) pixels;
 // GCC/Clang vector extensions lower them to whatever the target has (two AVX2 or four SSE
 // registers per 16-lane group without AVX-512). In the forward, whole 16-lane tile rows
@@ -78,7 +87,6 @@ constexpr int64_t kParallelMin = 1 << 17;
 constexpr int64_t kParallelMinProject = 1 << 13;
 
 constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the compositing loops
-constexpr int64_t kFeatTileOrder = 64;  // feature backward in tile order from this many channels
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
 // Forward, feature pass and backward evaluate alpha with eval_rows(), so their skip
@@ -657,7 +665,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   }
   const float* w2c = w_eff;
   n = n_;
-  f = features ? f_ : 0;
+  f = feat ? f_ : 0;  // feat, not features: with no Gaussians features may be null, feat still needs writing
   saved_w = save_w && f > 0;
   const int W = p.width, H = p.height;
   ntx = (W + kTile - 1) / kTile;
@@ -799,18 +807,20 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   tile_g.resize(E);
   tile_e.resize(E);
   e_tile.resize(E);
-  // Per-entry weight offsets for the feature backward.
+  // Offsets of the saved blend weights for the feature backward, in tile-list order (the
+  // order both passes walk them: in entry order the writes were scattered over a buffer of
+  // megabytes, a cache miss per entry). Not zero filled: an entry's weights are written
+  // where it is blended somewhere (e_count > 0) and only those are read.
   e_woff.assign(saved_w ? E + 1 : 0, 0);
   if (saved_w) {
     for (int64_t k = 0; k < E; ++k) {
       const Tile tl = tile_of(e_tile[tile_e[k]], ntx, W, H);
       const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
-      e_woff[tile_e[k] + 1] = static_cast<int64_t>(rc.x1 - rc.x0 + 1) * (rc.y1 - rc.y0 + 1);
+      e_woff[k + 1] = e_woff[k] + static_cast<int64_t>(rc.x1 - rc.x0 + 1) * (rc.y1 - rc.y0 + 1);
     }
-    for (int64_t e = 0; e < E; ++e) e_woff[e + 1] += e_woff[e];
   }
   pairs = area_sum;
-  if (saved_w) wbuf.assign(static_cast<size_t>(e_woff[E]), 0.f);
+  if (saved_w) wbuf.resize(static_cast<size_t>(e_woff[E]));
   else wbuf.clear();
 
   // ---- compositing -----------------------------------------------------------------------
@@ -829,6 +839,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   const float amin = p.alpha_min, amax = p.alpha_max, tmin = p.t_min;
   const float bg0 = p.bg[0], bg1 = p.bg[1], bg2 = p.bg[2];
   int64_t lane_sum = 0;
+  feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
   for (int t = 0; t < ntiles; ++t) {
     // The members' data pointers as locals: reached through `this`, they were reloaded
@@ -955,10 +966,16 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       e_vis_[tile_e_[st.k]] = vis > 0 ? 1 : 0;
       return cnt;
     };
+    // Features are blended into a tile-local [16 x 16, f] buffer and written out once per
+    // tile: rows of the feature image are W f floats apart, which for 16 channels at 320
+    // pixels is a multiple of 4 KB, so a tile's 16 rows fell into the same L1 sets and every
+    // read-modify-write missed (the 16-channel blend took ~5x its arithmetic).
+    float* const ftile = f > 0 ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
+    if (f > 0) std::fill(ftile, ftile + static_cast<size_t>(kTile) * kTile * f, 0.f);
     auto feature_blend = [&](const Staged& st) {
       const Rect& rc = st.rc;
       const float* fg = features + static_cast<size_t>(st.g) * f;
-      float* wdst = saved_w ? wbuf.data() + e_woff[tile_e_[st.k]] : nullptr;
+      float* wdst = saved_w ? wbuf.data() + e_woff[st.k] : nullptr;
       const int rw = rc.x1 - rc.x0 + 1;
       for (int y = rc.y0; y <= rc.y1; ++y)
         for (int x = rc.x0; x <= rc.x1; ++x) {
@@ -966,7 +983,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
           // leaves the pixel as it is); 16 channels as one vector.
           const float w = wl[y * kTile + x];
           if (wdst) wdst[(y - rc.y0) * rw + (x - rc.x0)] = w;
-          float* out = feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f;
+          float* out = ftile + static_cast<size_t>(y * kTile + x) * f;
           if (f == kTile) {
             vstore(out, vload<vf16>(out) + w * vload<vf16>(fg));
           } else {
@@ -994,6 +1011,9 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     };
     if (f > 0) entries(std::true_type{});
     else entries(std::false_type{});
+    for (int y = 0; f > 0 && y < tl.h; ++y)
+      std::memcpy(feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f,
+                  ftile + static_cast<size_t>(y) * kTile * f, sizeof(float) * tl.w * f);
     for (int y = 0; y < tl.h; ++y) {
       const int j = y * kTile;
       const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0;
@@ -1290,54 +1310,71 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
 void Raster::backward_features(const float* g_feat, float* g_features) {
   double t0 = now_ms();
   const int W = p.width, H = p.height;
+  const int ntiles = ntx * nty;
   const int nth = std::max(1, p.threads);
-  // With wide features, Gaussians go in the order of their first tile (a counting sort):
-  // consecutive Gaussians then read the same tiles' g_feat rows, which stay in cache (132
-  // channels at 320x240: 21-26 -> 14 ms). With narrow ones the scattered per-Gaussian reads
-  // that order causes cost more than it saves (20 channels: 8.7 -> 10.3 ms), so index order.
-  // Each Gaussian's sum keeps its order either way, so the result is the same bit for bit.
-  const bool by_tile = f >= kFeatTileOrder;
-  if (by_tile) {
-    const int ntiles = ntx * nty;
-    cursor.assign(ntiles + 1, 0);
-    for (int64_t i = 0; i < n; ++i)
-      if (g_eoff[i + 1] > g_eoff[i]) ++cursor[e_tile[g_eoff[i]] + 1];
-    for (int t = 0; t < ntiles; ++t) cursor[t + 1] += cursor[t];
-    order.resize(n);
-    for (int64_t i = 0, tail = cursor[ntiles]; i < n; ++i)
-      order[g_eoff[i + 1] > g_eoff[i] ? cursor[e_tile[g_eoff[i]]]++ : tail++] = static_cast<int32_t>(i);
+  const int64_t E = g_eoff.empty() ? 0 : g_eoff[n];
+  if (!saved_w) {
+    std::fill(g_features, g_features + static_cast<size_t>(n) * f, 0.f);
+    ms_back_features = now_ms() - t0;
+    return;
   }
-#pragma omp parallel for schedule(dynamic, 64) num_threads(nth) if (n * std::max<int64_t>(f, 1) >= 16 * kParallelMin)
-  for (int64_t j = 0; j < n; ++j) {
-    const int64_t i = by_tile ? order[j] : j;
+  // Tile by tile: the tile's g_feat block is copied once into a contiguous buffer (its rows
+  // are W f floats apart in the image, see the forward's feature blend), and each entry's
+  // sum of w g over its rectangle goes to a per-entry slot; then each Gaussian adds its
+  // entries' slots in entry order. (Gaussian by Gaussian, reading g_feat where its
+  // rectangles fall, 16 channels took ~7 ms at 320x240 / 30k; the by-tile order of that
+  // loop helped only from 64 channels.) Slots are written for entries blended somewhere
+  // (e_count > 0) and only those are read.
+  eg_feat.resize(static_cast<size_t>(E) * f);
+  const int nth_short = short_loop_threads(nth);
+  feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short)
+  for (int t = 0; t < ntiles; ++t) {
+    const int32_t s = tile_off[t], e_end = tile_off[t + 1];
+    if (e_end == s) continue;
+    const Tile tl = tile_of(t, ntx, W, H);
+    float* const gt = feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f;
+    for (int y = 0; y < tl.h; ++y)
+      std::memcpy(gt + static_cast<size_t>(y) * kTile * f,
+                  g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f, sizeof(float) * tl.w * f);
+    for (int32_t k = s; k < e_end; ++k) {
+      const int32_t e = tile_e[k];
+      if (e_count[e] == 0) continue;
+      const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
+      const float* wsrc = wbuf.data() + e_woff[k];
+      float* dst = eg_feat.data() + static_cast<size_t>(e) * f;
+      // Not skipped when w == 0 (the branch mispredicted on ~1 pixel in 5): adding 0 * g
+      // leaves the sum as it is. 16 channels (the cpu preset's feature size) in a register.
+      if (f == kTile) {
+        // Two accumulators, one per row parity: the FMA's latency, not its throughput, bound
+        // a single chain.
+        vf16 acc[2] = {splat<vf16>(0.f), splat<vf16>(0.f)};
+        for (int y = rc.y0; y <= rc.y1; ++y)
+          for (int x = rc.x0; x <= rc.x1; ++x)
+            acc[y & 1] = vfma(splat<vf16>(*wsrc++), vload<vf16>(gt + (y * kTile + x) * kTile), acc[y & 1]);
+        vstore(dst, acc[0] + acc[1]);
+      } else {
+        for (int64_t c = 0; c < f; ++c) dst[c] = 0.f;
+        for (int y = rc.y0; y <= rc.y1; ++y)
+          for (int x = rc.x0; x <= rc.x1; ++x) {
+            const float w = *wsrc++;
+            const float* gsrc = gt + static_cast<size_t>(y * kTile + x) * f;
+#pragma omp simd
+            for (int64_t c = 0; c < f; ++c) dst[c] += w * gsrc[c];
+          }
+      }
+    }
+  }
+#pragma omp parallel for schedule(static) num_threads(nth_short) if (n >= kParallelMinProject && nth_short > 1)
+  for (int64_t i = 0; i < n; ++i) {
     float* out = g_features + static_cast<size_t>(i) * f;
     for (int64_t c = 0; c < f; ++c) out[c] = 0.f;
-    if (!saved_w) continue;
-    // 16 channels (the cpu preset's feature size): the sum stays in one register instead of
-    // a store-to-load chain through out[] per pixel; same operations, same order.
-    vf16 acc16 = splat<vf16>(0.f);
-    const int32_t* bb = bbox.data() + 4 * i;
     for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
       if (e_count[e] == 0) continue;
-      const Tile tl = tile_of(e_tile[e], ntx, W, H);
-      const Rect rc = rect_in(bb, tl);
-      const float* wsrc = wbuf.data() + e_woff[e];
-      const int rw = rc.x1 - rc.x0 + 1;
-      for (int y = rc.y0; y <= rc.y1; ++y)
-        for (int x = rc.x0; x <= rc.x1; ++x) {
-          // Not skipped when w == 0 (the branch mispredicted on ~1 pixel in 5): adding
-          // 0 * g leaves the sum as it is.
-          const float w = wsrc[(y - rc.y0) * rw + (x - rc.x0)];
-          const float* gsrc = g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f;
-          if (f == kTile) {
-            acc16 = acc16 + w * vload<vf16>(gsrc);
-          } else {
+      const float* src = eg_feat.data() + static_cast<size_t>(e) * f;
 #pragma omp simd
-            for (int64_t c = 0; c < f; ++c) out[c] += w * gsrc[c];
-          }
-        }
+      for (int64_t c = 0; c < f; ++c) out[c] += src[c];
     }
-    if (f == kTile) vstore(out, acc16);
   }
   ms_back_features = now_ms() - t0;
 }

@@ -38,7 +38,7 @@ struct Raster {
   std::vector<int32_t> tile_e;      // [E] entry id (entries numbered per Gaussian)
   std::vector<int32_t> g_eoff;      // [n + 1] entries of Gaussian g: [g_eoff[g], g_eoff[g+1])
   std::vector<int32_t> e_tile;      // [E] tile of an entry
-  std::vector<int64_t> e_woff;      // [E + 1] offsets into wbuf (feature backward only)
+  std::vector<int64_t> e_woff;      // [E + 1] offsets into wbuf by tile-list index (feature backward only)
   std::vector<float> wbuf;          // blend weight per (entry, pixel of its rect)
   std::vector<int32_t> e_count;     // [E] pixels where the entry's Gaussian was blended
   std::vector<uint8_t> e_vis;       // [E] blended there with T > 0.5 somewhere
@@ -50,6 +50,8 @@ struct Raster {
   std::vector<int32_t> ntiles_g, order, sort_tmp, cursor;
   std::vector<uint32_t> sort_k, sort_ktmp;
   std::vector<float> zkey, eg;
+  std::vector<float> eg_feat;       // [E, f] feature-gradient sums per entry (backward_features)
+  std::vector<float> feat_scratch;  // [threads, 16 x 16, f] per-thread tile buffers of the feature passes
   // Pose: W0 (the camera's world_to_cam), the optional delta's E = se3_exp(delta) and its
   // Jacobian, and the effective W = E W0 the kernels use.
   bool has_pose = false;
@@ -67,7 +69,7 @@ struct Raster {
   // Forward. Inputs: means [n,3], log_scales [n], opacity_logits [n], colors [n,3],
   // features [n,f] or nullptr, w2c0 [4,4] row major, pose_delta [6] (double, rho theta) or
   // nullptr: the pose used is se3_exp(pose_delta) @ w2c0. Outputs: rgb [H,W,3], depth [H,W],
-  // alpha [H,W], feat [H,W,f] (zeroed by the caller) or nullptr, visible [n] uint8 (zeroed),
+  // alpha [H,W], feat [H,W,f] (every pixel written) or nullptr, visible [n] uint8 (zeroed),
   // touched [n] int32 (zeroed), radii [n] int32.
   void forward(const Params& params, int64_t n_, int64_t f_, const float* means,
                const float* log_scales, const float* opacity_logits, const float* colors,
