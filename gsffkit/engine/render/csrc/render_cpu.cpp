@@ -974,24 +974,34 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     float* const ftile = f > 0 ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
     if (f > 0) std::fill(ftile, ftile + static_cast<size_t>(kTile) * kTile * f, 0.f);
     auto feature_blend = [&](const Staged& st) {
-      const Rect& rc = st.rc;
-      const float* fg = features + static_cast<size_t>(st.g) * f;
-      float* wdst = saved_w ? wbuf.data() + e_woff[st.k] : nullptr;
+      // Locals, not the member f and the captured buffer pointer: those were reloaded
+      // (through `this`) for every pixel, after every store that might alias them.
+      const int64_t nf = f;
+      float* const ft = ftile;
+      const Rect rc = st.rc;
+      const float* fg = features + static_cast<size_t>(st.g) * nf;
+      float* const wdst = saved_w ? wbuf.data() + e_woff[st.k] : nullptr;
       const int rw = rc.x1 - rc.x0 + 1;
-      for (int y = rc.y0; y <= rc.y1; ++y)
-        for (int x = rc.x0; x <= rc.x1; ++x) {
-          // No skip at w == 0 (a mispredicted branch on ~1 pixel in 5; adding 0 * f
-          // leaves the pixel as it is); 16 channels as one vector.
-          const float w = wl[y * kTile + x];
-          if (wdst) wdst[(y - rc.y0) * rw + (x - rc.x0)] = w;
-          float* out = ftile + static_cast<size_t>(y * kTile + x) * f;
-          if (f == kTile) {
-            vstore(out, vload<vf16>(out) + w * vload<vf16>(fg));
-          } else {
+      // No skip at w == 0 (a mispredicted branch on ~1 pixel in 5; adding 0 * f leaves the
+      // pixel as it is).
+      for (int y = rc.y0; y <= rc.y1; ++y) {
+        if (wdst)
+          for (int x = rc.x0; x <= rc.x1; ++x) wdst[(y - rc.y0) * rw + (x - rc.x0)] = wl[y * kTile + x];
+        if (nf == kTile) {  // 16 channels as one vector
+          const vf16 g16 = vload<vf16>(fg);
+          for (int x = rc.x0; x <= rc.x1; ++x) {
+            float* out = ft + (y * kTile + x) * kTile;
+            vstore(out, vload<vf16>(out) + wl[y * kTile + x] * g16);
+          }
+        } else {
+          for (int x = rc.x0; x <= rc.x1; ++x) {
+            const float w = wl[y * kTile + x];
+            float* out = ft + static_cast<size_t>(y * kTile + x) * nf;
 #pragma omp simd
-            for (int64_t c = 0; c < f; ++c) out[c] += w * fg[c];
+            for (int64_t c = 0; c < nf; ++c) out[c] += w * fg[c];
           }
         }
+      }
     };
     auto entries = [&](auto keep_w) __attribute__((always_inline)) {
       if (s == e_end) return;
