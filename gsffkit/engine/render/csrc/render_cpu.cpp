@@ -1336,54 +1336,65 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
   // rectangles fall, the 16-channel backward with the geometry one took 9.7 ms at 2
   // threads on 320x240 / 30k; tile by tile 5.4 ms.) Slots are written for entries blended
   // somewhere (e_count > 0) and only those are read.
-  eg_feat.resize(static_cast<size_t>(E) * f);
+  // In slices of 16 channels, so the per-entry sums take E x 16 floats whatever f is (all
+  // channels at once were 87 MB at 100k Gaussians / 128 channels); 16 channels, the cpu
+  // preset's size, are one slice and one register.
+  const int64_t fs = std::min<int64_t>(f, kTile);
+  eg_feat.resize(static_cast<size_t>(E) * fs);
   const int nth_short = short_loop_threads(nth);
-  feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
+  feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * fs);
+  for (int64_t c0 = 0; c0 < f; c0 += fs) {
+    const int64_t fc = std::min(fs, f - c0);  // channels c0 .. c0 + fc - 1
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short)
-  for (int t = 0; t < ntiles; ++t) {
-    const int32_t s = tile_off[t], e_end = tile_off[t + 1];
-    if (e_end == s) continue;
-    const Tile tl = tile_of(t, ntx, W, H);
-    float* const gt = feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f;
-    for (int y = 0; y < tl.h; ++y)
-      std::memcpy(gt + static_cast<size_t>(y) * kTile * f,
-                  g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f, sizeof(float) * tl.w * f);
-    for (int32_t k = s; k < e_end; ++k) {
-      const int32_t e = tile_e[k];
-      if (e_count[e] == 0) continue;
-      const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
-      const float* wsrc = wbuf.data() + e_woff[k];
-      float* dst = eg_feat.data() + static_cast<size_t>(e) * f;
-      // Not skipped when w == 0 (the branch mispredicted on ~1 pixel in 5): adding 0 * g
-      // leaves the sum as it is. 16 channels (the cpu preset's feature size) in a register.
-      if (f == kTile) {
-        // Two independent FMA chains (rows of even and odd y) instead of one.
-        vf16 acc[2] = {splat<vf16>(0.f), splat<vf16>(0.f)};
-        for (int y = rc.y0; y <= rc.y1; ++y)
-          for (int x = rc.x0; x <= rc.x1; ++x)
-            acc[y & 1] = vfma(splat<vf16>(*wsrc++), vload<vf16>(gt + (y * kTile + x) * kTile), acc[y & 1]);
-        vstore(dst, acc[0] + acc[1]);
-      } else {
-        for (int64_t c = 0; c < f; ++c) dst[c] = 0.f;
-        for (int y = rc.y0; y <= rc.y1; ++y)
-          for (int x = rc.x0; x <= rc.x1; ++x) {
-            const float w = *wsrc++;
-            const float* gsrc = gt + static_cast<size_t>(y * kTile + x) * f;
+    for (int t = 0; t < ntiles; ++t) {
+      const int32_t s = tile_off[t], e_end = tile_off[t + 1];
+      if (e_end == s) continue;
+      const Tile tl = tile_of(t, ntx, W, H);
+      float* const gt = feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * fs;
+      for (int y = 0; y < tl.h; ++y) {
+        const float* src = g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f + c0;
+        float* dst = gt + static_cast<size_t>(y) * kTile * fc;
+        if (fc == f) std::memcpy(dst, src, sizeof(float) * tl.w * f);  // one slice: whole rows
+        else
+          for (int x = 0; x < tl.w; ++x) std::memcpy(dst + x * fc, src + x * f, sizeof(float) * fc);
+      }
+      for (int32_t k = s; k < e_end; ++k) {
+        const int32_t e = tile_e[k];
+        if (e_count[e] == 0) continue;
+        const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
+        const float* wsrc = wbuf.data() + e_woff[k];
+        float* dst = eg_feat.data() + static_cast<size_t>(e) * fs;
+        // Not skipped when w == 0 (the branch mispredicted on ~1 pixel in 5): adding 0 * g
+        // leaves the sum as it is.
+        if (fc == kTile) {
+          // Two independent FMA chains (rows of even and odd y) instead of one.
+          vf16 acc[2] = {splat<vf16>(0.f), splat<vf16>(0.f)};
+          for (int y = rc.y0; y <= rc.y1; ++y)
+            for (int x = rc.x0; x <= rc.x1; ++x)
+              acc[y & 1] = vfma(splat<vf16>(*wsrc++), vload<vf16>(gt + (y * kTile + x) * kTile), acc[y & 1]);
+          vstore(dst, acc[0] + acc[1]);
+        } else {
+          for (int64_t c = 0; c < fc; ++c) dst[c] = 0.f;
+          for (int y = rc.y0; y <= rc.y1; ++y)
+            for (int x = rc.x0; x <= rc.x1; ++x) {
+              const float w = *wsrc++;
+              const float* gsrc = gt + static_cast<size_t>(y * kTile + x) * fc;
 #pragma omp simd
-            for (int64_t c = 0; c < f; ++c) dst[c] += w * gsrc[c];
-          }
+              for (int64_t c = 0; c < fc; ++c) dst[c] += w * gsrc[c];
+            }
+        }
       }
     }
-  }
 #pragma omp parallel for schedule(static) num_threads(nth_short) if (n >= kParallelMinProject && nth_short > 1)
-  for (int64_t i = 0; i < n; ++i) {
-    float* out = g_features + static_cast<size_t>(i) * f;
-    for (int64_t c = 0; c < f; ++c) out[c] = 0.f;
-    for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
-      if (e_count[e] == 0) continue;
-      const float* src = eg_feat.data() + static_cast<size_t>(e) * f;
+    for (int64_t i = 0; i < n; ++i) {
+      float* out = g_features + static_cast<size_t>(i) * f + c0;
+      for (int64_t c = 0; c < fc; ++c) out[c] = 0.f;
+      for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
+        if (e_count[e] == 0) continue;
+        const float* src = eg_feat.data() + static_cast<size_t>(e) * fs;
 #pragma omp simd
-      for (int64_t c = 0; c < f; ++c) out[c] += src[c];
+        for (int64_t c = 0; c < fc; ++c) out[c] += src[c];
+      }
     }
   }
   ms_back_features = now_ms() - t0;
