@@ -59,7 +59,7 @@ struct Raster {
   double pose_E[16] = {0};
   double pose_J[6][16] = {{0}};
   int64_t pairs = 0;                // candidate (Gaussian, pixel) pairs: rect areas
-  int64_t lanes = 0;                // lanes evaluated by the SIMD loop (8 per row-half)
+  int64_t lanes = 0;                // lanes the forward composite evaluates (16 per entry row)
   bool saved_w = false;
   // Wall times of the last calls in milliseconds: projection, binning, compositing (forward),
   // compositing backward, projection backward (incl. reduction), feature backward.
