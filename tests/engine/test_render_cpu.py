@@ -34,6 +34,7 @@ SCENES = [
     (1, 50, 40, 30, 128),
     (2, 300, 64, 48, 16),
     (3, 2000, 97, 61, 0),
+    (4, 400, 48, 40, 20),  # features not a multiple of 16: the backward's last channel slice
 ]
 
 pytestmark = pytest.mark.skipif(not cpu_backend.available(torch.device("cpu"))[0],
