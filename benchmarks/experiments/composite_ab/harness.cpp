@@ -2,7 +2,7 @@
 // by dump_scene.py, runs forward + backward REPS times with the given thread count and
 // prints the min and median of the forward and backward compositing times (the kernels' own
 // timers; "back" includes the feature backward), the lane count and checksums of the rgb
-// and feature images and of the feature gradients.
+// and feature images and of the feature gradients, and the binning phase's minimum.
 //
 //   harness SCENE THREADS REPS [T_MIN [FEATURES]]
 //
@@ -68,7 +68,7 @@ int main(int argc, char** argv) {
   for (float& x : feats) x = normal(rng);
   for (float& x : g_feat) x = normal(rng);
   Raster r;
-  std::vector<double> fwd, bwd;
+  std::vector<double> fwd, bwd, bin;
   for (int i = 0; i < reps; ++i) {
     std::fill(visible.begin(), visible.end(), 0);
     std::fill(touched.begin(), touched.end(), 0);
@@ -80,17 +80,19 @@ int main(int argc, char** argv) {
                         nullptr);
     if (nf) r.backward_features(g_feat.data(), g_feats.data());
     fwd.push_back(r.ms_composite);
+    bin.push_back(r.ms_bin);
     bwd.push_back(r.ms_back_composite + r.ms_back_features);
   }
   std::sort(fwd.begin(), fwd.end());
   std::sort(bwd.begin(), bwd.end());
+  std::sort(bin.begin(), bin.end());
   double checksum = 0;
   for (float x : rgb) checksum += x;
   for (float x : feat) checksum += x;
   double gsum = 0;
   for (float x : g_feats) gsum += x;
-  std::printf("composite min %.3f med %.3f | back min %.3f med %.3f | lanes %lld pairs %lld checksum %.6f gfeat %.6f\n",
+  std::printf("composite min %.3f med %.3f | back min %.3f med %.3f | lanes %lld pairs %lld checksum %.6f gfeat %.6f | bin min %.3f\n",
               fwd[0], fwd[fwd.size() / 2], bwd[0], bwd[bwd.size() / 2],
-              static_cast<long long>(r.lanes), static_cast<long long>(r.pairs), checksum, gsum);
+              static_cast<long long>(r.lanes), static_cast<long long>(r.pairs), checksum, gsum, bin[0]);
   return 0;
 }
