@@ -1128,7 +1128,7 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
       const int32_t g = tile_g[k];
       const float* P = proj.data() + static_cast<size_t>(g) * kProj;
       const float v = P[1], ca = P[2], cb = P[3], cc = P[4];
-      const float z = P[5], op = P[6], cr = P[7], cg = P[8], cbl = P[9];
+      const float z = P[5], cr = P[7], cg = P[8], cbl = P[9];
       const Rect rc = rect_in(bbox.data() + 4 * g, tl);
       const GaussLanes gl = gauss_lanes(P, s2cut, mcap, amin, amax);
       float* dst = eg.data() + static_cast<size_t>(tile_e[k]) * kEntryGrad;
