@@ -222,14 +222,15 @@ def test_empty_and_fully_culled_scenes():
         assert means.grad.shape == (n, 3) and not means.grad.any()
 
 
-def test_thread_count_does_not_change_result():
-    scene = make_scene(3, n=2000, width=97, height=61, n_features=4, dtype=torch.float32)
+@pytest.mark.parametrize("n_feat", [4, 16])  # 16: the one-register feature paths
+def test_thread_count_does_not_change_result(n_feat):
+    scene = make_scene(3, n=2000, width=97, height=61, n_features=n_feat, dtype=torch.float32)
     before = torch.get_num_threads()
     outs = []
     try:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            outs.append(_render_with_grads(scene, CPU, 4, dtype=torch.float32))
+            outs.append(_render_with_grads(scene, CPU, n_feat, dtype=torch.float32))
     finally:
         torch.set_num_threads(before)
     (o1, g1), (o2, g2) = outs
