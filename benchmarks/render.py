@@ -338,10 +338,13 @@ def _header(peak_mm, peak_nom, nom_desc) -> str:
 def _row_cells(cpu, ref, peak_mm):
     comp_ms = cpu.get("composite_ms")
     pairs_s = cpu["pairs"] / (comp_ms or cpu["fwd_ms"]) * 1e3
-    gflops = cpu["lanes"] * FLOPS_PER_PAIR / (comp_ms * 1e-3) / 1e9 if comp_ms else math.nan
+    def gflops_of(count):
+        return count * FLOPS_PER_PAIR / (comp_ms * 1e-3) / 1e9 if comp_ms else math.nan
+
+    gflops = gflops_of(cpu["lanes"])
     # The same rate counting only the candidate pairs (inside the 3-sigma rectangles): the
     # lanes outside them are evaluated too (whole 16-pixel tile rows), but do no useful work.
-    gflops_pairs = cpu["pairs"] * FLOPS_PER_PAIR / (comp_ms * 1e-3) / 1e9 if comp_ms else math.nan
+    gflops_pairs = gflops_of(cpu["pairs"])
     cells = [cpu["res"], f"{cpu['n'] // 1000}k", str(cpu["channels"]),
              f"{cpu['fwd_ms']:.1f}", f"{cpu['fwdbwd_ms']:.1f}", f"{cpu['fwdbwd_cpu_ms']:.1f}",
              f"{cpu['peak_mb']:.0f}",

@@ -225,7 +225,7 @@ inline vf16 vfma(vf16 a, vf16 b, vf16 c) {
 // Lane masks for the blend loops. Portable: a vector of all-ones / all-zeros lanes (VI<V>),
 // combined with bit operations. With AVX-512 (VL for the 8-lane groups) the same operations
 // on mask registers, which saves the mask-to-vector moves and the blends GCC emits for the
-// portable form (the forward blend pass: 41 -> 29 instructions per 16-lane row). Both give
+// portable form (the forward blend pass: 43 -> 35-40 instructions per 16-lane row). Both give
 // the same lanes and values.
 template <class V>
 struct Masks {
@@ -237,11 +237,9 @@ struct Masks {
   static M and_le(M m, V a, float b) { return m & (a <= b); }
   static M in_range(VI<V> x, int lo, int hi) { return (x >= lo) & (x <= hi); }
   static M and_lt_i(M m, VI<V> a, VI<V> b) { return m & (a < b); }
-  static M and_sign_clear(M m, V a) { return m & ((VI<V>)a >= 0); }
   static M and_not(M m, M n) { return m & ~n; }
   static V zero_unless(M m, V a) { return sel<V>(m, a, splat<V>(0.f)); }
   static V pick(M m, V a, V b) { return sel<V>(m, a, b); }  // m ? a : b
-  static V flip_sign(M m, V a) { return (V)((VI<V>)a ^ (m & splati<VI<V>>(std::numeric_limits<int32_t>::min()))); }
   static bool any(M m) { return any_lane(m); }
   static int count(M m) { return -hsum(m); }
   static VI<V> inc(M m, VI<V> c) { return c - m; }  // +1 where m
@@ -260,17 +258,9 @@ struct Masks<vf16> {
   static M in_range(vi16 x, int lo, int hi) {
     return _mm512_mask_cmple_epi32_mask(_mm512_cmpge_epi32_mask((__m512i)x, _mm512_set1_epi32(lo)), (__m512i)x, _mm512_set1_epi32(hi));
   }
-  static M and_sign_clear(M m, vf16 a) {
-    return _mm512_mask_cmpge_epi32_mask(m, _mm512_castps_si512(a), _mm512_setzero_si512());
-  }
   static M and_not(M m, M n) { return _kandn_mask16(n, m); }
   static vf16 zero_unless(M m, vf16 a) { return _mm512_maskz_mov_ps(m, a); }
   static vf16 pick(M m, vf16 a, vf16 b) { return _mm512_mask_mov_ps(b, m, a); }
-  static vf16 flip_sign(M m, vf16 a) {
-    const __m512i s = _mm512_set1_epi32(std::numeric_limits<int32_t>::min());
-    const __m512i ai = _mm512_castps_si512(a);
-    return _mm512_castsi512_ps(_mm512_mask_xor_epi32(ai, m, ai, s));
-  }
   static bool any(M m) { return m != 0; }
   static int count(M m) { return __builtin_popcount(m); }
   static vi16 inc(M m, vi16 c) { return (vi16)_mm512_mask_sub_epi32((__m512i)c, m, (__m512i)c, _mm512_set1_epi32(-1)); }
@@ -288,17 +278,9 @@ struct Masks<vf> {
   static M in_range(vi x, int lo, int hi) {
     return _mm256_mask_cmple_epi32_mask(_mm256_cmpge_epi32_mask((__m256i)x, _mm256_set1_epi32(lo)), (__m256i)x, _mm256_set1_epi32(hi));
   }
-  static M and_sign_clear(M m, vf a) {
-    return _mm256_mask_cmpge_epi32_mask(m, _mm256_castps_si256(a), _mm256_setzero_si256());
-  }
   static M and_not(M m, M n) { return static_cast<M>(m & ~n); }
   static vf zero_unless(M m, vf a) { return _mm256_maskz_mov_ps(m, a); }
   static vf pick(M m, vf a, vf b) { return _mm256_mask_mov_ps(b, m, a); }
-  static vf flip_sign(M m, vf a) {
-    const __m256i s = _mm256_set1_epi32(std::numeric_limits<int32_t>::min());
-    const __m256i ai = _mm256_castps_si256(a);
-    return _mm256_castsi256_ps(_mm256_mask_xor_epi32(ai, m, ai, s));
-  }
   static bool any(M m) { return m != 0; }
   static int count(M m) { return __builtin_popcount(m); }
   static vi inc(M m, vi c) { return (vi)_mm256_mask_sub_epi32((__m256i)c, m, (__m256i)c, _mm256_set1_epi32(-1)); }
@@ -842,15 +824,6 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
   for (int t = 0; t < ntiles; ++t) {
-    // The members' data pointers as locals: reached through `this`, they were reloaded
-    // after every store that might alias them, on the per-entry dependency chain.
-    const float* const proj_ = proj.data();
-    const int32_t* const bbox_ = bbox.data();
-    const int32_t* const tile_g_ = tile_g.data();
-    const int32_t* const tile_e_ = tile_e.data();
-    const int32_t* const tile_off_ = tile_off.data();
-    int32_t* const e_count_ = e_count.data();
-    uint8_t* const e_vis_ = e_vis.data();
     const Tile tl = tile_of(t, ntx, W, H);
     alignas(64) float T[kTile * kTile], Cr[kTile * kTile], Cg[kTile * kTile],
         Cb[kTile * kTile], Cd[kTile * kTile], wl[kTile * kTile];
@@ -864,7 +837,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     // passed the alpha tests.
     alignas(64) float Tst[kTile * kTile];
     alignas(64) int32_t stk[kTile * kTile];
-    const int32_t s = tile_off_[t], e_end = tile_off_[t + 1];
+    const int32_t s = tile_off[t], e_end = tile_off[t + 1];
     int nact = 0;
     int32_t kmax = s - 1;  // last entry blended at some pixel of the tile
     {
@@ -892,13 +865,13 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       // The Gaussians of a tile list are scattered over proj and bbox: fetch a few entries
       // ahead (each entry's rows take long enough to hide the miss).
       if (k + kPrefetch < e_end) {
-        const int32_t gp = tile_g_[k + kPrefetch];
-        __builtin_prefetch(proj_ + static_cast<size_t>(gp) * kProj);
-        __builtin_prefetch(bbox_ + 4 * static_cast<size_t>(gp));
+        const int32_t gp = tile_g[k + kPrefetch];
+        __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
+        __builtin_prefetch(bbox.data() + 4 * static_cast<size_t>(gp));
       }
-      Staged st{k, tile_g_[k], {}};
-      const float* P = proj_ + static_cast<size_t>(st.g) * kProj;
-      st.rc = rect_in(bbox_ + 4 * st.g, tl);
+      Staged st{k, tile_g[k], {}};
+      const float* P = proj.data() + static_cast<size_t>(st.g) * kProj;
+      st.rc = rect_in(bbox.data() + 4 * st.g, tl);
       const GaussLanes gl = gauss_lanes(P, s2cut, mcap, amin, amax);
       // Whole 16-pixel tile rows whatever the rectangle's width (see kLanes). Every lane
       // computes the same operations at either width, so the passes still agree bit for bit.
@@ -910,7 +883,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     };
     // The blend of a staged entry, front to back; returns its blended-pixel count.
     auto stage_blend = [&](const Staged& st, const float* buf, auto keep_w) __attribute__((always_inline)) {
-      const float* P = proj_ + static_cast<size_t>(st.g) * kProj;
+      const float* P = proj.data() + static_cast<size_t>(st.g) * kProj;
       const float z = P[5], cr = P[7], cg = P[8], cbl = P[9];
       const Rect& rc = st.rc;
       int cnt = 0, vis = 0, stops = 0;
@@ -962,8 +935,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
       nact -= stops;
       if (cnt > 0) kmax = st.k;
-      e_count_[tile_e_[st.k]] = cnt;
-      e_vis_[tile_e_[st.k]] = vis > 0 ? 1 : 0;
+      e_count[tile_e[st.k]] = cnt;
+      e_vis[tile_e[st.k]] = vis > 0 ? 1 : 0;
       return cnt;
     };
     // Features are blended into a tile-local [16 x 16, f] buffer and written out once per
@@ -1016,8 +989,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         cur = next;
       }
       for (; k < e_end; ++k) {  // after every pixel stopped: blended nowhere
-        e_count_[tile_e_[k]] = 0;
-        e_vis_[tile_e_[k]] = 0;
+        e_count[tile_e[k]] = 0;
+        e_vis[tile_e[k]] = 0;
       }
     };
     if (f > 0) entries(std::true_type{});
@@ -1149,10 +1122,8 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
           vstore(Gb_ + y * kTile, Masks<V>::zero_unless(e.ok, e.G));
         });
         typedef Masks<V> K;
-        V yc = splat<V>(static_cast<float>(tl.y0 + rc.y0) + 0.5f);  // as in eval_rows
-        for (int y = rc.y0; y <= rc.y1; ++y) {
-          const V dy = yc - v;
-          yc += 1.f;
+        V dy = splat<V>(static_cast<float>(tl.y0 + rc.y0) + 0.5f - v);  // eval_rows' sequence
+        for (int y = rc.y0; y <= rc.y1; ++y, dy += 1.f) {
           const int base = y * kTile + xb;
           LaneEval<V> e;
           e.G = vload<V>(Gb_ + y * kTile);
