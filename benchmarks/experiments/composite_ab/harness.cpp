@@ -86,6 +86,16 @@ int main(int argc, char** argv) {
   std::sort(fwd.begin(), fwd.end());
   std::sort(bwd.begin(), bwd.end());
   std::sort(bin.begin(), bin.end());
+  // HARNESS_DUMP=path writes every output of the last call (images, per-Gaussian counts and
+  // gradients) for a bitwise comparison of two builds (cmp old.bin new.bin).
+  if (const char* dump = std::getenv("HARNESS_DUMP")) {
+    if (std::FILE* fo = std::fopen(dump, "wb")) {
+      auto put = [&](const auto& v) { std::fwrite(v.data(), sizeof(v[0]), v.size(), fo); };
+      put(rgb); put(depth); put(alpha); put(visible); put(touched); put(radii); put(feat);
+      put(g_means); put(g_ls); put(g_op); put(g_col); put(g_feats);
+      std::fclose(fo);
+    }
+  }
   double checksum = 0;
   for (float x : rgb) checksum += x;
   for (float x : feat) checksum += x;

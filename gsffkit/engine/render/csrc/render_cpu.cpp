@@ -958,17 +958,32 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       // No skip at w == 0 (a mispredicted branch on ~1 pixel in 5; adding 0 * f leaves the
       // pixel as it is).
       for (int y = rc.y0; y <= rc.y1; ++y) {
+        // The row's weights were stored by the blend as one vector a few instructions
+        // before: read back as that vector and taken apart in registers, since single-lane
+        // loads from a 64-byte store still in the store buffer wait for it to commit (the
+        // 16-channel forward composite 14.0 -> 11.8 ms single-threaded, harness).
+#if defined(__AVX512F__)
+        const __m512 wrow = _mm512_load_ps(wl + y * kTile);
+        auto wx = [&](int x) __attribute__((always_inline)) {
+          return (vf16)_mm512_permutexvar_ps(_mm512_set1_epi32(x), wrow);
+        };
+        if (wdst)
+          _mm512_mask_storeu_ps(wdst + (y - rc.y0) * rw - rc.x0,
+                                static_cast<__mmask16>(((2u << rc.x1) - 1u) & ~((1u << rc.x0) - 1u)), wrow);
+#else
+        auto wx = [&](int x) __attribute__((always_inline)) { return splat<vf16>(wl[y * kTile + x]); };
         if (wdst)
           for (int x = rc.x0; x <= rc.x1; ++x) wdst[(y - rc.y0) * rw + (x - rc.x0)] = wl[y * kTile + x];
+#endif
         if (nf == kTile) {  // 16 channels as one vector
           const vf16 g16 = vload<vf16>(fg);
           for (int x = rc.x0; x <= rc.x1; ++x) {
             float* out = ft + (y * kTile + x) * kTile;
-            vstore(out, vload<vf16>(out) + wl[y * kTile + x] * g16);
+            vstore(out, vload<vf16>(out) + wx(x) * g16);
           }
         } else {
           for (int x = rc.x0; x <= rc.x1; ++x) {
-            const float w = wl[y * kTile + x];
+            const float w = wx(x)[0];
             float* out = ft + static_cast<size_t>(y * kTile + x) * nf;
 #pragma omp simd
             for (int64_t c = 0; c < nf; ++c) out[c] += w * fg[c];
