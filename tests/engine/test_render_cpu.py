@@ -34,7 +34,9 @@ SCENES = [
     (1, 50, 40, 30, 128),
     (2, 300, 64, 48, 16),
     (3, 2000, 97, 61, 0),
-    (4, 400, 48, 40, 20),  # features not a multiple of 16: the backward's last channel slice
+    (4, 400, 48, 40, 20),  # features not a multiple of 16: a partial last vector
+    (5, 300, 40, 30, 36),  # three vectors per pixel, read in place by the feature backward
+    (6, 200, 40, 30, 140),  # two feature-backward passes (128 + 12 channels)
 ]
 
 pytestmark = pytest.mark.skipif(not cpu_backend.available(torch.device("cpu"))[0],

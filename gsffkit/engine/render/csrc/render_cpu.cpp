@@ -1315,61 +1315,107 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
     ms_back_features = now_ms() - t0;
     return;
   }
-  // Tile by tile: the tile's g_feat block is copied once into a contiguous buffer (its rows
-  // are W f floats apart in the image, see the forward's feature blend), and each entry's
-  // sum of w g over its rectangle goes to a per-entry slot; then each Gaussian adds its
-  // entries' slots in entry order. (Gaussian by Gaussian, reading g_feat where its
-  // rectangles fall, the 16-channel backward with the geometry one took 9.7 ms at 2
-  // threads on 320x240 / 30k; tile by tile 5.4 ms.) Slots are written for entries blended
-  // somewhere (e_count > 0) and only those are read.
-  // In slices of 16 channels, so the per-entry sums take E x 16 floats whatever f is (all
-  // channels at once were 87 MB at 100k Gaussians / 128 channels); 16 channels, the cpu
-  // preset's size, are one slice and one register.
-  const int64_t fs = std::min<int64_t>(f, kTile);
-  eg_feat.resize(static_cast<size_t>(E) * fs);
+  // Tile by tile, each entry's sum of w g over its rectangle goes to a per-entry slot; then
+  // each Gaussian adds its entries' slots in entry order. Channels in passes of up to 128
+  // (8 vectors of 16, summed in registers), g_feat read where it lies: for 128 channels one
+  // pass reads the g_feat image once, where 16-channel slices read it eight times in
+  // 64-byte pieces 512 bytes apart (that copy alone was ~14 of the 56 ms the 128-channel
+  // feature backward took single-threaded), and the row loops' mispredicted exits are paid
+  // once per pass instead of once per slice. The slots take E x min(f, 128) floats (26 MB
+  // at 30k Gaussians and 128 channels). Slots are written for entries blended somewhere
+  // (e_count > 0) and only those are read.
+  const int64_t fb = std::min<int64_t>(f, 8 * kTile);  // channels per pass
+  const int64_t fbp = (fb + kTile - 1) / kTile * kTile;
+  eg_feat.resize(static_cast<size_t>(E) * fbp);
   const int nth_short = short_loop_threads(nth);
-  feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * fs);
-  for (int64_t c0 = 0; c0 < f; c0 += fs) {
-    const int64_t fc = std::min(fs, f - c0);  // channels c0 .. c0 + fc - 1
+  if (f <= kTile) feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * kTile);
+  for (int64_t c0 = 0; c0 < f; c0 += fb) {
+    const int64_t fc = std::min(fb, f - c0);  // channels c0 .. c0 + fc - 1
+    const int nsl = static_cast<int>((fc + kTile - 1) / kTile);
+    const int last = static_cast<int>(fc - kTile * (nsl - 1));  // channels in the last vector
+    auto pass = [&](auto nsl_c) {
+      constexpr int ns = decltype(nsl_c)::value;
+      // Independent FMA chains: with fewer than four vectors per pixel, even and odd rows
+      // go to two sets of partial sums (round robin within a row needed a second,
+      // mispredicted loop for the remainder of every row).
+      constexpr int nc = ns >= 4 ? 1 : 2;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short)
-    for (int t = 0; t < ntiles; ++t) {
-      const int32_t s = tile_off[t], e_end = tile_off[t + 1];
-      if (e_end == s) continue;
-      const Tile tl = tile_of(t, ntx, W, H);
-      float* const gt = feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * fs;
-      for (int y = 0; y < tl.h; ++y) {
-        const float* src = g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f + c0;
-        float* dst = gt + static_cast<size_t>(y) * kTile * fc;
-        if (fc == f) std::memcpy(dst, src, sizeof(float) * tl.w * f);  // one slice: whole rows
-        else
-          for (int x = 0; x < tl.w; ++x) std::memcpy(dst + x * fc, src + x * f, sizeof(float) * fc);
-      }
-      for (int32_t k = s; k < e_end; ++k) {
-        const int32_t e = tile_e[k];
-        if (e_count[e] == 0) continue;
-        const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
-        const float* wsrc = wbuf.data() + e_woff[k];
-        float* dst = eg_feat.data() + static_cast<size_t>(e) * fs;
-        // Not skipped when w == 0 (the branch mispredicted on ~1 pixel in 5): adding 0 * g
-        // leaves the sum as it is.
-        if (fc == kTile) {
-          // Two independent FMA chains (rows of even and odd y) instead of one.
-          vf16 acc[2] = {splat<vf16>(0.f), splat<vf16>(0.f)};
-          for (int y = rc.y0; y <= rc.y1; ++y)
-            for (int x = rc.x0; x <= rc.x1; ++x)
-              acc[y & 1] = vfma(splat<vf16>(*wsrc++), vload<vf16>(gt + (y * kTile + x) * kTile), acc[y & 1]);
-          vstore(dst, acc[0] + acc[1]);
+      for (int t = 0; t < ntiles; ++t) {
+        const int32_t s = tile_off[t], e_end = tile_off[t + 1];
+        if (e_end == s) continue;
+        const Tile tl = tile_of(t, ntx, W, H);
+        // One vector per pixel: the tile's block is copied into a contiguous [16 x 16, 16]
+        // buffer first (in the image, its rows are W f floats apart, a multiple of 4 KB at
+        // 320 pixels and 16 channels: all sixteen shared L1 sets). Wider passes read g_feat
+        // in place (their block is 8 times larger than L1 anyway).
+        const float* gbase;
+        int64_t ps, rs;  // pixel and row strides of the block, in floats
+        if constexpr (ns == 1) {
+          float* const gt = feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * kTile;
+          for (int y = 0; y < tl.h; ++y) {
+            const float* src = g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f + c0;
+            float* dst = gt + static_cast<size_t>(y) * kTile * kTile;
+            for (int x = 0; x < tl.w; ++x) std::memcpy(dst + x * kTile, src + x * f, sizeof(float) * fc);
+          }
+          gbase = gt;
+          ps = kTile;
+          rs = kTile * kTile;
         } else {
-          for (int64_t c = 0; c < fc; ++c) dst[c] = 0.f;
-          for (int y = rc.y0; y <= rc.y1; ++y)
-            for (int x = rc.x0; x <= rc.x1; ++x) {
-              const float w = *wsrc++;
-              const float* gsrc = gt + static_cast<size_t>(y * kTile + x) * fc;
-#pragma omp simd
-              for (int64_t c = 0; c < fc; ++c) dst[c] += w * gsrc[c];
+          gbase = g_feat + (static_cast<size_t>(tl.y0) * W + tl.x0) * f + c0;
+          ps = f;
+          rs = static_cast<int64_t>(W) * f;
+        }
+        for (int32_t k = s; k < e_end; ++k) {
+          const int32_t e = tile_e[k];
+          if (e_count[e] == 0) continue;
+          const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
+          const float* wsrc = wbuf.data() + e_woff[k];
+          vf16 acc[nc][ns];
+          for (int c = 0; c < nc; ++c)
+            for (int j = 0; j < ns; ++j) acc[c][j] = splat<vf16>(0.f);
+          // Not skipped when w == 0 (the branch mispredicted on ~1 pixel in 5): adding
+          // 0 * g leaves the sum as it is.
+          auto add = [&](int c, const float* g) __attribute__((always_inline)) {
+            const vf16 w = splat<vf16>(*wsrc++);
+            for (int j = 0; j + 1 < ns; ++j) acc[c][j] = vfma(w, vload<vf16>(g + kTile * j), acc[c][j]);
+            vf16 gl;  // the last vector: never read past channel f (the image's last pixel)
+            if (ns == 1 || last == kTile) gl = vload<vf16>(g + kTile * (ns - 1));
+            else {
+              gl = splat<vf16>(0.f);
+              std::memcpy(&gl, g + kTile * (ns - 1), sizeof(float) * last);
             }
+            acc[c][ns - 1] = vfma(w, gl, acc[c][ns - 1]);
+          };
+          const int rw = rc.x1 - rc.x0 + 1;
+          auto row = [&](int y, auto c_c) __attribute__((always_inline)) {
+            const float* g = gbase + y * rs + rc.x0 * ps;
+            for (int x = 0; x < rw; ++x) add(decltype(c_c)::value, g + x * ps);
+          };
+          int y = rc.y0;
+          if constexpr (nc == 2)
+            for (; y + 1 <= rc.y1; y += 2) {
+              row(y, std::integral_constant<int, 0>{});
+              row(y + 1, std::integral_constant<int, 1>{});
+            }
+          for (; y <= rc.y1; ++y) row(y, std::integral_constant<int, 0>{});
+          float* dst = eg_feat.data() + static_cast<size_t>(e) * fbp;
+          for (int j = 0; j < ns; ++j) {
+            vf16 sum = acc[0][j];
+            for (int c = 1; c < nc; ++c) sum += acc[c][j];
+            vstore(dst + kTile * j, sum);
+          }
         }
       }
+    };
+    switch (nsl) {
+      case 1: pass(std::integral_constant<int, 1>{}); break;
+      case 2: pass(std::integral_constant<int, 2>{}); break;
+      case 3: pass(std::integral_constant<int, 3>{}); break;
+      case 4: pass(std::integral_constant<int, 4>{}); break;
+      case 5: pass(std::integral_constant<int, 5>{}); break;
+      case 6: pass(std::integral_constant<int, 6>{}); break;
+      case 7: pass(std::integral_constant<int, 7>{}); break;
+      default: pass(std::integral_constant<int, 8>{}); break;
     }
 #pragma omp parallel for schedule(static) num_threads(nth_short) if (n >= kParallelMinProject && nth_short > 1)
     for (int64_t i = 0; i < n; ++i) {
@@ -1377,7 +1423,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
       for (int64_t c = 0; c < fc; ++c) out[c] = 0.f;
       for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
         if (e_count[e] == 0) continue;
-        const float* src = eg_feat.data() + static_cast<size_t>(e) * fs;
+        const float* src = eg_feat.data() + static_cast<size_t>(e) * fbp;
 #pragma omp simd
         for (int64_t c = 0; c < fc; ++c) out[c] += src[c];
       }

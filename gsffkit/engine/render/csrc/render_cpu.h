@@ -50,8 +50,8 @@ struct Raster {
   std::vector<int32_t> ntiles_g, order, sort_tmp, cursor;
   std::vector<uint32_t> sort_k, sort_ktmp;
   std::vector<float> zkey, eg;
-  std::vector<float> eg_feat;       // [E, min(f, 16)] feature-gradient sums per entry, one channel slice at a time
-  std::vector<float> feat_scratch;  // [threads, 16 x 16, f] per-thread tile buffers of the feature passes
+  std::vector<float> eg_feat;       // [E, min(f, 128) rounded up to 16] feature-gradient sums per entry, one pass of channels at a time
+  std::vector<float> feat_scratch;  // [threads, 16 x 16, f] per-thread tile buffers of the forward's feature pass
   // Pose: W0 (the camera's world_to_cam), the optional delta's E = se3_exp(delta) and its
   // Jacobian, and the effective W = E W0 the kernels use.
   bool has_pose = false;
