@@ -86,6 +86,10 @@ constexpr int64_t kParallelMin = 1 << 17;
 // The projection of a SLAM map (tens of thousands of Gaussians) is worth splitting.
 constexpr int64_t kParallelMinProject = 1 << 13;
 
+// Feature channels up to which the forward blends features directly into the tile's sums;
+// wider ones go through per-pixel lists (harness, single thread, forward composite, direct
+// -> lists: 20 channels 18.7 -> 21.0 ms, 36: 20.8 -> 17.9, 64: 29.6 -> 22.0, 128: 39.9 -> 32.1).
+constexpr int64_t kDirectFeatMax = 32;
 constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the compositing loops
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
@@ -441,6 +445,70 @@ inline Tile tile_of(int t, int ntx, int width, int height) {
   tl.w = std::min(kTile, width - tl.x0);
   tl.h = std::min(kTile, height - tl.y0);
   return tl;
+}
+
+// The first n (1..16) floats at p as a vector (zero above), and the first n lanes of v
+// stored to p: neither touches memory past p + n (a masked load/store with AVX-512; a
+// memcpy call per pixel, its size unknown at compile time, cost more than the FMAs).
+inline vf16 load_first(const float* p, int n) {
+#if defined(__AVX512F__)
+  return (vf16)_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << n) - 1u), p);
+#else
+  vf16 v = splat<vf16>(0.f);
+  for (int i = 0; i < n; ++i) v[i] = p[i];
+  return v;
+#endif
+}
+inline void store_first(float* p, vf16 v, int n) {
+#if defined(__AVX512F__)
+  _mm512_mask_storeu_ps(p, static_cast<__mmask16>((1u << n) - 1u), (__m512)v);
+#else
+  for (int i = 0; i < n; ++i) p[i] = v[i];
+#endif
+}
+
+// The forward's feature sums for f > 16, pixel by pixel over its list (lstart[i] ..
+// lcur[i]: Gaussians and weights in tile-list order): up to 8 vectors of 16 channels per
+// pass in registers, one chain per vector, the same additions in the same order as the
+// direct blend (so the same bits); the partial last vector is loaded and stored without
+// reading or writing past channel f.
+void list_sums(const Tile& tl, const int32_t* lstart, const int32_t* lcur, const Raster::FeatLists& fl,
+               const float* features, int64_t f, int W, float* feat) {
+  for (int64_t c0 = 0; c0 < f; c0 += 8 * kTile) {
+    const int64_t fc = std::min<int64_t>(8 * kTile, f - c0);
+    const int nv = static_cast<int>((fc + kTile - 1) / kTile);
+    const int last = static_cast<int>(fc - kTile * (nv - 1));
+    auto pass = [&](auto nv_c) {
+      constexpr int nsl = decltype(nv_c)::value;
+      for (int y = 0; y < tl.h; ++y)
+        for (int x = 0; x < tl.w; ++x) {
+          const int i = y * kTile + x;
+          vf16 acc[nsl];
+          for (int j = 0; j < nsl; ++j) acc[j] = splat<vf16>(0.f);
+          for (int32_t q = lstart[i]; q < lcur[i]; ++q) {
+            const float w = fl.w[q];
+            const float* r = features + static_cast<size_t>(fl.g[q]) * f + c0;
+            for (int j = 0; j + 1 < nsl; ++j) acc[j] = acc[j] + w * vload<vf16>(r + kTile * j);
+            const vf16 gl = last == kTile ? vload<vf16>(r + kTile * (nsl - 1)) : load_first(r + kTile * (nsl - 1), last);
+            acc[nsl - 1] = acc[nsl - 1] + w * gl;
+          }
+          float* dst = feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f + c0;
+          for (int j = 0; j + 1 < nsl; ++j) vstore(dst + kTile * j, acc[j]);
+          if (last == kTile) vstore(dst + kTile * (nsl - 1), acc[nsl - 1]);
+          else store_first(dst + kTile * (nsl - 1), acc[nsl - 1], last);
+        }
+    };
+    switch (nv) {
+      case 1: pass(std::integral_constant<int, 1>{}); break;
+      case 2: pass(std::integral_constant<int, 2>{}); break;
+      case 3: pass(std::integral_constant<int, 3>{}); break;
+      case 4: pass(std::integral_constant<int, 4>{}); break;
+      case 5: pass(std::integral_constant<int, 5>{}); break;
+      case 6: pass(std::integral_constant<int, 6>{}); break;
+      case 7: pass(std::integral_constant<int, 7>{}); break;
+      default: pass(std::integral_constant<int, 8>{}); break;
+    }
+  }
 }
 
 // Rectangle of Gaussian g inside tile tl, in tile-local inclusive coordinates.
@@ -821,7 +889,10 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   const float amin = p.alpha_min, amax = p.alpha_max, tmin = p.t_min;
   const float bg0 = p.bg[0], bg1 = p.bg[1], bg2 = p.bg[2];
   int64_t lane_sum = 0;
-  feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
+  // Feature scratch per thread: the [16 x 16, 16] tile of sums for f <= 16, the per-pixel
+  // lists for wider features (see feature_blend).
+  if (f > 0 && f <= kDirectFeatMax) feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
+  if (f > kDirectFeatMax && feat_lists.size() < static_cast<size_t>(nth_short)) feat_lists.resize(nth_short);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
   for (int t = 0; t < ntiles; ++t) {
     const Tile tl = tile_of(t, ntx, W, H);
@@ -944,8 +1015,39 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     // apart (for 16 channels at 320 pixels a multiple of 4 KB: a tile's rows share L1 sets);
     // with this and the weights in tile-list order the 16-channel forward composite at
     // 2 threads went from 11.3 to 6.7 ms (harness, 320x240 / 30k).
-    float* const ftile = f > 0 ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
-    if (f > 0) std::fill(ftile, ftile + static_cast<size_t>(kTile) * kTile * f, 0.f);
+    // Up to 32 channels, each entry's features are blended into the tile's [16 x 16, f]
+    // sums right after its geometry blend (<= 32 KB: L1). Wider features go into per-pixel
+    // lists instead: each pixel gets, in tile-list order, the Gaussians blended there and
+    // their weights (slots reserved by the pixel's count of candidate entries, so no
+    // sorting), and after the tile's last entry every pixel sums its list in registers,
+    // up to 128 channels at a time. Per pixel and channel that is the same sequence of
+    // additions as the direct blend; the direct blend with 128 channels updated a 128 KB
+    // tile of sums in L2 for every pair (and single pixels' 512 bytes, which took ~1 cycle
+    // per channel and pair).
+    const bool lists = f > kDirectFeatMax;
+    float* const ftile = f > 0 && !lists ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
+    if (ftile) std::fill(ftile, ftile + static_cast<size_t>(kTile) * kTile * f, 0.f);
+    FeatLists* const fl = lists ? &feat_lists[thread_index()] : nullptr;
+    alignas(64) int32_t lstart[kTile * kTile + 1];
+    alignas(64) int32_t lcur[kTile * kTile];
+    if (lists) {
+      // Candidate entries per pixel (every rectangle covering it), as the slots' bound.
+      alignas(64) int32_t cnt[kTile * kTile];
+      for (int i = 0; i < kTile * kTile; i += kTile) vstorei(cnt + i, splati<vi16>(0));
+      const vi16 lane = lane_index<vi16>();
+      for (int32_t k = s; k < e_end; ++k) {
+        const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
+        const vi16 m = (lane >= rc.x0) & (lane <= rc.x1);  // -1 inside the columns
+        for (int y = rc.y0; y <= rc.y1; ++y) vstorei(cnt + y * kTile, vloadi<vi16>(cnt + y * kTile) - m);
+      }
+      lstart[0] = 0;
+      for (int i = 0; i < kTile * kTile; ++i) lstart[i + 1] = lstart[i] + cnt[i];
+      std::memcpy(lcur, lstart, sizeof(lcur));
+      if (fl->g.size() < static_cast<size_t>(lstart[kTile * kTile])) {
+        fl->g.resize(lstart[kTile * kTile]);
+        fl->w.resize(lstart[kTile * kTile]);
+      }
+    }
     auto feature_blend = [&](const Staged& st) {
       // Locals, not the member f and the captured buffer pointer: those were reloaded
       // (through `this`) for every pixel, after every store that might alias them.
@@ -975,7 +1077,15 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         if (wdst)
           for (int x = rc.x0; x <= rc.x1; ++x) wdst[(y - rc.y0) * rw + (x - rc.x0)] = wl[y * kTile + x];
 #endif
-        if (nf == kTile) {  // 16 channels as one vector
+        if (lists) {
+          int32_t* const lg = fl->g.data();
+          float* const lw = fl->w.data();
+          for (int x = rc.x0; x <= rc.x1; ++x) {
+            const int32_t slot = lcur[y * kTile + x]++;
+            lg[slot] = st.g;
+            lw[slot] = wx(x)[0];
+          }
+        } else if (nf == kTile) {  // 16 channels as one vector
           const vf16 g16 = vload<vf16>(fg);
           for (int x = rc.x0; x <= rc.x1; ++x) {
             float* out = ft + (y * kTile + x) * kTile;
@@ -1010,9 +1120,10 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     };
     if (f > 0) entries(std::true_type{});
     else entries(std::false_type{});
-    for (int y = 0; f > 0 && y < tl.h; ++y)
+    for (int y = 0; ftile && y < tl.h; ++y)
       std::memcpy(feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f,
                   ftile + static_cast<size_t>(y) * kTile * f, sizeof(float) * tl.w * f);
+    if (lists) list_sums(tl, lstart, lcur, *fl, features, f, W, feat);
     for (int y = 0; y < tl.h; ++y) {
       const int j = y * kTile;
       const size_t o = static_cast<size_t>(tl.y0 + y) * W + tl.x0;
@@ -1328,7 +1439,8 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
   const int64_t fbp = (fb + kTile - 1) / kTile * kTile;
   eg_feat.resize(static_cast<size_t>(E) * fbp);
   const int nth_short = short_loop_threads(nth);
-  if (f <= kTile) feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * kTile);
+  // The one-vector passes' tile copy (f <= 16, or the last 1-16 channels of a wider f).
+  feat_scratch.resize(std::max(feat_scratch.size(), static_cast<size_t>(nth_short) * kTile * kTile * kTile));
   for (int64_t c0 = 0; c0 < f; c0 += fb) {
     const int64_t fc = std::min(fb, f - c0);  // channels c0 .. c0 + fc - 1
     const int nsl = static_cast<int>((fc + kTile - 1) / kTile);
@@ -1378,12 +1490,8 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
           auto add = [&](int c, const float* g) __attribute__((always_inline)) {
             const vf16 w = splat<vf16>(*wsrc++);
             for (int j = 0; j + 1 < ns; ++j) acc[c][j] = vfma(w, vload<vf16>(g + kTile * j), acc[c][j]);
-            vf16 gl;  // the last vector: never read past channel f (the image's last pixel)
-            if (ns == 1 || last == kTile) gl = vload<vf16>(g + kTile * (ns - 1));
-            else {
-              gl = splat<vf16>(0.f);
-              std::memcpy(&gl, g + kTile * (ns - 1), sizeof(float) * last);
-            }
+            // The last vector: never read past channel f (the image's last pixel).
+            const vf16 gl = ns == 1 || last == kTile ? vload<vf16>(g + kTile * (ns - 1)) : load_first(g + kTile * (ns - 1), last);
             acc[c][ns - 1] = vfma(w, gl, acc[c][ns - 1]);
           };
           const int rw = rc.x1 - rc.x0 + 1;
