@@ -447,6 +447,22 @@ inline Tile tile_of(int t, int ntx, int width, int height) {
   return tl;
 }
 
+// fn(std::integral_constant<int, n>) for n = 1..8: the feature passes keep n vectors of 16
+// channels in registers, so n must be a compile-time constant.
+template <class Fn>
+inline void with_vectors(int n, Fn&& fn) {
+  switch (n) {
+    case 1: fn(std::integral_constant<int, 1>{}); break;
+    case 2: fn(std::integral_constant<int, 2>{}); break;
+    case 3: fn(std::integral_constant<int, 3>{}); break;
+    case 4: fn(std::integral_constant<int, 4>{}); break;
+    case 5: fn(std::integral_constant<int, 5>{}); break;
+    case 6: fn(std::integral_constant<int, 6>{}); break;
+    case 7: fn(std::integral_constant<int, 7>{}); break;
+    default: fn(std::integral_constant<int, 8>{}); break;
+  }
+}
+
 // The first n (1..16) floats at p as a vector (zero above), and the first n lanes of v
 // stored to p: neither touches memory past p + n (a masked load/store with AVX-512; a
 // memcpy call per pixel, its size unknown at compile time, cost more than the FMAs).
@@ -498,16 +514,7 @@ void list_sums(const Tile& tl, const int32_t* lstart, const int32_t* lcur, const
           else store_first(dst + kTile * (nsl - 1), acc[nsl - 1], last);
         }
     };
-    switch (nv) {
-      case 1: pass(std::integral_constant<int, 1>{}); break;
-      case 2: pass(std::integral_constant<int, 2>{}); break;
-      case 3: pass(std::integral_constant<int, 3>{}); break;
-      case 4: pass(std::integral_constant<int, 4>{}); break;
-      case 5: pass(std::integral_constant<int, 5>{}); break;
-      case 6: pass(std::integral_constant<int, 6>{}); break;
-      case 7: pass(std::integral_constant<int, 7>{}); break;
-      default: pass(std::integral_constant<int, 8>{}); break;
-    }
+    with_vectors(nv, pass);
   }
 }
 
@@ -1515,16 +1522,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
         }
       }
     };
-    switch (nsl) {
-      case 1: pass(std::integral_constant<int, 1>{}); break;
-      case 2: pass(std::integral_constant<int, 2>{}); break;
-      case 3: pass(std::integral_constant<int, 3>{}); break;
-      case 4: pass(std::integral_constant<int, 4>{}); break;
-      case 5: pass(std::integral_constant<int, 5>{}); break;
-      case 6: pass(std::integral_constant<int, 6>{}); break;
-      case 7: pass(std::integral_constant<int, 7>{}); break;
-      default: pass(std::integral_constant<int, 8>{}); break;
-    }
+    with_vectors(nsl, pass);
 #pragma omp parallel for schedule(static) num_threads(nth_short) if (n >= kParallelMinProject && nth_short > 1)
     for (int64_t i = 0; i < n; ++i) {
       float* out = g_features + static_cast<size_t>(i) * f + c0;
