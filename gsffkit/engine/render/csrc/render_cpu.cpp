@@ -485,9 +485,10 @@ inline void store_first(float* p, vf16 v, int n) {
 
 // The forward's feature sums for f > 16, pixel by pixel over its list (lstart[i] ..
 // lcur[i]: Gaussians and weights in tile-list order): up to 8 vectors of 16 channels per
-// pass in registers, one chain per vector, the same additions in the same order as the
-// direct blend (so the same bits); the partial last vector is loaded and stored without
-// reading or writing past channel f.
+// pass in registers, one chain per vector, the direct blend's sums in its order but fused
+// (one rounding per term: 27.8 -> 24.7 ms for 128 channels single-threaded, the multiply
+// and add were a chain of 8 cycles per pair); the partial last vector is loaded and stored
+// without reading or writing past channel f.
 void list_sums(const Tile& tl, const int32_t* lstart, const int32_t* lcur, const Raster::FeatLists& fl,
                const float* features, int64_t f, int W, float* feat) {
   for (int64_t c0 = 0; c0 < f; c0 += 8 * kTile) {
@@ -504,9 +505,10 @@ void list_sums(const Tile& tl, const int32_t* lstart, const int32_t* lcur, const
           for (int32_t q = lstart[i]; q < lcur[i]; ++q) {
             const float w = fl.w[q];
             const float* r = features + static_cast<size_t>(fl.g[q]) * f + c0;
-            for (int j = 0; j + 1 < nsl; ++j) acc[j] = acc[j] + w * vload<vf16>(r + kTile * j);
+            const vf16 wv = splat<vf16>(w);
+            for (int j = 0; j + 1 < nsl; ++j) acc[j] = vfma(wv, vload<vf16>(r + kTile * j), acc[j]);
             const vf16 gl = last == kTile ? vload<vf16>(r + kTile * (nsl - 1)) : load_first(r + kTile * (nsl - 1), last);
-            acc[nsl - 1] = acc[nsl - 1] + w * gl;
+            acc[nsl - 1] = vfma(wv, gl, acc[nsl - 1]);
           }
           float* dst = feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f + c0;
           for (int j = 0; j + 1 < nsl; ++j) vstore(dst + kTile * j, acc[j]);
@@ -1027,8 +1029,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     // lists instead: each pixel gets, in tile-list order, the Gaussians blended there and
     // their weights (slots reserved by the pixel's count of candidate entries, so no
     // sorting), and after the tile's last entry every pixel sums its list in registers,
-    // up to 128 channels at a time. Per pixel and channel that is the same sequence of
-    // additions as the direct blend; the direct blend with 128 channels updated a 128 KB
+    // up to 128 channels at a time (the direct blend's sums in its order, fused: see
+    // list_sums). The direct blend with 128 channels updated a 128 KB
     // tile of sums in L2 for every pair (and single pixels' 512 bytes, which took ~1 cycle
     // per channel and pair).
     const bool lists = f > kDirectFeatMax;
