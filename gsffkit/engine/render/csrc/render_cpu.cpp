@@ -898,8 +898,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   const float amin = p.alpha_min, amax = p.alpha_max, tmin = p.t_min;
   const float bg0 = p.bg[0], bg1 = p.bg[1], bg2 = p.bg[2];
   int64_t lane_sum = 0;
-  // Feature scratch per thread: the [16 x 16, 16] tile of sums for f <= 16, the per-pixel
-  // lists for wider features (see feature_blend).
+  // Feature scratch per thread: the [16 x 16, f] tile of sums up to kDirectFeatMax
+  // channels, the per-pixel lists for wider features (see feature_blend).
   if (f > 0 && f <= kDirectFeatMax) feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
   if (f > kDirectFeatMax && feat_lists.size() < static_cast<size_t>(nth_short)) feat_lists.resize(nth_short);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
@@ -1019,20 +1019,19 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       e_vis[tile_e[st.k]] = vis > 0 ? 1 : 0;
       return cnt;
     };
-    // Features are blended into a tile-local [16 x 16, f] buffer and written out once per
-    // tile, so the caller need not zero the feature image either. Its rows are W f floats
-    // apart (for 16 channels at 320 pixels a multiple of 4 KB: a tile's rows share L1 sets);
-    // with this and the weights in tile-list order the 16-channel forward composite at
-    // 2 threads went from 11.3 to 6.7 ms (harness, 320x240 / 30k).
-    // Up to 32 channels, each entry's features are blended into the tile's [16 x 16, f]
-    // sums right after its geometry blend (<= 32 KB: L1). Wider features go into per-pixel
-    // lists instead: each pixel gets, in tile-list order, the Gaussians blended there and
-    // their weights (slots reserved by the pixel's count of candidate entries, so no
-    // sorting), and after the tile's last entry every pixel sums its list in registers,
-    // up to 128 channels at a time (the direct blend's sums in its order, fused: see
-    // list_sums). The direct blend with 128 channels updated a 128 KB
-    // tile of sums in L2 for every pair (and single pixels' 512 bytes, which took ~1 cycle
-    // per channel and pair).
+    // Features are summed per tile and written out once per tile, so the caller need not
+    // zero the feature image (its rows are W f floats apart: for 16 channels at 320 pixels
+    // a multiple of 4 KB, so a tile's rows share L1 sets; with this and the weights in
+    // tile-list order the 16-channel forward composite at 2 threads went from 11.3 to
+    // 6.7 ms, harness, 320x240 / 30k). Up to kDirectFeatMax channels, each entry's
+    // features are blended into the tile's [16 x 16, f] sums right after its geometry
+    // blend (<= 32 KB: L1). Wider features go into per-pixel lists instead: each pixel
+    // gets, in tile-list order, the Gaussians blended there and their weights (slots
+    // reserved by the pixel's count of candidate entries, so no sorting), and after the
+    // tile's last entry every pixel sums its list in registers, up to 128 channels at a
+    // time (the direct blend's sums in its order, fused: see list_sums). The direct blend
+    // with 128 channels updated a 128 KB tile of sums in L2 for every pair, ~1 cycle per
+    // channel and pair.
     const bool lists = f > kDirectFeatMax;
     float* const ftile = f > 0 && !lists ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
     if (ftile) std::fill(ftile, ftile + static_cast<size_t>(kTile) * kTile * f, 0.f);
@@ -1476,7 +1475,9 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
           for (int y = 0; y < tl.h; ++y) {
             const float* src = g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f + c0;
             float* dst = gt + static_cast<size_t>(y) * kTile * kTile;
-            for (int x = 0; x < tl.w; ++x) std::memcpy(dst + x * kTile, src + x * f, sizeof(float) * fc);
+            if (fc == f) std::memcpy(dst, src, sizeof(float) * tl.w * f);  // whole rows
+            else
+              for (int x = 0; x < tl.w; ++x) std::memcpy(dst + x * kTile, src + x * f, sizeof(float) * fc);
           }
           gbase = gt;
           ps = kTile;

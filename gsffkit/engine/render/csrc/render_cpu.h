@@ -51,14 +51,14 @@ struct Raster {
   std::vector<uint32_t> sort_k, sort_ktmp;
   std::vector<float> zkey, eg;
   std::vector<float> eg_feat;       // [E, min(f, 128) rounded up to 16] feature-gradient sums per entry, one pass of channels at a time
-  // Per-thread lists of the forward's feature pass for f > 16: per pixel of the tile, the
+  // Per-thread lists of the forward's feature pass for f > 32: per pixel of the tile, the
   // Gaussians blended there and their weights, in tile-list order.
   struct FeatLists {
     std::vector<int32_t> g;
     std::vector<float> w;
   };
   std::vector<FeatLists> feat_lists;
-  std::vector<float> feat_scratch;  // [threads, 16 x 16, f] per-thread tile buffers of the forward's feature pass
+  std::vector<float> feat_scratch;  // per-thread tile buffers: the forward's [16 x 16, f] sums (f <= 32), the backward's [16 x 16, 16] copy of g_feat
   // Pose: W0 (the camera's world_to_cam), the optional delta's E = se3_exp(delta) and its
   // Jacobian, and the effective W = E W0 the kernels use.
   bool has_pose = false;
