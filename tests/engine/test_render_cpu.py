@@ -37,6 +37,7 @@ SCENES = [
     (4, 400, 48, 40, 20),  # features not a multiple of 16: a partial last vector
     (5, 300, 40, 30, 36),  # three vectors per pixel, read in place by the feature backward
     (6, 200, 40, 30, 140),  # two feature-backward passes (128 + 12 channels)
+    (7, 300, 40, 30, 5),  # fewer than 16 channels: one partial vector per pixel
 ]
 
 pytestmark = pytest.mark.skipif(not cpu_backend.available(torch.device("cpu"))[0],

@@ -1475,7 +1475,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
           for (int y = 0; y < tl.h; ++y) {
             const float* src = g_feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0) * f + c0;
             float* dst = gt + static_cast<size_t>(y) * kTile * kTile;
-            if (fc == f) std::memcpy(dst, src, sizeof(float) * tl.w * f);  // whole rows
+            if (f == kTile) std::memcpy(dst, src, sizeof(float) * tl.w * kTile);  // whole rows
             else
               for (int x = 0; x < tl.w; ++x) std::memcpy(dst + x * kTile, src + x * f, sizeof(float) * fc);
           }
