@@ -900,7 +900,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   int64_t lane_sum = 0;
   // Feature scratch per thread: the [16 x 16, f] tile of sums up to kDirectFeatMax
   // channels, the per-pixel lists for wider features (see feature_blend).
-  if (f > 0 && f <= kDirectFeatMax) feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
+  const bool direct_feat = f > 0 && f <= kDirectFeatMax;
+  if (direct_feat) feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
   if (f > kDirectFeatMax && feat_lists.size() < static_cast<size_t>(nth_short)) feat_lists.resize(nth_short);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
   for (int t = 0; t < ntiles; ++t) {
@@ -943,11 +944,14 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     alignas(64) float alb[2][kTile * kTile];
     auto stage_alpha = [&](int32_t k, float* buf) __attribute__((always_inline)) {
       // The Gaussians of a tile list are scattered over proj and bbox: fetch a few entries
-      // ahead (each entry's rows take long enough to hide the miss).
+      // ahead (each entry's rows take long enough to hide the miss); with features up to
+      // kDirectFeatMax channels their row too (the blend waited on it: ~100 cycles an entry).
       if (k + kPrefetch < e_end) {
         const int32_t gp = tile_g[k + kPrefetch];
         __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
         __builtin_prefetch(bbox.data() + 4 * static_cast<size_t>(gp));
+        if (direct_feat)
+          for (int64_t c = 0; c < f; c += kTile) __builtin_prefetch(features + static_cast<size_t>(gp) * f + c);
       }
       Staged st{k, tile_g[k], {}};
       const float* P = proj.data() + static_cast<size_t>(st.g) * kProj;
@@ -1033,7 +1037,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     // with 128 channels updated a 128 KB tile of sums in L2 for every pair, ~1 cycle per
     // channel and pair.
     const bool lists = f > kDirectFeatMax;
-    float* const ftile = f > 0 && !lists ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
+    float* const ftile = direct_feat ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
     if (ftile) std::fill(ftile, ftile + static_cast<size_t>(kTile) * kTile * f, 0.f);
     FeatLists* const fl = lists ? &feat_lists[thread_index()] : nullptr;
     alignas(64) int32_t lstart[kTile * kTile + 1];
