@@ -88,7 +88,8 @@ constexpr int64_t kParallelMinProject = 1 << 13;
 
 // Feature channels up to which the forward blends features directly into the tile's sums;
 // wider ones go through per-pixel lists (harness, single thread, forward composite, direct
-// -> lists: 20 channels 18.7 -> 21.0 ms, 36: 20.8 -> 17.9, 64: 29.6 -> 22.0, 128: 39.9 -> 32.1).
+// vs lists: 20 channels 13.0 vs 21.0 ms, 36: 17.4 vs 16.3, 64: 23.8 vs 18.1, 128: 34.4 vs
+// 24.8).
 constexpr int64_t kDirectFeatMax = 32;
 constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the compositing loops
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
