@@ -225,7 +225,7 @@ def test_empty_and_fully_culled_scenes():
         assert means.grad.shape == (n, 3) and not means.grad.any()
 
 
-@pytest.mark.parametrize("n_feat", [4, 16])  # 16: the one-register feature paths
+@pytest.mark.parametrize("n_feat", [4, 16, 36])  # 16: one register; 36: per-pixel lists, 3-vector backward
 def test_thread_count_does_not_change_result(n_feat):
     scene = make_scene(3, n=2000, width=97, height=61, n_features=n_feat, dtype=torch.float32)
     before = torch.get_num_threads()
