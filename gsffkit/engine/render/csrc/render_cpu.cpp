@@ -468,6 +468,7 @@ inline void with_vectors(int n, Fn&& fn) {
 // stored to p: neither touches memory past p + n (a masked load/store with AVX-512; a
 // memcpy call per pixel, its size unknown at compile time, cost more than the FMAs).
 inline vf16 load_first(const float* p, int n) {
+  if (n == kTile) return vload<vf16>(p);
 #if defined(__AVX512F__)
   return (vf16)_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << n) - 1u), p);
 #else
@@ -477,6 +478,7 @@ inline vf16 load_first(const float* p, int n) {
 #endif
 }
 inline void store_first(float* p, vf16 v, int n) {
+  if (n == kTile) return vstore(p, v);
 #if defined(__AVX512F__)
   _mm512_mask_storeu_ps(p, static_cast<__mmask16>((1u << n) - 1u), (__m512)v);
 #else
@@ -484,7 +486,7 @@ inline void store_first(float* p, vf16 v, int n) {
 #endif
 }
 
-// The forward's feature sums for f > 16, pixel by pixel over its list (lstart[i] ..
+// The forward's feature sums for f > kDirectFeatMax, pixel by pixel over its list (lstart[i] ..
 // lcur[i]: Gaussians and weights in tile-list order): up to 8 vectors of 16 channels per
 // pass in registers, one chain per vector, the direct blend's sums in its order but fused
 // (one rounding per term: 27.8 -> 24.7 ms for 128 channels single-threaded, the multiply
@@ -508,13 +510,11 @@ void list_sums(const Tile& tl, const int32_t* lstart, const int32_t* lcur, const
             const float* r = features + static_cast<size_t>(fl.g[q]) * f + c0;
             const vf16 wv = splat<vf16>(w);
             for (int j = 0; j + 1 < nsl; ++j) acc[j] = vfma(wv, vload<vf16>(r + kTile * j), acc[j]);
-            const vf16 gl = last == kTile ? vload<vf16>(r + kTile * (nsl - 1)) : load_first(r + kTile * (nsl - 1), last);
-            acc[nsl - 1] = vfma(wv, gl, acc[nsl - 1]);
+            acc[nsl - 1] = vfma(wv, load_first(r + kTile * (nsl - 1), last), acc[nsl - 1]);
           }
           float* dst = feat + (static_cast<size_t>(tl.y0 + y) * W + tl.x0 + x) * f + c0;
           for (int j = 0; j + 1 < nsl; ++j) vstore(dst + kTile * j, acc[j]);
-          if (last == kTile) vstore(dst + kTile * (nsl - 1), acc[nsl - 1]);
-          else store_first(dst + kTile * (nsl - 1), acc[nsl - 1], last);
+          store_first(dst + kTile * (nsl - 1), acc[nsl - 1], last);
         }
     };
     with_vectors(nv, pass);
@@ -1506,8 +1506,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
             const vf16 w = splat<vf16>(*wsrc++);
             for (int j = 0; j + 1 < ns; ++j) acc[c][j] = vfma(w, vload<vf16>(g + kTile * j), acc[c][j]);
             // The last vector: never read past channel f (the image's last pixel).
-            const vf16 gl = ns == 1 || last == kTile ? vload<vf16>(g + kTile * (ns - 1)) : load_first(g + kTile * (ns - 1), last);
-            acc[c][ns - 1] = vfma(w, gl, acc[c][ns - 1]);
+            acc[c][ns - 1] = vfma(w, load_first(g + kTile * (ns - 1), last), acc[c][ns - 1]);
           };
           const int rw = rc.x1 - rc.x0 + 1;
           auto row = [&](int y, auto c_c) __attribute__((always_inline)) {
