@@ -1,6 +1,9 @@
 """The gsplat (CUDA) backend against the torch backend on the same GPU: forward and gradients.
 
-The parity tests run only with CUDA (``gpu`` marker, skipped otherwise) and gsplat installed. The scenes use
+The parity tests run only with CUDA (``gpu`` marker, skipped otherwise) and gsplat installed;
+the same checks also run on CPU through gsplat's own ``rasterization()`` with its CUDA
+primitives swapped for CPU ones (``tests/engine/gsplat_cpu.py``), which tests the adapter but
+not gsplat's kernels. The scenes use
 opacities below 0.3 so that gsplat's compiled constants (alpha clamp 0.999, no per-pixel
 3-sigma cut-off) give the same result as the api math (see gsplat_backend's docstring):
 at the 3-sigma boundary alpha = o * exp(-4.5) < 1/255, so the alpha_min skip removes the
@@ -30,31 +33,40 @@ def gsplat_ok():
         pytest.skip(reason)
 
 
-def _cuda_scene(seed, n, f):
+@pytest.fixture
+def gsplat_on_cpu(monkeypatch):
+    pytest.importorskip("gsplat")
+    from tests.engine.gsplat_cpu import patch_gsplat_for_cpu
+
+    patch_gsplat_for_cpu(monkeypatch)
+
+
+def _scene(seed, n, f, device="cuda"):
     scene = make_scene(seed, n=n, width=64, height=48, n_features=f, dtype=torch.float32,
-                       device="cuda")
+                       device=device)
     # Low opacities: gsplat and the api agree (module docstring).
     g = torch.Generator(device="cpu").manual_seed(seed)
     logits = -3.0 + 0.8 * torch.rand(n, generator=g)
-    return scene, logits.cuda()
+    return scene, logits.to(device)
 
 
 def _run(scene, logits, backend, f):
+    device = scene.means.device
     args = [t.detach().clone().requires_grad_(True)
             for t in (scene.means, scene.log_scales, logits, scene.colors, scene.features)]
-    xi = torch.tensor(XI, device="cuda", requires_grad=True)
+    xi = torch.tensor(XI, device=device, requires_grad=True)
     cam = scene.camera
     out = render(*args[:4], Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                                    cam.world_to_cam), features=args[4] if f else None,
                  pose_delta=xi, render_features=bool(f),
                  settings=RenderSettings(backend=backend, background=BG))
-    g = torch.Generator(device="cuda").manual_seed(0)
-    loss = ((out.rgb * torch.randn(out.rgb.shape, generator=g, device="cuda")).sum()
-            + (out.depth * torch.randn(out.depth.shape, generator=g, device="cuda")).sum()
-            + (out.alpha * torch.randn(out.alpha.shape, generator=g, device="cuda")).sum())
+    g = torch.Generator(device=device).manual_seed(0)
+    loss = ((out.rgb * torch.randn(out.rgb.shape, generator=g, device=device)).sum()
+            + (out.depth * torch.randn(out.depth.shape, generator=g, device=device)).sum()
+            + (out.alpha * torch.randn(out.alpha.shape, generator=g, device=device)).sum())
     if f:
         loss = loss + (out.features * torch.randn(out.features.shape, generator=g,
-                                                  device="cuda")).sum()
+                                                  device=device)).sum()
     loss.backward()
     grads = dict(zip(("means", "log_scales", "opacity_logits", "colors", "features"),
                      (a.grad for a in args)))
@@ -67,10 +79,7 @@ def _close(got, want):
     assert ((got - want).abs() <= 1e-3 * want.abs() + 1e-4 * scale).all()
 
 
-@pytest.mark.gpu
-@pytest.mark.parametrize("seed,n,f", [(1, 200, 0), (2, 600, 16)])
-def test_gsplat_matches_torch_backend(gsplat_ok, seed, n, f):
-    scene, logits = _cuda_scene(seed, n, max(f, 1))
+def _check_parity(scene, logits, f):
     out_g, g_g = _run(scene, logits, "gsplat", f)
     out_t, g_t = _run(scene, logits, "torch", f)
     assert out_g.stats["backend"] == "gsplat"
@@ -84,9 +93,22 @@ def test_gsplat_matches_torch_backend(gsplat_ok, seed, n, f):
         _close(g_g["features"], g_t["features"])
 
 
+PARITY_SCENES = [(1, 200, 0), (2, 600, 16)]
+
+
 @pytest.mark.gpu
-def test_gsplat_feature_gradient_reaches_only_features(gsplat_ok):
-    scene, logits = _cuda_scene(3, 300, 8)
+@pytest.mark.parametrize("seed,n,f", PARITY_SCENES)
+def test_gsplat_matches_torch_backend(gsplat_ok, seed, n, f):
+    _check_parity(*_scene(seed, n, max(f, 1)), f)
+
+
+@pytest.mark.parametrize("seed,n,f", PARITY_SCENES)
+def test_gsplat_adapter_on_cpu_matches_torch_backend(gsplat_on_cpu, seed, n, f):
+    _check_parity(*_scene(seed, n, max(f, 1), device="cpu"), f)
+
+
+def _check_feature_isolation(device):
+    scene, logits = _scene(3, 300, 8, device)
     args = [t.detach().clone().requires_grad_(True)
             for t in (scene.means, scene.log_scales, logits, scene.colors, scene.features)]
     out = render(*args[:4], scene.camera, features=args[4], render_features=True,
@@ -98,8 +120,16 @@ def test_gsplat_feature_gradient_reaches_only_features(gsplat_ok):
 
 
 @pytest.mark.gpu
-def test_gsplat_per_gaussian_false_skips_only_the_auxiliary_pass(gsplat_ok):
-    scene, logits = _cuda_scene(4, 300, 1)
+def test_gsplat_feature_gradient_reaches_only_features(gsplat_ok):
+    _check_feature_isolation("cuda")
+
+
+def test_gsplat_adapter_on_cpu_feature_gradient_reaches_only_features(gsplat_on_cpu):
+    _check_feature_isolation("cpu")
+
+
+def _check_per_gaussian_false(device):
+    scene, logits = _scene(4, 300, 1, device)
     args = (scene.means, scene.log_scales, logits, scene.colors, scene.camera)
     full = render(*args, settings=RenderSettings(backend="gsplat"))
     lean = render(*args, per_gaussian=False, settings=RenderSettings(backend="gsplat"))
@@ -107,6 +137,15 @@ def test_gsplat_per_gaussian_false_skips_only_the_auxiliary_pass(gsplat_ok):
     assert full.visible is not None and "pairs" in full.stats and "pairs" not in lean.stats
     for name in ("rgb", "depth", "alpha"):
         assert torch.equal(getattr(full, name), getattr(lean, name))
+
+
+@pytest.mark.gpu
+def test_gsplat_per_gaussian_false_skips_only_the_auxiliary_pass(gsplat_ok):
+    _check_per_gaussian_false("cuda")
+
+
+def test_gsplat_adapter_on_cpu_per_gaussian_false(gsplat_on_cpu):
+    _check_per_gaussian_false("cpu")
 
 
 def test_gsplat_not_available_on_cpu():
