@@ -107,7 +107,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
           "saved_bytes",
           [](const Raster& r) {
             return static_cast<int64_t>(r.proj.size() * 4 + r.bbox.size() * 4 +
-                                        r.tile_g.size() * 12 + r.g_eoff.size() * 4 +
+                                        r.tile_g.size() * 12 + r.e_pos.size() * 4 + r.g_eoff.size() * 4 +
                                         r.e_woff.size() * 8 + r.wbuf.size() * 4 +
                                         r.t_final.size() * 4 + r.stop_at.size() * 4);
           })

@@ -448,6 +448,28 @@ inline Tile tile_of(int t, int ntx, int width, int height) {
   return tl;
 }
 
+// The order in which the parallel tile loops hand out tiles: the image's tiles in as many
+// contiguous bands as threads, iteration i taking the next tile of band i % bands. Threads
+// still claim one iteration at a time (no load imbalance), but the tiles running at the same
+// moment lie a band apart instead of side by side. Side by side, the two cores wrote into
+// the same output cache-line pairs (a 16-pixel row of depth or alpha is one 64-byte line;
+// the L2's adjacent-line prefetch works on 128 bytes) and the lines moved between them:
+// with the write-out of the outputs removed, the 2-thread forward composite took 1.48 ms
+// instead of 1.96. Harness, 2 threads, forward composite: 2.07 -> 1.78 ms with this order;
+// 2.0-2.2 -> 1.65-1.76 together with the per-entry counts in tile-list order (k_count).
+// (OpenMP's guided schedule, contiguous chunks, was as fast, but its first chunk is half
+// the image: a view with all its content in one half would run on one thread.)
+struct TileOrder {
+  int bands, len;
+  int iterations() const { return bands * len; }
+  int tile(int i) const { return (i % bands) * len + i / bands; }  // >= ntiles: no tile
+};
+
+inline TileOrder tile_order(int ntiles, int threads) {
+  const int b = std::max(1, std::min(threads, ntiles));
+  return TileOrder{b, (ntiles + b - 1) / b};
+}
+
 // fn(std::integral_constant<int, n>) for n = 1..8: the feature passes keep n vectors of 16
 // channels in registers, so n must be a compile-time constant.
 template <class Fn>
@@ -825,7 +847,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   for (int t = 0; t < ntiles; ++t) tile_off[t + 1] += tile_off[t];
   tile_g.resize(E + 1);
   tile_e.resize(E + 1);
-  e_tile.resize(E + 1);
+  e_pos.resize(E + 1);
   // Candidate pairs: the tiles partition each rectangle, so this is the sum of their areas.
   int64_t area_sum = 0;
   for (int32_t g : order) {
@@ -850,7 +872,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         const int32_t e = vj[j] ? e0 + ej[j] : static_cast<int32_t>(E);
         tile_g[pos] = g;
         tile_e[pos] = e;
-        e_tile[e] = tj[j];
+        e_pos[e] = pos;
       }
     } else {
       int32_t e = e0;
@@ -860,23 +882,25 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
           const int32_t pos = cursor[t]++;
           tile_g[pos] = g;
           tile_e[pos] = e;
-          e_tile[e] = t;
+          e_pos[e] = pos;
         }
     }
   }
   tile_g.resize(E);
   tile_e.resize(E);
-  e_tile.resize(E);
+  e_pos.resize(E);
   // Offsets of the saved blend weights for the feature backward, in tile-list order (the
   // order both passes walk them: in entry order the writes were scattered over a buffer of
   // megabytes, a cache miss per entry). Not zero filled: an entry's weights are written
-  // where it is blended somewhere (e_count > 0) and only those are read.
+  // where it is blended somewhere (k_count > 0) and only those are read.
   e_woff.assign(saved_w ? E + 1 : 0, 0);
   if (saved_w) {
-    for (int64_t k = 0; k < E; ++k) {
-      const Tile tl = tile_of(e_tile[tile_e[k]], ntx, W, H);
-      const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
-      e_woff[k + 1] = e_woff[k] + static_cast<int64_t>(rc.x1 - rc.x0 + 1) * (rc.y1 - rc.y0 + 1);
+    for (int t = 0; t < ntiles; ++t) {
+      const Tile tl = tile_of(t, ntx, W, H);
+      for (int32_t k = tile_off[t]; k < tile_off[t + 1]; ++k) {
+        const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
+        e_woff[k + 1] = e_woff[k] + static_cast<int64_t>(rc.x1 - rc.x0 + 1) * (rc.y1 - rc.y0 + 1);
+      }
     }
   }
   pairs = area_sum;
@@ -889,8 +913,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   // Not zero filled (serial fills were ~10% of the compositing time at 2 threads): the tile
   // loop writes every entry's count (zero for those after a tile's last active pixel
   // stopped) and every pixel of t_final and stop_at.
-  e_count.resize(E);
-  e_vis.resize(E);
+  k_count.resize(E);
+  k_vis.resize(E);
   t_final.resize(static_cast<size_t>(W) * H);
   stop_at.resize(static_cast<size_t>(W) * H);
   tile_kmax.resize(ntiles);
@@ -904,8 +928,11 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   const bool direct_feat = f > 0 && f <= kDirectFeatMax;
   if (direct_feat) feat_scratch.resize(static_cast<size_t>(nth_short) * kTile * kTile * f);
   if (f > kDirectFeatMax && feat_lists.size() < static_cast<size_t>(nth_short)) feat_lists.resize(nth_short);
+  const TileOrder torder = tile_order(ntiles, nth_short);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short) reduction(+ : lane_sum)
-  for (int t = 0; t < ntiles; ++t) {
+  for (int it = 0; it < torder.iterations(); ++it) {
+    const int t = torder.tile(it);
+    if (t >= ntiles) continue;
     const Tile tl = tile_of(t, ntx, W, H);
     alignas(64) float T[kTile * kTile], Cr[kTile * kTile], Cg[kTile * kTile],
         Cb[kTile * kTile], Cd[kTile * kTile], wl[kTile * kTile];
@@ -1020,8 +1047,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       lane_sum += static_cast<int64_t>(kTile) * (rc.y1 - rc.y0 + 1);
       nact -= stops;
       if (cnt > 0) kmax = st.k;
-      e_count[tile_e[st.k]] = cnt;
-      e_vis[tile_e[st.k]] = vis > 0 ? 1 : 0;
+      k_count[st.k] = cnt;
+      k_vis[st.k] = vis > 0 ? 1 : 0;
       return cnt;
     };
     // Features are summed per tile and written out once per tile, so the caller need not
@@ -1127,8 +1154,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
         cur = next;
       }
       for (; k < e_end; ++k) {  // after every pixel stopped: blended nowhere
-        e_count[tile_e[k]] = 0;
-        e_vis[tile_e[k]] = 0;
+        k_count[k] = 0;
+        k_vis[k] = 0;
       }
     };
     if (f > 0) entries(std::true_type{});
@@ -1171,8 +1198,8 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     int32_t c = 0;
     uint8_t vis = 0;
     for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
-      c += e_count[e];
-      vis |= e_vis[e];
+      c += k_count[e_pos[e]];
+      vis |= k_vis[e_pos[e]];
     }
     touched[i] = c;
     visible[i] = vis;
@@ -1191,7 +1218,7 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
   const int nth = std::max(1, p.threads);
   const int64_t E = g_eoff.empty() ? 0 : g_eoff[n];
   // Not zero filled: the tile loop writes the slots of every entry blended somewhere
-  // (e_count > 0) and the reduction reads only those.
+  // (k_count > 0) and the reduction reads only those.
   eg.resize(static_cast<size_t>(E) * kEntryGrad);
   const float s2cut = p.sigma * p.sigma;
   const float mcap = std::min(s2cut, 174.f);
@@ -1234,9 +1261,8 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
         const int32_t gp = tile_g[k - kPrefetch];
         __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
         __builtin_prefetch(bbox.data() + 4 * static_cast<size_t>(gp));
-        __builtin_prefetch(e_count.data() + tile_e[k - kPrefetch]);
       }
-      if (e_count[tile_e[k]] == 0) continue;  // blended nowhere in this tile: zero gradient
+      if (k_count[k] == 0) continue;  // blended nowhere in this tile: zero gradient
       const int32_t g = tile_g[k];
       const float* P = proj.data() + static_cast<size_t>(g) * kProj;
       const float v = P[1], ca = P[2], cb = P[3], cc = P[4];
@@ -1338,7 +1364,7 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
     for (int64_t i = blk * kBlock; i < i_end; ++i) {
       float acc[kEntryGrad] = {0};
       for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e)
-        if (e_count[e] != 0)
+        if (k_count[e_pos[e]] != 0)
           for (int c = 0; c < kEntryGrad; ++c) acc[c] += eg[static_cast<size_t>(e) * kEntryGrad + c];
       float* gm = g_means + 3 * i;
       gm[0] = gm[1] = gm[2] = 0.f;
@@ -1447,7 +1473,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
   // feature backward took single-threaded), and the row loops' mispredicted exits are paid
   // once per pass instead of once per slice. The slots take E x min(f, 128) floats (26 MB
   // at 30k Gaussians and 128 channels). Slots are written for entries blended somewhere
-  // (e_count > 0) and only those are read.
+  // (k_count > 0) and only those are read.
   const int64_t fb = std::min<int64_t>(f, 8 * kTile);  // channels per pass
   const int64_t fbp = (fb + kTile - 1) / kTile * kTile;
   eg_feat.resize(static_cast<size_t>(E) * fbp);
@@ -1493,8 +1519,8 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
           rs = static_cast<int64_t>(W) * f;
         }
         for (int32_t k = s; k < e_end; ++k) {
+          if (k_count[k] == 0) continue;
           const int32_t e = tile_e[k];
-          if (e_count[e] == 0) continue;
           const Rect rc = rect_in(bbox.data() + 4 * tile_g[k], tl);
           const float* wsrc = wbuf.data() + e_woff[k];
           vf16 acc[nc][ns];
@@ -1535,7 +1561,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
       float* out = g_features + static_cast<size_t>(i) * f + c0;
       for (int64_t c = 0; c < fc; ++c) out[c] = 0.f;
       for (int32_t e = g_eoff[i]; e < g_eoff[i + 1]; ++e) {
-        if (e_count[e] == 0) continue;
+        if (k_count[e_pos[e]] == 0) continue;
         const float* src = eg_feat.data() + static_cast<size_t>(e) * fbp;
 #pragma omp simd
         for (int64_t c = 0; c < fc; ++c) out[c] += src[c];

@@ -37,11 +37,13 @@ struct Raster {
   std::vector<int32_t> tile_g;      // [E] Gaussian index, depth-sorted per tile
   std::vector<int32_t> tile_e;      // [E] entry id (entries numbered per Gaussian)
   std::vector<int32_t> g_eoff;      // [n + 1] entries of Gaussian g: [g_eoff[g], g_eoff[g+1])
-  std::vector<int32_t> e_tile;      // [E] tile of an entry
   std::vector<int64_t> e_woff;      // [E + 1] offsets into wbuf by tile-list index (feature backward only)
   std::vector<float> wbuf;          // blend weight per (entry, pixel of its rect)
-  std::vector<int32_t> e_count;     // [E] pixels where the entry's Gaussian was blended
-  std::vector<uint8_t> e_vis;       // [E] blended there with T > 0.5 somewhere
+  std::vector<int32_t> e_pos;       // [E] tile-list index of an entry
+  // Per tile-list index (the order the tile loops write them in: each tile's slots are
+  // contiguous, so two threads never write one cache line except at tile boundaries).
+  std::vector<int32_t> k_count;     // [E] pixels where the entry's Gaussian was blended
+  std::vector<uint8_t> k_vis;       // [E] blended there with T > 0.5 somewhere
   std::vector<float> t_final;       // [H * W]
   std::vector<int32_t> stop_at;     // [H * W] tile-list index where the pixel stopped, or INT32_MAX
   std::vector<int32_t> tile_kmax;   // [tiles] last tile-list index blended in the tile (or start - 1)
