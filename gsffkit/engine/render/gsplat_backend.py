@@ -18,6 +18,10 @@ Known differences from the api math, all inside gsplat's compiled kernels:
   alpha_min skip usually removes them). ``alpha_min``, ``alpha_max``, ``t_min`` and
   ``sigma_extent`` in the settings are therefore not applied by this backend; scenes with
   opacities below ~0.35 render identically to the torch backend up to float32 rounding.
+  On a SLAM map (the demo's, median opacity 0.99) the two differ at silhouettes and behind
+  opaque surfaces: rgb PSNR ~50 dB between them, alpha up to ~0.17 apart at single pixels
+  (benchmarks/experiments/gsplat_semantics.py). ``backend="torch"`` renders the api's math
+  on CUDA too.
 - gsplat does not report the T > 0.5 visibility or per-Gaussian pixel counts, so
   ``visible``, ``touched`` and ``radii`` come from one no-grad pass of the torch backend
   (exactly the api definitions; it costs about one extra forward of the torch backend), only
