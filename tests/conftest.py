@@ -31,6 +31,15 @@ def shared_data() -> Path:
     return SHARED_DATA
 
 
+@pytest.fixture
+def gsplat_on_cpu(monkeypatch):
+    """gsplat's rasterization() on CPU tensors (tests/engine/gsplat_cpu.py), or skip."""
+    pytest.importorskip("gsplat")
+    from tests.engine.gsplat_cpu import patch_gsplat_for_cpu
+
+    patch_gsplat_for_cpu(monkeypatch)
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     import random

@@ -9,9 +9,10 @@ projection and tile intersection) is gsplat's own code:
   from ``_quat_scale_to_covar_preci``). Its radii use a fixed 3.33 sigma where the CUDA kernel
   shrinks the extent by opacity; that changes which tiles are visited, never a pixel's value
   (the pixels it adds have alpha below the 1/255 skip).
-- ``isect_tiles`` / ``isect_offset_encode`` -> gsplat's pure-torch ``_isect_tiles`` /
-  ``_isect_offset_encode`` (Python loops: small scenes only).
-- ``rasterize_to_pixels`` -> :func:`rasterize_to_pixels` below, written from gsplat 1.5's
+- ``isect_tiles`` -> a vectorised copy of gsplat's pure-torch ``_isect_tiles`` (whose Python
+  loops take seconds for a SLAM map; a test checks the two agree), ``isect_offset_encode`` ->
+  gsplat's pure-torch ``_isect_offset_encode``.
+- ``rasterize_to_pixels`` -> :func:`rasterize_to_pixels` below, written from gsplat 1.5.3's
   ``RasterizeToPixels3DGSFwd.cu``: per tile, Gaussians in their sorted order; sigma =
   conic.x dx^2 / 2 + conic.y dx dy + conic.z dy^2 / 2 at the pixel centre, alpha =
   min(0.999, o exp(-sigma)), skipped when sigma < 0 or alpha < 1/255; a pixel is done
@@ -50,11 +51,32 @@ def fully_fused_projection(means, covars, quats, scales, viewmats, Ks, width, he
 def isect_tiles(means2d, radii, depths, tile_size, tile_width, tile_height, sort=True,
                 segmented=False, packed=False, n_images=None, image_ids=None,
                 gaussian_ids=None):
-    from gsplat.cuda import _torch_impl
-
-    assert not packed and not segmented
-    return _torch_impl._isect_tiles(means2d, radii, depths, tile_size, tile_width, tile_height,
-                                    sort)
+    """gsplat's ``_isect_tiles`` (same tile ranges, ids and order), vectorised: the
+    reference loops over Gaussians and tiles in Python, too slow for a SLAM run."""
+    assert not packed and not segmented and sort
+    n_img, n = means2d.shape[0], means2d.shape[1]
+    tmin = torch.floor(means2d / tile_size - radii / tile_size).int()
+    tmax = torch.ceil(means2d / tile_size + radii / tile_size).int()
+    lim = torch.tensor([tile_width, tile_height], dtype=torch.int32)
+    tmin = torch.minimum(tmin.clamp(min=0), lim)
+    tmax = torch.minimum(tmax.clamp(min=0), lim)
+    span = tmax - tmin  # [I, N, 2]
+    per_gauss = span.prod(-1) * (radii > 0).all(-1)  # [I, N]
+    flat = per_gauss.flatten().long()
+    index = torch.repeat_interleave(torch.arange(flat.numel()), flat)  # image * N + Gaussian
+    # Position of every intersection within its Gaussian's rectangle, row-major (x fastest).
+    first = torch.cumsum(flat, 0) - flat
+    local = torch.arange(index.numel()) - first[index]
+    sx = span.reshape(-1, 2)[index, 0].long()
+    x = tmin.reshape(-1, 2)[index, 0].long() + local % sx
+    y = tmin.reshape(-1, 2)[index, 1].long() + local // sx
+    tile_id = y * tile_width + x
+    image_id = index // n
+    tile_n_bits = (tile_width * tile_height).bit_length()
+    depth_bits = depths.reshape(-1).float().contiguous().view(torch.int32)[index].long() & 0xFFFFFFFF
+    isect_ids = (((image_id << tile_n_bits) | tile_id) << 32) | depth_bits
+    isect_ids, order = torch.sort(isect_ids, stable=True)
+    return per_gauss.int(), isect_ids, index[order].int()
 
 
 def isect_offset_encode(isect_ids, n_images, tile_width, tile_height):
@@ -66,56 +88,58 @@ def isect_offset_encode(isect_ids, n_images, tile_width, tile_height):
 def rasterize_to_pixels(means2d, conics, colors, opacities, image_width, image_height,
                         tile_size, isect_offsets, flatten_ids, backgrounds=None, packed=False,
                         absgrad=False):
-    """[C, H, W, D] colours and [C, H, W, 1] alphas, the CUDA kernel's rules (module doc)."""
+    """[C, H, W, D] colours and [C, H, W, 1] alphas, the CUDA kernel's rules (module doc),
+    all tiles at once: each tile's list padded to the longest with alpha-0 slots."""
     assert not packed
     n_cams, n = means2d.shape[:2]
     d = colors.shape[-1]
     tiles_y, tiles_x = isect_offsets.shape[-2:]
-    bounds = isect_offsets.flatten().tolist() + [int(flatten_ids.numel())]
-    imgs_c, imgs_a = [], []
-    for cam in range(n_cams):
-        img_c = means2d.new_zeros(image_height, image_width, d)
-        img_a = means2d.new_zeros(image_height, image_width, 1)
-        for ty in range(tiles_y):
-            for tx in range(tiles_x):
-                t = (cam * tiles_y + ty) * tiles_x + tx
-                ids = flatten_ids[bounds[t]:bounds[t + 1]].long()
-                y0, x0 = ty * tile_size, tx * tile_size
-                y1, x1 = min(y0 + tile_size, image_height), min(x0 + tile_size, image_width)
-                if ids.numel() == 0:
-                    continue
-                g = ids % n  # flattened (camera, Gaussian) index
-                ys, xs = torch.meshgrid(torch.arange(y0, y1, dtype=means2d.dtype) + 0.5,
-                                        torch.arange(x0, x1, dtype=means2d.dtype) + 0.5,
-                                        indexing="ij")
-                dx = xs.reshape(1, -1) - means2d[cam, g, 0:1]  # [L, P]
-                dy = ys.reshape(1, -1) - means2d[cam, g, 1:2]
-                con = conics[cam, g]
-                sigma = (0.5 * (con[:, 0:1] * dx * dx + con[:, 2:3] * dy * dy)
-                         + con[:, 1:2] * dx * dy)
-                alpha = torch.clamp_max(opacities[cam, g][:, None] * torch.exp(-sigma),
-                                        ALPHA_CLAMP)
-                ok = (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
-                a = torch.where(ok, alpha, torch.zeros_like(alpha))
-                # T in front of each Gaussian; the first one that would leave T <= 1e-4 and
-                # all after it are not blended (T only falls, so "after" is the test itself).
-                t_front = torch.cumprod(torch.cat([torch.ones_like(a[:1]), 1 - a[:-1]]), 0)
-                a = torch.where(ok & (t_front * (1 - a) > T_DONE), a, torch.zeros_like(a))
-                t_front = torch.cumprod(torch.cat([torch.ones_like(a[:1]), 1 - a[:-1]]), 0)
-                w = a * t_front  # [L, P]
-                c = w.t() @ colors[cam, g]  # [P, D]
-                acc = 1 - t_front[-1] * (1 - a[-1])
-                img_c = img_c.index_put((torch.arange(y0, y1)[:, None],
-                                         torch.arange(x0, x1)[None, :]),
-                                        c.reshape(y1 - y0, x1 - x0, d))
-                img_a = img_a.index_put((torch.arange(y0, y1)[:, None],
-                                         torch.arange(x0, x1)[None, :]),
-                                        acc.reshape(y1 - y0, x1 - x0, 1))
-        if backgrounds is not None:
-            img_c = img_c + backgrounds[cam] * (1 - img_a)
-        imgs_c.append(img_c)
-        imgs_a.append(img_a)
-    return torch.stack(imgs_c), torch.stack(imgs_a)
+    n_tiles = n_cams * tiles_y * tiles_x
+    start = isect_offsets.reshape(-1).long()
+    count = torch.diff(start, append=torch.tensor([flatten_ids.numel()])).clamp(min=0)
+    slots = max(int(count.max()) if n_tiles else 0, 1)
+    pos = start[:, None] + torch.arange(slots)[None, :]  # [tiles, slots]
+    used = torch.arange(slots)[None, :] < count[:, None]
+    padded = torch.cat([flatten_ids.long(), torch.zeros(1, dtype=torch.long)])  # unused slots: 0
+    ids = padded[torch.where(used, pos, torch.full_like(pos, flatten_ids.numel()))]
+    cam, g = ids // n, ids % n  # flattened (camera, Gaussian) index
+    # Pixel centres of every tile, [tiles, P] with P = tile_size^2 (some outside the image).
+    t = torch.arange(n_tiles)
+    ty, tx = (t // tiles_x) % tiles_y, t % tiles_x
+    py, px = torch.meshgrid(torch.arange(tile_size), torch.arange(tile_size), indexing="ij")
+    ys = ty[:, None] * tile_size + py.reshape(1, -1)
+    xs = tx[:, None] * tile_size + px.reshape(1, -1)
+    dt = means2d.dtype
+    dx = (xs.to(dt) + 0.5)[:, None, :] - means2d[cam, g, 0][..., None]  # [tiles, slots, P]
+    dy = (ys.to(dt) + 0.5)[:, None, :] - means2d[cam, g, 1][..., None]
+    con = conics[cam, g]  # [tiles, slots, 3]
+    sigma = (0.5 * (con[..., 0:1] * dx * dx + con[..., 2:3] * dy * dy)
+             + con[..., 1:2] * dx * dy)
+    alpha = torch.clamp_max(opacities[cam, g][..., None] * torch.exp(-sigma), ALPHA_CLAMP)
+    ok = used[..., None] & (sigma >= 0) & (alpha >= ALPHA_THRESHOLD)
+    a = torch.where(ok, alpha, torch.zeros_like(alpha))
+
+    def t_front(a):  # transmittance in front of each slot
+        return torch.cumprod(torch.cat([torch.ones_like(a[:, :1]), 1 - a[:, :-1]], 1), 1)
+
+    # The first Gaussian that would leave T <= 1e-4 and all after it are not blended (T only
+    # falls, so "after" is the same test).
+    a = torch.where(ok & (t_front(a) * (1 - a) > T_DONE), a, torch.zeros_like(a))
+    tf = t_front(a)
+    w = a * tf  # [tiles, slots, P]
+    c = torch.einsum("tsp,tsd->tpd", w, colors[cam, g])  # [tiles, P, D]
+    acc = 1 - tf[:, -1] * (1 - a[:, -1])  # [tiles, P]
+    # Back to images: pixel (cam, y, x) is slot (tile, y % ts * ts + x % ts).
+    yy, xx = torch.meshgrid(torch.arange(image_height), torch.arange(image_width), indexing="ij")
+    local = (yy % tile_size) * tile_size + xx % tile_size
+    tile_of_px = (yy // tile_size) * tiles_x + xx // tile_size
+    src = ((torch.arange(n_cams)[:, None, None] * tiles_y * tiles_x + tile_of_px) * tile_size ** 2
+           + local)  # [C, H, W]
+    img_c = c.reshape(-1, d)[src]
+    img_a = acc.reshape(-1)[src][..., None]
+    if backgrounds is not None:
+        img_c = img_c + backgrounds[:, None, None, :] * (1 - img_a)
+    return img_c, img_a
 
 
 def patch_gsplat_for_cpu(monkeypatch) -> None:

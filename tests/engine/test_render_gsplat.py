@@ -33,14 +33,6 @@ def gsplat_ok():
         pytest.skip(reason)
 
 
-@pytest.fixture
-def gsplat_on_cpu(monkeypatch):
-    pytest.importorskip("gsplat")
-    from tests.engine.gsplat_cpu import patch_gsplat_for_cpu
-
-    patch_gsplat_for_cpu(monkeypatch)
-
-
 def _scene(seed, n, f, device="cuda"):
     scene = make_scene(seed, n=n, width=64, height=48, n_features=f, dtype=torch.float32,
                        device=device)
@@ -153,3 +145,19 @@ def test_gsplat_not_available_on_cpu():
 
     ok, reason = gsplat_backend.available(torch.device("cpu"))
     assert not ok and "CUDA" in reason
+
+
+def test_cpu_tile_intersection_matches_gsplats_reference(gsplat_on_cpu):
+    from gsplat.cuda import _torch_impl
+
+    from tests.engine.gsplat_cpu import isect_tiles
+
+    g = torch.Generator().manual_seed(0)
+    means2d = torch.rand(1, 300, 2, generator=g) * torch.tensor([100.0, 70.0]) - 10
+    radii = (torch.rand(1, 300, 2, generator=g) * 20).int()
+    radii[0, :20] = 0  # culled
+    depths = torch.rand(1, 300, generator=g) * 5 + 0.1
+    want = _torch_impl._isect_tiles(means2d, radii, depths, 16, 6, 4, True)
+    got = isect_tiles(means2d, radii, depths, 16, 6, 4)
+    for a, b in zip(got, want):
+        assert torch.equal(a.long(), b.long())
