@@ -264,6 +264,33 @@ def test_pooled_raster_state_is_never_shared_by_live_graphs():
         assert torch.equal(means.grad, ref.grad)
 
 
+def test_pooled_feature_images_are_reused_only_once_dead(monkeypatch):
+    """Large feature images come from a pool of blocks that return when their tensor dies:
+    the same values and gradients as plain tensors, a dead image's block reused, a live one
+    never shared."""
+    scene = make_scene(7, n=400, width=50, height=40, n_features=20, dtype=torch.float32)
+    monkeypatch.setattr(cpu_backend, "POOLED_MIN_BYTES", 1 << 62)  # plain tensors
+    want, want_g = _render_with_grads(scene, CPU, 20, dtype=torch.float32)
+    monkeypatch.setattr(cpu_backend, "POOLED_MIN_BYTES", 0)  # every feature image pooled
+    got, got_g = _render_with_grads(scene, CPU, 20, dtype=torch.float32)
+    assert torch.equal(got.features, want.features)
+    for name in ("means", "log_scales", "opacity_logits", "colors", "features", "pose_delta"):
+        assert torch.equal(got_g[name], want_g[name]), name
+
+    def feature_image():
+        return render(scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
+                      scene.camera, features=scene.features, render_features=True,
+                      settings=CPU).features
+
+    a = feature_image()
+    b = feature_image()
+    assert a.data_ptr() != b.data_ptr() and torch.equal(a, b)  # both alive: two blocks
+    ptr_a = a.data_ptr()
+    del a
+    c = feature_image()  # a's block came back and is handed out again
+    assert c.data_ptr() == ptr_a and torch.equal(c, b)
+
+
 def test_build_dir_follows_torch_extensions_dir(monkeypatch, tmp_path):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     path = cpu_backend._build_dir("gsffkit_render_cpu_x")

@@ -214,6 +214,21 @@ def _ptr(t: torch.Tensor | None) -> int:
     return 0 if t is None else t.data_ptr()
 
 
+POOLED_MIN_BYTES = 16 << 20
+"""Feature images from this size on come from the extension's pool of reused blocks: glibc
+maps larger allocations fresh each time (above 32 MB at the latest), and their page faults
+made 320x240 x 132 channels cost more per pixel than 160x120 (benchmarks/results/render.md,
+"Session 6")."""
+
+
+def _feature_image(ext, h: int, w: int, f: int) -> torch.Tensor:
+    """An uninitialised [h, w, f] float32 tensor (the kernel writes every element)."""
+    if h * w * f * 4 < POOLED_MIN_BYTES:
+        return torch.empty(h, w, f, dtype=torch.float32)
+    # The tensor keeps the block alive; when its storage is freed the block returns to the pool.
+    return torch.frombuffer(ext.PooledBlock(h * w * f), dtype=torch.float32).view(h, w, f)
+
+
 class _CpuRender(torch.autograd.Function):
     """Inputs float32 contiguous CPU tensors (the pose delta float64, or None); outputs rgb,
     depth, alpha, feat, vis, touched, radii. The pose is se3_exp(pose_delta) @ w2c, applied
@@ -229,7 +244,7 @@ class _CpuRender(torch.autograd.Function):
         rgb = torch.empty(h, w, 3, dtype=torch.float32)
         depth = torch.empty(h, w, dtype=torch.float32)
         alpha = torch.empty(h, w, dtype=torch.float32)
-        feat = torch.empty(h, w, f, dtype=torch.float32) if f else rgb.new_empty(h, w, 0)
+        feat = _feature_image(ext, h, w, f) if f else rgb.new_empty(h, w, 0)
         # Written for every Gaussian by the kernel (bool is one byte, 0 or 1).
         visible = torch.empty(n, dtype=torch.bool)
         touched = torch.empty(n, dtype=torch.int32)

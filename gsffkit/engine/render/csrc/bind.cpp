@@ -4,7 +4,10 @@
 #include <pybind11/pybind11.h>
 
 #include <cstdint>
+#include <cstdlib>
+#include <map>
 #include <memory>
+#include <mutex>
 
 #include "gn_track.h"
 #include "render_cpu.h"
@@ -20,10 +23,79 @@ T* ptr(std::uintptr_t a) {
   return reinterpret_cast<T*>(a);
 }
 
+// Large output buffers (the feature image) that come back for reuse when their tensor dies.
+// glibc maps every allocation above its mmap threshold (adaptive, at most 32 MB) fresh and
+// unmaps it on free, so a 40 MB feature image (320x240 x 132 channels) was page-faulted in
+// again by every render: the forward composite took 11-16 ms instead of ~5. The Python side
+// wraps a block with torch.frombuffer, which holds the block object until the tensor's
+// storage is freed; the block's destructor then puts the memory here. At most kPoolMaxBytes
+// wait here; beyond that blocks are freed.
+constexpr size_t kPoolMaxBytes = size_t(1) << 30;
+
+struct BlockPool {
+  std::mutex m;
+  std::multimap<size_t, void*> free_blocks;  // by size in bytes
+  size_t held = 0;
+
+  void* take(size_t bytes) {
+    {
+      std::lock_guard<std::mutex> lock(m);
+      auto it = free_blocks.find(bytes);
+      if (it != free_blocks.end()) {
+        void* p = it->second;
+        free_blocks.erase(it);
+        held -= bytes;
+        return p;
+      }
+    }
+    void* p = std::aligned_alloc(64, (bytes + 63) / 64 * 64);
+    if (!p) throw std::bad_alloc();
+    return p;
+  }
+
+  void give(void* p, size_t bytes) {
+    std::lock_guard<std::mutex> lock(m);
+    if (held + bytes > kPoolMaxBytes) {
+      std::free(p);
+      return;
+    }
+    free_blocks.emplace(bytes, p);
+    held += bytes;
+  }
+};
+
+BlockPool& block_pool() {
+  static BlockPool* pool = new BlockPool();  // never destroyed: blocks may die at exit
+  return *pool;
+}
+
+struct PooledBlock {
+  float* data;
+  size_t count;  // floats
+  explicit PooledBlock(size_t n)
+      : data(static_cast<float*>(block_pool().take(n * sizeof(float)))), count(n) {}
+  ~PooledBlock() { block_pool().give(data, count * sizeof(float)); }
+  PooledBlock(const PooledBlock&) = delete;
+  PooledBlock& operator=(const PooledBlock&) = delete;
+};
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "gsffkit compiled CPU Gaussian rasterizer";
+  py::class_<PooledBlock>(m, "PooledBlock", py::buffer_protocol(), py::module_local())
+      .def(py::init<size_t>())
+      .def_buffer([](PooledBlock& b) {
+        return py::buffer_info(b.data, sizeof(float), py::format_descriptor<float>::format(), 1,
+                               {static_cast<py::ssize_t>(b.count)}, {sizeof(float)});
+      })
+      .def_property_readonly("address", [](const PooledBlock& b) {
+        return reinterpret_cast<std::uintptr_t>(b.data);
+      });
+  m.def("pooled_bytes", []() {
+    std::lock_guard<std::mutex> lock(block_pool().m);
+    return block_pool().held;
+  });
   m.attr("ABI") = 3;
   // module_local: builds for two instruction sets can be loaded in one process (the tests do).
   py::class_<gsffcpu::GnParams>(m, "GnParams", py::module_local())
