@@ -2,8 +2,8 @@
 
 gsplat has no CPU path: ``rasterization()`` (pure Python) calls four compiled CUDA primitives.
 :func:`patch_gsplat_for_cpu` swaps those names in ``gsplat.rendering`` for CPU equivalents,
-so that everything else (gsplat's argument handling, render modes, channel layout, the EWA
-projection and tile intersection) is gsplat's own code:
+so that the rest (gsplat's argument handling, render modes, channel layout, its EWA
+projection) is gsplat's own code:
 
 - ``fully_fused_projection`` -> gsplat's pure-torch ``_fully_fused_projection`` (covariances
   from ``_quat_scale_to_covar_preci``). Its radii use a fixed 3.33 sigma where the CUDA kernel
