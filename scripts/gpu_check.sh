@@ -11,7 +11,8 @@
 #
 # "run" installs the wheel into /tmp/site, builds gsplat's extension for this GPU's
 # architecture only (timed; minutes), runs the gpu-marked tests (gsplat parity against the
-# torch backend, torch backend on CUDA against the CPU), then times the torch and gsplat
+# torch backend, torch backend on CUDA against the CPU, the SLAM loop on CUDA with the torch
+# and auto (gsplat) backends against the CPU run), then times the torch and gsplat
 # backends on CUDA at the headline configuration (320x240, 30k Gaussians, RGB+D, and 20
 # channels). Logs and JSON lines go to $OUT (they come back to the calling machine).
 set -uo pipefail
@@ -35,7 +36,7 @@ run)
     > "$out/gsplat_build.log" 2>&1
   tail -5 "$out/gsplat_build.log"
   python3 -m pytest -q -p no:cacheprovider -m gpu tests/engine/test_render_gsplat.py \
-    tests/engine/test_render_torch.py 2>&1 | tee "$out/gpu_tests.log"
+    tests/engine/test_render_torch.py tests/engine/test_slam.py 2>&1 | tee "$out/gpu_tests.log"
   rc=${PIPESTATUS[0]}
   for ch in 4 20; do
     for b in gsplat torch; do

@@ -102,24 +102,45 @@ def test_two_runs_are_bit_identical(room, first_run):
         assert np.array_equal(v.numpy(), getattr(again.gmap, k).numpy()), k
 
 
+SHORT = {"tracking.iters": 20, "mapping.first_iterations": 40, "mapping.iterations": 8,
+         "features.iterations": 4, "keyframes.max_interval": 2}
+
+
+def _short_runs(room, backend, device="cpu"):
+    """The first 6 frames with the cpu backend on CPU and with ``backend`` on ``device``:
+    (reference, result, [ATE cm of each])."""
+    src, frames = room
+    obs, priors = [f.observation() for f in frames[:6]], build_priors("gt", src)
+    ref = run_slam(obs, priors, tiny_config(**SHORT))
+    res = run_slam(obs, priors, tiny_config(**SHORT, **{"render.backend": backend}), device=device)
+    gt = np.stack([f.cam_to_world for f in frames[:6]])
+    errs = [ate(np.stack([invert_se3(T) for T in r.world_to_cam]), gt).value_cm for r in (ref, res)]
+    return ref, res, errs
+
+
 def test_loop_runs_through_gsplats_front_end(room, gsplat_on_cpu):
     """render.backend=gsplat, as on a GPU (per-Gaussian outputs only where the loop asks for
     them, features in a pass of their own), through gsplat's rasterization() on CPU
     (tests/engine/gsplat_cpu.py): the same map and trajectory as the cpu backend up to the
     differences of gsplat's rules (its alpha clamp and no 3-sigma cut: 0.83 against 0.86 cm
     of ATE when written)."""
-    src, frames = room
-    short = {"tracking.iters": 20, "mapping.first_iterations": 40, "mapping.iterations": 8,
-             "features.iterations": 4, "keyframes.max_interval": 2}
-    obs, priors = [f.observation() for f in frames[:6]], build_priors("gt", src)
-    ref = run_slam(obs, priors, tiny_config(**short))
-    res = run_slam(obs, priors, tiny_config(**short, **{"render.backend": "gsplat"}))
-    gt = np.stack([f.cam_to_world for f in frames[:6]])
-    errs = [ate(np.stack([invert_se3(T) for T in r.world_to_cam]), gt).value_cm for r in (ref, res)]
+    ref, res, errs = _short_runs(room, "gsplat")
     assert res.keyframe_indices == ref.keyframe_indices and len(res.keyframe_indices) >= 3
     assert abs(errs[1] - errs[0]) < 0.2 and errs[1] < 2.0, errs
     assert abs(len(res.gmap) - len(ref.gmap)) <= 0.02 * len(ref.gmap)
     assert res.counts["feature_renders"] == ref.counts["feature_renders"] > 0
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("backend", ["torch", "auto"])  # auto: gsplat where it imports
+def test_loop_on_cuda_matches_cpu(room, backend):
+    """The loop with the map and images on CUDA (device handling end to end), against the
+    cpu backend's run on CPU."""
+    ref, res, errs = _short_runs(room, backend, device="cuda")
+    assert res.gmap.means.device.type == "cuda"
+    assert len(res.keyframe_indices) >= 3
+    assert abs(errs[1] - errs[0]) < 0.3 and errs[1] < 2.0, errs
+    assert abs(len(res.gmap) - len(ref.gmap)) <= 0.05 * len(ref.gmap)
 
 
 def test_no_priors_skips_feature_pass(room):
