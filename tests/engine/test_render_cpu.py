@@ -289,6 +289,13 @@ def test_pooled_feature_images_are_reused_only_once_dead(monkeypatch):
     del a
     c = feature_image()  # a's block came back and is handed out again
     assert c.data_ptr() == ptr_a and torch.equal(c, b)
+    del b
+    ext = cpu_backend.extension()
+    waiting = ext.pooled_bytes()
+    assert waiting >= 50 * 40 * 20 * 4  # b's block
+    assert cpu_backend.release_pooled_memory() == waiting and ext.pooled_bytes() == 0
+    del c  # a block in use when the pool was emptied still comes back afterwards
+    assert ext.pooled_bytes() == 50 * 40 * 20 * 4
 
 
 def test_build_dir_follows_torch_extensions_dir(monkeypatch, tmp_path):

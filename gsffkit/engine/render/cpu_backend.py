@@ -221,6 +221,12 @@ made 320x240 x 132 channels cost more per pixel than 160x120 (benchmarks/results
 "Session 6")."""
 
 
+def release_pooled_memory() -> int:
+    """Free the pooled feature-image blocks no tensor uses (at most 1 GB waits for reuse);
+    returns the bytes freed. Blocks still in use return to the pool when their tensor dies."""
+    return int(_STATE["module"].release_pooled()) if "module" in _STATE else 0
+
+
 def _feature_image(ext, h: int, w: int, f: int) -> torch.Tensor:
     """An uninitialised [h, w, f] float32 tensor (the kernel writes every element)."""
     if h * w * f * 4 < POOLED_MIN_BYTES:

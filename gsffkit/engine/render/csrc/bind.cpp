@@ -53,6 +53,15 @@ struct BlockPool {
     return p;
   }
 
+  size_t release() {  // frees every waiting block; returns the bytes freed
+    std::lock_guard<std::mutex> lock(m);
+    for (auto& kv : free_blocks) std::free(kv.second);
+    free_blocks.clear();
+    const size_t freed = held;
+    held = 0;
+    return freed;
+  }
+
   void give(void* p, size_t bytes) {
     std::lock_guard<std::mutex> lock(m);
     if (held + bytes > kPoolMaxBytes) {
@@ -96,6 +105,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
     std::lock_guard<std::mutex> lock(block_pool().m);
     return block_pool().held;
   });
+  m.def("release_pooled", []() { return block_pool().release(); });
   m.attr("ABI") = 3;
   // module_local: builds for two instruction sets can be loaded in one process (the tests do).
   py::class_<gsffcpu::GnParams>(m, "GnParams", py::module_local())
