@@ -3,7 +3,7 @@
 # torch goes in first (the local CPU wheel, 2.13.0) so pip never pulls a multi-GB CUDA build.
 # GPU users: install your own CUDA torch into .venv first (it is kept), or set
 #   GSFFKIT_TORCH="torch==2.13.0 --index-url https://download.pytorch.org/whl/cu126"
-# and add the gsplat extra: GSFFKIT_EXTRAS="dev,gpu".
+# (gsplat, for the CUDA backend, is in the dev extra installed here; elsewhere the gpu extra).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
