@@ -21,12 +21,12 @@ import torch
 
 from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.engine.render import backends, cpu_backend
+from tests.engine.render_grads import XI, render_with_grads
 from tests.engine.render_reference import make_scene, reference_render
 
 BG = (0.2, 0.4, 0.6)
 CPU = RenderSettings(backend="cpu", background=BG)
 TORCH = RenderSettings(backend="torch", background=BG)
-XI = (0.02, -0.01, 0.03, 0.01, 0.02, -0.015)
 
 # (seed, N, width, height, F): overlapping clusters, border straddlers, behind-camera and
 # beyond-far Gaussians, off-image ones, tiny and huge ones (make_scene mixes them all).
@@ -48,28 +48,6 @@ def _inputs(scene, dtype=torch.float64):
     return [t.detach().to(dtype).clone().requires_grad_(True)
             for t in (scene.means, scene.log_scales, scene.opacity_logits, scene.colors,
                       scene.features)]
-
-
-def _render_with_grads(scene, settings, n_feat, dtype=torch.float64, seed=0):
-    """Render with pose delta and a random linear loss on every output; returns out, grads."""
-    args = _inputs(scene, dtype)
-    xi = torch.tensor(XI, dtype=dtype, requires_grad=True)
-    camera = Camera(scene.camera.fx, scene.camera.fy, scene.camera.cx, scene.camera.cy,
-                    scene.camera.width, scene.camera.height, scene.camera.world_to_cam.to(dtype))
-    out = render(*args[:4], camera, features=args[4] if n_feat else None, pose_delta=xi,
-                 render_features=bool(n_feat), settings=settings)
-    g = torch.Generator().manual_seed(seed)
-    loss = ((out.rgb * torch.randn(out.rgb.shape, generator=g, dtype=dtype)).sum()
-            + (out.depth * torch.randn(out.depth.shape, generator=g, dtype=dtype)).sum()
-            + (out.alpha * torch.randn(out.alpha.shape, generator=g, dtype=dtype)).sum())
-    if n_feat:
-        loss = loss + (out.features * torch.randn(out.features.shape, generator=g,
-                                                  dtype=dtype)).sum()
-    loss.backward()
-    grads = {name: a.grad for name, a in zip(("means", "log_scales", "opacity_logits",
-                                              "colors", "features"), args)}
-    grads["pose_delta"] = xi.grad
-    return out, grads
 
 
 def _scene(seed, n, w, h, f):
@@ -117,8 +95,8 @@ def _assert_grad_close(name, got, want):
 
 def _check_gradients(seed, n, w, h, f):
     scene = _scene(seed, n, w, h, f)
-    out_c, g_cpu = _render_with_grads(scene, CPU, f)
-    out_t, g_ref = _render_with_grads(scene, TORCH, f)
+    out_c, g_cpu = render_with_grads(scene, CPU, f)
+    out_t, g_ref = render_with_grads(scene, TORCH, f)
     torch.testing.assert_close(out_c.rgb, out_t.rgb, atol=2e-6, rtol=0)
     for name in ("means", "log_scales", "opacity_logits", "colors", "pose_delta"):
         assert g_ref[name].abs().max() > 0, name  # the scene exercises this gradient
@@ -170,8 +148,8 @@ def test_isa_override_rejects_unknown_and_unsupported(monkeypatch):
 
 def test_float32_inputs_match_torch_float32():
     scene = make_scene(4, n=400, width=50, height=40, n_features=16, dtype=torch.float32)
-    out_c, g_cpu = _render_with_grads(scene, CPU, 16, dtype=torch.float32)
-    out_t, g_ref = _render_with_grads(scene, TORCH, 16, dtype=torch.float32)
+    out_c, g_cpu = render_with_grads(scene, CPU, 16, dtype=torch.float32)
+    out_t, g_ref = render_with_grads(scene, TORCH, 16, dtype=torch.float32)
     assert out_c.rgb.dtype == torch.float32
     for name in ("rgb", "alpha", "features"):
         torch.testing.assert_close(getattr(out_c, name), getattr(out_t, name), atol=3e-6, rtol=0)
@@ -233,7 +211,7 @@ def test_thread_count_does_not_change_result(n_feat):
     try:
         for threads in (1, 2):
             torch.set_num_threads(threads)
-            outs.append(_render_with_grads(scene, CPU, n_feat, dtype=torch.float32))
+            outs.append(render_with_grads(scene, CPU, n_feat, dtype=torch.float32))
     finally:
         torch.set_num_threads(before)
     (o1, g1), (o2, g2) = outs
@@ -270,9 +248,9 @@ def test_pooled_feature_images_are_reused_only_once_dead(monkeypatch):
     never shared."""
     scene = make_scene(7, n=400, width=50, height=40, n_features=20, dtype=torch.float32)
     monkeypatch.setattr(cpu_backend, "POOLED_MIN_BYTES", 1 << 62)  # plain tensors
-    want, want_g = _render_with_grads(scene, CPU, 20, dtype=torch.float32)
+    want, want_g = render_with_grads(scene, CPU, 20, dtype=torch.float32)
     monkeypatch.setattr(cpu_backend, "POOLED_MIN_BYTES", 0)  # every feature image pooled
-    got, got_g = _render_with_grads(scene, CPU, 20, dtype=torch.float32)
+    got, got_g = render_with_grads(scene, CPU, 20, dtype=torch.float32)
     assert torch.equal(got.features, want.features)
     for name in ("means", "log_scales", "opacity_logits", "colors", "features", "pose_delta"):
         assert torch.equal(got_g[name], want_g[name]), name

@@ -16,11 +16,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from gsffkit.engine.render import Camera, RenderSettings, render
+from gsffkit.engine.render import RenderSettings, render
+from tests.engine.render_grads import render_with_grads
 from tests.engine.render_reference import make_scene
 
 BG = (0.2, 0.4, 0.6)
-XI = (0.02, -0.01, 0.03, 0.01, 0.02, -0.015)
 
 
 @pytest.fixture(scope="module")
@@ -43,27 +43,8 @@ def _scene(seed, n, f, device="cuda"):
 
 
 def _run(scene, logits, backend, f):
-    device = scene.means.device
-    args = [t.detach().clone().requires_grad_(True)
-            for t in (scene.means, scene.log_scales, logits, scene.colors, scene.features)]
-    xi = torch.tensor(XI, device=device, requires_grad=True)
-    cam = scene.camera
-    out = render(*args[:4], Camera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                                   cam.world_to_cam), features=args[4] if f else None,
-                 pose_delta=xi, render_features=bool(f),
-                 settings=RenderSettings(backend=backend, background=BG))
-    g = torch.Generator(device=device).manual_seed(0)
-    loss = ((out.rgb * torch.randn(out.rgb.shape, generator=g, device=device)).sum()
-            + (out.depth * torch.randn(out.depth.shape, generator=g, device=device)).sum()
-            + (out.alpha * torch.randn(out.alpha.shape, generator=g, device=device)).sum())
-    if f:
-        loss = loss + (out.features * torch.randn(out.features.shape, generator=g,
-                                                  device=device)).sum()
-    loss.backward()
-    grads = dict(zip(("means", "log_scales", "opacity_logits", "colors", "features"),
-                     (a.grad for a in args)))
-    grads["pose_delta"] = xi.grad
-    return out, grads
+    return render_with_grads(scene, RenderSettings(backend=backend, background=BG), f,
+                             opacity_logits=logits)
 
 
 def _close(got, want):
