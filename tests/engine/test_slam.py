@@ -106,25 +106,34 @@ SHORT = {"tracking.iters": 20, "mapping.first_iterations": 40, "mapping.iteratio
          "features.iterations": 4, "keyframes.max_interval": 2}
 
 
-def _short_runs(room, backend, device="cpu"):
-    """The first 6 frames with the cpu backend on CPU and with ``backend`` on ``device``:
-    (reference, result, [ATE cm of each])."""
+def _short_run(room, backend="cpu", device="cpu"):
+    """The first 6 frames with ``backend`` on ``device``: (result, ATE cm)."""
     src, frames = room
     obs, priors = [f.observation() for f in frames[:6]], build_priors("gt", src)
-    ref = run_slam(obs, priors, tiny_config(**SHORT))
     res = run_slam(obs, priors, tiny_config(**SHORT, **{"render.backend": backend}), device=device)
     gt = np.stack([f.cam_to_world for f in frames[:6]])
-    errs = [ate(np.stack([invert_se3(T) for T in r.world_to_cam]), gt).value_cm for r in (ref, res)]
-    return ref, res, errs
+    return res, ate(np.stack([invert_se3(T) for T in res.world_to_cam]), gt).value_cm
 
 
-def test_loop_runs_through_gsplats_front_end(room, gsplat_on_cpu):
+@pytest.fixture(scope="module")
+def short_ref(room):
+    """_short_run with the cpu backend on CPU: the reference of the backend / device runs."""
+    return _short_run(room)
+
+
+def _short_runs(room, short_ref, backend, device="cpu"):
+    """(reference, result, [ATE cm of each]) for ``backend`` on ``device``."""
+    (ref, ref_err), (res, err) = short_ref, _short_run(room, backend, device)
+    return ref, res, [ref_err, err]
+
+
+def test_loop_runs_through_gsplats_front_end(room, short_ref, gsplat_on_cpu):
     """render.backend=gsplat, as on a GPU (per-Gaussian outputs only where the loop asks for
     them, features in a pass of their own), through gsplat's rasterization() on CPU
     (tests/engine/gsplat_cpu.py): the same map and trajectory as the cpu backend up to the
     differences of gsplat's rules (its alpha clamp and no 3-sigma cut: 0.83 against 0.86 cm
     of ATE when written)."""
-    ref, res, errs = _short_runs(room, "gsplat")
+    ref, res, errs = _short_runs(room, short_ref, "gsplat")
     assert res.keyframe_indices == ref.keyframe_indices and len(res.keyframe_indices) >= 3
     assert abs(errs[1] - errs[0]) < 0.2 and errs[1] < 2.0, errs
     assert abs(len(res.gmap) - len(ref.gmap)) <= 0.02 * len(ref.gmap)
@@ -133,10 +142,10 @@ def test_loop_runs_through_gsplats_front_end(room, gsplat_on_cpu):
 
 @pytest.mark.gpu
 @pytest.mark.parametrize("backend", ["torch", "auto"])  # auto: gsplat where it imports
-def test_loop_on_cuda_matches_cpu(room, backend):
+def test_loop_on_cuda_matches_cpu(room, short_ref, backend):
     """The loop with the map and images on CUDA (device handling end to end), against the
     cpu backend's run on CPU."""
-    ref, res, errs = _short_runs(room, backend, device="cuda")
+    ref, res, errs = _short_runs(room, short_ref, backend, device="cuda")
     assert res.gmap.means.device.type == "cuda"
     assert len(res.keyframe_indices) >= 3
     assert abs(errs[1] - errs[0]) < 0.3 and errs[1] < 2.0, errs

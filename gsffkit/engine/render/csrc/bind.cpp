@@ -98,9 +98,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       .def_buffer([](PooledBlock& b) {
         return py::buffer_info(b.data, sizeof(float), py::format_descriptor<float>::format(), 1,
                                {static_cast<py::ssize_t>(b.count)}, {sizeof(float)});
-      })
-      .def_property_readonly("address", [](const PooledBlock& b) {
-        return reinterpret_cast<std::uintptr_t>(b.data);
       });
   m.def("pooled_bytes", []() {
     std::lock_guard<std::mutex> lock(block_pool().m);
