@@ -133,9 +133,9 @@ def worker(res: tuple[int, int], n: int, channels: int, backend: str, reps: int,
     fleaf = feats.clone().requires_grad_(True) if n_feat else None
     xi = torch.zeros(6, requires_grad=True, device=dev)
     if backend == "cpu":  # build/load outside the timed region
-        from gsffkit.engine.render import cpu_backend
+        from gsffkit.engine import native
 
-        cpu_backend.extension()
+        native.extension()
 
     def clear_grads():
         for t in (*leaves, fleaf, xi):

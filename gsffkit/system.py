@@ -65,7 +65,8 @@ def system_report() -> SystemReport:
     """Probe everything (builds the compiled CPU renderer on first use, like rendering does)."""
     import torch
 
-    from gsffkit.engine.render import backends, cpu_backend
+    from gsffkit.engine import native
+    from gsffkit.engine.render import backends
 
     cuda_ok = torch.cuda.is_available()
     cuda = torch.cuda.get_device_name(0) if cuda_ok else "not available (torch.cuda.is_available() is False)"
@@ -76,7 +77,7 @@ def system_report() -> SystemReport:
             ok, reason = backends.backend_available(name, dev)
             detail = ""
             if name == "cpu" and dev == "cpu" and ok:
-                info = cpu_backend.build_info()
+                info = native.build_info()
                 detail = f"{info['isa']} build in {info['build_dir']}"
             rows.append(BackendStatus(name, dev, ok, "" if ok else reason, detail))
     if not cuda_ok:

@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from gsffkit.engine.render import Camera, RenderSettings, render
+from gsffkit.engine import native
 from gsffkit.engine.render import backends, cpu_backend
 from tests.engine.render_grads import XI, render_with_grads
 from tests.engine.render_reference import make_scene, reference_render
@@ -118,32 +119,32 @@ def test_portable_builds_match_oracle_and_torch(isa, monkeypatch):
     rounding by a magic number, the scalar rgb write-out, two ymm or four xmm registers per
     16-lane group): every scene's forward against the oracle and gradients against torch.
     One build per instruction set (about a minute the first time, cached after)."""
-    if not cpu_backend._ISA_NEEDS[isa] <= cpu_backend._cpu_flags():
+    if not native._ISA_NEEDS[isa] <= native._cpu_flags():
         pytest.skip(f"this CPU cannot run the {isa} build")
     monkeypatch.setenv("GSFFKIT_CPU_ISA", isa)
-    cpu_backend.reset_build_cache()
+    native.reset_build_cache()
     backends.reset_backend_cache()
     try:
         ok, reason = cpu_backend.available(torch.device("cpu"))
         assert ok, reason
-        assert cpu_backend.build_info()["isa"] == isa
+        assert native.build_info()["isa"] == isa
         for params in SCENES:
             _check_forward(*params)
             _check_gradients(*params)
     finally:
         monkeypatch.undo()
-        cpu_backend.reset_build_cache()
+        native.reset_build_cache()
         backends.reset_backend_cache()
 
 
 def test_isa_override_rejects_unknown_and_unsupported(monkeypatch):
     monkeypatch.setenv("GSFFKIT_CPU_ISA", "sse9")
     with pytest.raises(RuntimeError, match="GSFFKIT_CPU_ISA='sse9': expected one of"):
-        cpu_backend.build_info()
-    monkeypatch.setattr(cpu_backend, "_cpu_flags", lambda: {"sse2"})
+        native.build_info()
+    monkeypatch.setattr(native, "_cpu_flags", lambda: {"sse2"})
     monkeypatch.setenv("GSFFKIT_CPU_ISA", "avx2")
     with pytest.raises(RuntimeError, match="this CPU lacks avx2, fma"):
-        cpu_backend.build_info()
+        native.build_info()
 
 
 def test_float32_inputs_match_torch_float32():
@@ -268,7 +269,7 @@ def test_pooled_feature_images_are_reused_only_once_dead(monkeypatch):
     c = feature_image()  # a's block came back and is handed out again
     assert c.data_ptr() == ptr_a and torch.equal(c, b)
     del b
-    ext = cpu_backend.extension()
+    ext = native.extension()
     waiting = ext.pooled_bytes()
     assert waiting >= 50 * 40 * 20 * 4  # b's block
     assert cpu_backend.release_pooled_memory() == waiting and ext.pooled_bytes() == 0
@@ -278,8 +279,8 @@ def test_pooled_feature_images_are_reused_only_once_dead(monkeypatch):
 
 def test_build_dir_follows_torch_extensions_dir(monkeypatch, tmp_path):
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
-    path = cpu_backend._build_dir("gsffkit_render_cpu_x")
-    assert path.is_dir() and path.parent.parent == tmp_path and path.name == "gsffkit_render_cpu_x"
+    path = native._build_dir("gsffkit_native_x")
+    assert path.is_dir() and path.parent.parent == tmp_path and path.name == "gsffkit_native_x"
 
 
 def test_build_failure_falls_back_to_torch_with_one_warning(monkeypatch, caplog):
@@ -288,8 +289,8 @@ def test_build_failure_falls_back_to_torch_with_one_warning(monkeypatch, caplog)
 
     scene = make_scene(1, n=50, width=40, height=30)
     try:
-        monkeypatch.setattr(cpu_backend, "_build", broken)
-        cpu_backend.reset_build_cache()
+        monkeypatch.setattr(native, "_build", broken)
+        native.reset_build_cache()
         backends.reset_backend_cache()
         ok, reason = cpu_backend.available(torch.device("cpu"))
         assert not ok and "command not found" in reason
@@ -305,7 +306,7 @@ def test_build_failure_falls_back_to_torch_with_one_warning(monkeypatch, caplog)
                    scene.camera, settings=CPU)
     finally:
         monkeypatch.undo()
-        cpu_backend.reset_build_cache()
+        native.reset_build_cache()
         backends.reset_backend_cache()
     assert cpu_backend.available(torch.device("cpu"))[0]
 

@@ -2,7 +2,7 @@
 # A/B of render_cpu.cpp versions with the standalone harness (no torch rebuilds, no Python
 # between calls). Usage, from the repository root:
 #   bash benchmarks/experiments/composite_ab/ab.sh ROUNDS THREADS OLD.cpp NEW.cpp [...]
-# e.g. OLD.cpp from `git show <commit>:gsffkit/engine/render/csrc/render_cpu.cpp > old.cpp`;
+# e.g. OLD.cpp from `git show <commit>:gsffkit/engine/csrc/render_cpu.cpp > old.cpp`;
 # when the header changed too, put that commit's render_cpu.h in OLD.cpp's folder.
 # Each round runs every version once (40 forward+backward calls, single-threaded runs pinned
 # to CPU 1); prints, per version, the median over rounds of each run's minimum forward and
@@ -20,7 +20,7 @@ bins=()
 for src in "$@"; do
   b="$work/$(basename "$src" .cpp)"
   # A render_cpu.h beside a version's .cpp is that version's header (for the harness too).
-  g++ $flags -I"$(cd "$(dirname "$src")" && pwd)" -I"$root/gsffkit/engine/render/csrc" -o "$b" "$here/harness.cpp" "$src"
+  g++ $flags -I"$(cd "$(dirname "$src")" && pwd)" -I"$root/gsffkit/engine/csrc" -o "$b" "$here/harness.cpp" "$src"
   bins+=("$b")
 done
 for _ in $(seq "$rounds"); do

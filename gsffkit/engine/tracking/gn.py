@@ -156,10 +156,10 @@ def _extension(t: torch.Tensor, cfg: TrackingConfig):
     """The compiled module when ``cfg.gn_native`` and it can run on ``t`` (float32 CPU), else None."""
     if not cfg.gn_native or t.device.type != "cpu" or t.dtype != torch.float32:
         return None
-    from gsffkit.engine.render import cpu_backend
+    from gsffkit.engine import native
 
-    ok, _ = cpu_backend.available(t.device)
-    return cpu_backend.extension() if ok else None
+    ok, _ = native.available()
+    return native.extension() if ok else None
 
 
 def _model_geometry_torch(mz, m_valid, ol: _ObsLevel, cfg: TrackingConfig):
