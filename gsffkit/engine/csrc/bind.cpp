@@ -26,8 +26,8 @@ T* ptr(std::uintptr_t a) {
 
 // Large output buffers (the feature image) that come back for reuse when their tensor dies.
 // glibc maps every allocation above its mmap threshold (adaptive, at most 32 MB) fresh and
-// unmaps it on free, so a 40 MB feature image (320x240 x 132 channels) was page-faulted in
-// again by every render: the forward composite took 11-16 ms instead of ~5. The Python side
+// unmaps it on free, so without the pool a large feature image (e.g. 320x240 x 132 channels,
+// 40 MB) would be page-faulted in again by every render. The Python side
 // wraps a block with torch.frombuffer, which holds the block object until the tensor's
 // storage is freed; the block's destructor then puts the memory here. At most kPoolMaxBytes
 // wait here; beyond that blocks are freed.

@@ -46,8 +46,8 @@ namespace gsffcpu {
 // one when other tasks already keep every CPU busy (Linux: /proc/loadavg's count of runnable
 // tasks, which includes the caller and at most one spinning helper of ours on an idle
 // 2-CPU machine). On a busy machine a parallel region waits at its end for a descheduled
-// helper thread: measured 5-8 ms per region here (projection 7 ms instead of 1.2, the
-// forward 16 ms instead of 8.5 with one thread). Read once per forward and per backward.
+// helper thread, which costs more than running the region on one thread. Read once per
+// forward and per backward.
 int short_loop_threads(int nth) {
   if (nth <= 1) return 1;
   int running = 0;
@@ -72,12 +72,11 @@ inline int thread_index() {
 
 // Lane groups of 8 (one AVX2 register) and 16 (one AVX-512 register, a full tile row) pixels;
 // GCC/Clang vector extensions lower them to whatever the target has (two AVX2 or four SSE
-// registers per 16-lane group without AVX-512). In the forward, whole 16-lane tile rows
-// measured faster than choosing 8-lane groups for narrow rectangles (3.0 against 3.3 ms
-// single-threaded on the benchmark scene, for 53% more lanes: the width choice is an
-// unpredictable branch per entry); so did they than row pairs of one half in one 16-lane
-// group (3.1 against 3.3 ms: two loops per entry). The backward, with more work per lane,
-// keeps the choice (4.5 against 4.9 ms).
+// registers per 16-lane group without AVX-512). The forward evaluates whole 16-lane tile
+// rows for every entry: choosing 8-lane groups for narrow rectangles is an unpredictable
+// branch per entry, and packing two rows of one half into a 16-lane group needs two loops
+// per entry, both costing more than the lanes they save. The backward, with more work per
+// lane, keeps the per-entry width choice.
 constexpr int kLanes = 8;
 static_assert(kTile == 2 * kLanes, "a tile row is one 16-lane group or two 8-lane halves");
 // Per-Gaussian loops shorter than this run on the calling thread: they take well under a
@@ -86,10 +85,9 @@ constexpr int64_t kParallelMin = 1 << 17;
 // The projection of a SLAM map (tens of thousands of Gaussians) is worth splitting.
 constexpr int64_t kParallelMinProject = 1 << 13;
 
-// Feature channels up to which the forward blends features directly into the tile's sums;
-// wider ones go through per-pixel lists (harness, single thread, forward composite, direct
-// vs lists: 20 channels 13.0 vs 21.0 ms, 36: 17.4 vs 16.3, 64: 23.8 vs 18.1, 128: 34.4 vs
-// 24.8).
+// Feature channels up to which the forward blends features directly into the tile's sums
+// (a tile of sums this narrow stays in L1, so the direct blend is the cheaper one); wider
+// ones go through per-pixel lists.
 constexpr int64_t kDirectFeatMax = 32;
 constexpr int kPrefetch = 3;  // tile-list entries fetched ahead in the compositing loops
 constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
@@ -230,8 +228,7 @@ inline vf16 vfma(vf16 a, vf16 b, vf16 c) {
 // Lane masks for the blend loops. Portable: a vector of all-ones / all-zeros lanes (VI<V>),
 // combined with bit operations. With AVX-512 (VL for the 8-lane groups) the same operations
 // on mask registers, which saves the mask-to-vector moves and the blends GCC emits for the
-// portable form (the forward blend pass: 43 -> 35-40 instructions per 16-lane row). Both give
-// the same lanes and values.
+// portable form. Both give the same lanes and values.
 template <class V>
 struct Masks {
   typedef VI<V> M;
@@ -311,7 +308,7 @@ inline vf16 vmax(vf16 a, vf16 b) {
 
 // 2^t for -126 < t <= 1: t = n + f with n = rint(t), |f| <= 1/2, 2^f by a degree-6 minimax
 // polynomial (relative error 2e-9 in exact arithmetic; with float32 Horner steps at most
-// 0.93 ulp on [-1/2, 1/2]; benchmarks/experiments/fit_exp2.py fits and checks them)
+// 0.93 ulp on [-1/2, 1/2]; benchmarks/tools/fit_exp2.py fits and checks them)
 // and the product with 2^n exact. AVX-512 computes f in one instruction (vreduceps) and
 // applies 2^n with vscalefps; both give exactly what the portable version computes (so the
 // AVX2 and AVX-512 builds give the same G for the same t; without FMA, vfma rounds twice).
@@ -451,14 +448,11 @@ inline Tile tile_of(int t, int ntx, int width, int height) {
 // The order in which the parallel tile loops hand out tiles: the image's tiles in as many
 // contiguous bands as threads, iteration i taking the next tile of band i % bands. Threads
 // still claim one iteration at a time (no load imbalance), but the tiles running at the same
-// moment lie a band apart instead of side by side. Side by side, the two cores wrote into
-// the same output cache-line pairs (a 16-pixel row of depth or alpha is one 64-byte line;
-// the L2's adjacent-line prefetch works on 128 bytes) and the lines moved between them:
-// with the write-out of the outputs removed, the 2-thread forward composite took 1.48 ms
-// instead of 1.96. Harness, 2 threads, forward composite: 2.07 -> 1.78 ms with this order;
-// 2.0-2.2 -> 1.65-1.76 together with the per-entry counts in tile-list order (k_count).
-// (OpenMP's guided schedule, contiguous chunks, was as fast, but its first chunk is half
-// the image: a view with all its content in one half would run on one thread.)
+// moment lie a band apart instead of side by side: neighbouring tiles share output
+// cache-line pairs (a 16-pixel row of depth or alpha is one 64-byte line; the L2's
+// adjacent-line prefetch works on 128 bytes), which would move between the cores. (Not
+// OpenMP's guided schedule: its first chunk is half the image, so a view with all its
+// content in one half would run on one thread.)
 struct TileOrder {
   int bands, len;
   int iterations() const { return bands * len; }
@@ -511,9 +505,9 @@ inline void store_first(float* p, vf16 v, int n) {
 // The forward's feature sums for f > kDirectFeatMax, pixel by pixel over its list (lstart[i] ..
 // lcur[i]: Gaussians and weights in tile-list order): up to 8 vectors of 16 channels per
 // pass in registers, one chain per vector, the direct blend's sums in its order but fused
-// (one rounding per term: 27.8 -> 24.7 ms for 128 channels single-threaded, the multiply
-// and add were a chain of 8 cycles per pair); the partial last vector is loaded and stored
-// without reading or writing past channel f.
+// (one rounding per term, and one FMA instead of a multiply and an add on each chain's
+// critical path); the partial last vector is loaded and stored without reading or writing
+// past channel f.
 void list_sums(const Tile& tl, const int32_t* lstart, const int32_t* lcur, const Raster::FeatLists& fl,
                const float* features, int64_t f, int W, float* feat) {
   for (int64_t c0 = 0; c0 < f; c0 += 8 * kTile) {
@@ -890,7 +884,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   tile_e.resize(E);
   e_pos.resize(E);
   // Offsets of the saved blend weights for the feature backward, in tile-list order (the
-  // order both passes walk them: in entry order the writes were scattered over a buffer of
+  // order both passes walk them: in entry order the writes would scatter over a buffer of
   // megabytes, a cache miss per entry). Not zero filled: an entry's weights are written
   // where it is blended somewhere (k_count > 0) and only those are read.
   e_woff.assign(saved_w ? E + 1 : 0, 0);
@@ -910,7 +904,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
   // ---- compositing -----------------------------------------------------------------------
   double t2 = now_ms();
   ms_bin = t2 - t1;
-  // Not zero filled (serial fills were ~10% of the compositing time at 2 threads): the tile
+  // Not zero filled (a serial fill would add serial time to the parallel phase): the tile
   // loop writes every entry's count (zero for those after a tile's last active pixel
   // stopped) and every pixel of t_final and stop_at.
   k_count.resize(E);
@@ -962,8 +956,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     // Software-pipelined over the tile list: alpha of entry k + 1 is computed before the
     // blend of entry k, so that its long dependency chains (the exponent, the polynomial,
     // the tests) run under the previous entry's blend instead of in front of the blend
-    // that waits on them (a few per cent: 3.2-3.3 against 3.3-3.4 ms single-threaded on
-    // the benchmark scene). A lane that fails a test gets alpha 0, so the blend needs no
+    // that waits on them. A lane that fails a test gets alpha 0, so the blend needs no
     // second array: alpha >= alpha_min > 0 wherever the tests pass.
     struct Staged {
       int32_t k, g;
@@ -973,7 +966,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
     auto stage_alpha = [&](int32_t k, float* buf) __attribute__((always_inline)) {
       // The Gaussians of a tile list are scattered over proj and bbox: fetch a few entries
       // ahead (each entry's rows take long enough to hide the miss); with features up to
-      // kDirectFeatMax channels their row too (the blend waited on it: ~100 cycles an entry).
+      // kDirectFeatMax channels their row too (otherwise the blend waits on it).
       if (k + kPrefetch < e_end) {
         const int32_t gp = tile_g[k + kPrefetch];
         __builtin_prefetch(proj.data() + static_cast<size_t>(gp) * kProj);
@@ -1006,7 +999,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       // pixel; the rare rows where some pixel stops (T (1 - alpha) < t_min: that Gaussian
       // is not blended there) are put right afterwards from the old values. This keeps
       // the chain through T from one entry to the next at a load, a multiply and a store
-      // (with the stop decision in it, it was the blend's critical path).
+      // (the stop decision inside it would be the blend's critical path).
       for (int y = rc.y0; y <= rc.y1; ++y) {
         const int base = y * kTile;
         const V al = vload<V>(buf + base);
@@ -1052,18 +1045,16 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       return cnt;
     };
     // Features are summed per tile and written out once per tile, so the caller need not
-    // zero the feature image (its rows are W f floats apart: for 16 channels at 320 pixels
-    // a multiple of 4 KB, so a tile's rows share L1 sets; with this and the weights in
-    // tile-list order the 16-channel forward composite at 2 threads went from 11.3 to
-    // 6.7 ms, harness, 320x240 / 30k). Up to kDirectFeatMax channels, each entry's
+    // zero the feature image, and a tile's image rows, W f floats apart (for 16 channels at
+    // 320 pixels a multiple of 4 KB, so they share L1 sets), are not updated pair by pair.
+    // Up to kDirectFeatMax channels, each entry's
     // features are blended into the tile's [16 x 16, f] sums right after its geometry
     // blend (<= 32 KB: L1). Wider features go into per-pixel lists instead: each pixel
     // gets, in tile-list order, the Gaussians blended there and their weights (slots
     // reserved by the pixel's count of candidate entries, so no sorting), and after the
     // tile's last entry every pixel sums its list in registers, up to 128 channels at a
-    // time (the direct blend's sums in its order, fused: see list_sums). The direct blend
-    // with 128 channels updated a 128 KB tile of sums in L2 for every pair, ~1 cycle per
-    // channel and pair.
+    // time (the direct blend's sums in its order, fused: see list_sums), since a direct
+    // blend of 128 channels would update a 128 KB tile of sums in L2 for every pair.
     const bool lists = f > kDirectFeatMax;
     float* const ftile = direct_feat ? feat_scratch.data() + static_cast<size_t>(thread_index()) * kTile * kTile * f : nullptr;
     if (ftile) std::fill(ftile, ftile + static_cast<size_t>(kTile) * kTile * f, 0.f);
@@ -1089,7 +1080,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       }
     }
     auto feature_blend = [&](const Staged& st) {
-      // Locals, not the member f and the captured buffer pointer: those were reloaded
+      // Locals, not the member f and the captured buffer pointer: those would be reloaded
       // (through `this`) for every pixel, after every store that might alias them.
       const int64_t nf = f;
       float* const ft = ftile;
@@ -1102,8 +1093,7 @@ void Raster::forward(const Params& params, int64_t n_, int64_t f_, const float* 
       for (int y = rc.y0; y <= rc.y1; ++y) {
         // The row's weights were stored by the blend as one vector a few instructions
         // before: read back as that vector and taken apart in registers, since single-lane
-        // loads from a 64-byte store still in the store buffer wait for it to commit (the
-        // 16-channel forward composite 14.0 -> 11.8 ms single-threaded, harness).
+        // loads from a 64-byte store still in the store buffer wait for it to commit.
 #if defined(__AVX512F__)
         const __m512 wrow = _mm512_load_ps(wl + y * kTile);
         auto wx = [&](int x) __attribute__((always_inline)) {
@@ -1324,8 +1314,8 @@ void Raster::backward_geometry(const float* means, const float* log_scales,
           vstore(AG + base, K::pick(ok, vfma(e.al, dot, ag), ag));
           vstore(T + base, K::pick(ok, Tb, Tl));
         }
-        // Lane sums, 8 of the 10 in one reduction tree (the per-entry reductions were ~20 %
-        // of the backward compositing as 10 separate ones).
+        // Lane sums, 8 of the 10 in one reduction tree (ten separate per-entry reductions
+        // would be a large share of the backward compositing).
         const vf acc[8] = {fold8(sr), fold8(sg), fold8(sb), fold8(sz), fold8(so), fold8(s_dx), fold8(s_dy), fold8(s_dx2)};
         alignas(32) float t[8];
         hsumf8(acc, t);
@@ -1468,9 +1458,8 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
   // Tile by tile, each entry's sum of w g over its rectangle goes to a per-entry slot; then
   // each Gaussian adds its entries' slots in entry order. Channels in passes of up to 128
   // (8 vectors of 16, summed in registers), g_feat read where it lies: for 128 channels one
-  // pass reads the g_feat image once, where 16-channel slices read it eight times in
-  // 64-byte pieces 512 bytes apart (that copy alone was ~14 of the 56 ms the 128-channel
-  // feature backward took single-threaded), and the row loops' mispredicted exits are paid
+  // pass reads the g_feat image once, where 16-channel slices would read it eight times in
+  // 64-byte pieces 512 bytes apart, and the row loops' mispredicted exits are paid
   // once per pass instead of once per slice. The slots take E x min(f, 128) floats (26 MB
   // at 30k Gaussians and 128 channels). Slots are written for entries blended somewhere
   // (k_count > 0) and only those are read.
@@ -1487,7 +1476,7 @@ void Raster::backward_features(const float* g_feat, float* g_features) {
     auto pass = [&](auto nsl_c) {
       constexpr int ns = decltype(nsl_c)::value;
       // Independent FMA chains: with fewer than four vectors per pixel, even and odd rows
-      // go to two sets of partial sums (round robin within a row needed a second,
+      // go to two sets of partial sums (round robin within a row would need a second,
       // mispredicted loop for the remainder of every row).
       constexpr int nc = ns >= 4 ? 1 : 2;
 #pragma omp parallel for schedule(dynamic, 1) num_threads(nth_short)
