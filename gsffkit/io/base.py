@@ -16,10 +16,8 @@ Every error message is one line that names path, frame and parameter.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import logging
-import math
 import re
 from collections import Counter
 from dataclasses import dataclass
@@ -30,7 +28,7 @@ import numpy as np
 
 from gsffkit.config import from_dict, to_dict
 from gsffkit.errors import ConfigError, DatasetError, where
-from gsffkit.io import images
+import gsffkit.io.images as images
 from gsffkit.structures import DroppedFrame, Frame, Intrinsics, SequenceInfo
 from gsffkit.trajectory import check_pose
 
@@ -77,12 +75,6 @@ _NUM = re.compile(r"(\d+)")
 def natural_key(name: str) -> list:
     """Sort key that orders embedded numbers numerically (rgb_9 < rgb_10)."""
     return [int(t) if t.isdigit() else t.lower() for t in _NUM.split(name)]
-
-
-def last_number(name: str) -> int | None:
-    """The last integer in a file stem (frame000012 -> 12, rgb_10 -> 10), or None."""
-    nums = _NUM.findall(Path(name).stem)
-    return int(nums[-1]) if nums else None
 
 
 def require_dir(path: Path, param: str, what: str = "folder") -> Path:
@@ -172,49 +164,6 @@ def pose_or_invalid(T: np.ndarray, path: Path, frame: int, allow_invalid: bool) 
 def read_pose_file(path: Path, frame: int, allow_invalid: bool = False) -> tuple[np.ndarray | None, bool]:
     """One 4x4 cam_to_world text file (ScanNet, 7-Scenes, folder)."""
     return pose_or_invalid(read_matrix(path, (4, 4), frame, "pose"), path, frame, allow_invalid)
-
-
-def intrinsics_from_K(K: np.ndarray, width: int, height: int, distortion=(), path=None) -> Intrinsics:
-    """Intrinsics from a 3x3 (or the top-left of a 4x4) camera matrix."""
-    K = np.asarray(K, np.float64)
-    return Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
-                      int(width), int(height), tuple(float(d) for d in distortion))
-
-
-def check_intrinsics(intr: Intrinsics, path) -> Intrinsics:
-    """Finite positive focal lengths and image size; principal point inside the image."""
-    for name in ("fx", "fy", "cx", "cy"):
-        v = getattr(intr, name)
-        if not math.isfinite(v):
-            raise DatasetError(f"intrinsics {name}={v} is not finite{where(path, param=name)}")
-    for name in ("fx", "fy", "width", "height"):
-        if getattr(intr, name) <= 0:
-            raise DatasetError(f"intrinsics {name}={getattr(intr, name)} must be > 0{where(path, param=name)}")
-    if not (0 <= intr.cx <= intr.width and 0 <= intr.cy <= intr.height):
-        raise DatasetError(f"principal point ({intr.cx}, {intr.cy}) is outside the "
-                           f"{intr.width}x{intr.height} image{where(path, param='cx/cy')}")
-    if intr.distortion and (len(intr.distortion) not in (4, 5, 8)
-                            or not all(math.isfinite(d) for d in intr.distortion)):
-        raise DatasetError(f"distortion must be 4, 5 or 8 finite numbers (k1 k2 p1 p2 [k3 ...]), "
-                           f"got {list(intr.distortion)}{where(path, param='distortion')}")
-    return intr
-
-
-def override_intrinsics(base: Intrinsics | None, opts: Any, path, hint: str = "") -> Intrinsics:
-    """Apply the options' fx/fy/cx/cy/width/height/distortion (None = keep) onto ``base``."""
-    vals = {}
-    for name in ("fx", "fy", "cx", "cy", "width", "height", "distortion"):
-        v = getattr(opts, name, None)
-        if v is not None:
-            vals[name] = tuple(float(x) for x in v) if name == "distortion" else v
-    if base is None:
-        missing = [n for n in ("fx", "fy", "cx", "cy", "width", "height") if n not in vals]
-        if missing:
-            raise DatasetError(f"no intrinsics: missing {', '.join(missing)}{hint}"
-                               f"{where(path, param='intrinsics')}")
-        base = Intrinsics(0, 0, 0, 0, 0, 0)
-    intr = dataclasses.replace(base, **vals)
-    return check_intrinsics(intr, path)
 
 
 def parse_options(cls, options: dict[str, Any], path) -> Any:

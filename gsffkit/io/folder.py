@@ -31,11 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io import images
+import gsffkit.io.images as images
 from gsffkit.io.associate import nearest
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, check_intrinsics, intrinsics_from_K,
-                             load_json, natural_key, parse_options, read_matrix, read_pose_file,
-                             require_dir, require_file)
+from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, load_json, natural_key, parse_options,
+                             read_matrix, read_pose_file, require_dir, require_file)
+from gsffkit.io.camera import LensOverrides, PinholeOverrides, apply_overrides, intrinsics_from_K
 from gsffkit.structures import Intrinsics
 from gsffkit.trajectory import read_tum
 
@@ -53,23 +53,14 @@ _HINT = " (pass --set fx=... --set fy=... --set cx=... --set cy=..., or intrinsi
 
 
 @dataclass(frozen=True)
-class FolderOptions:
-    """Options of :class:`FolderReader`."""
+class FolderOptions(LensOverrides):
+    """Options of :class:`FolderReader`.
 
-    fx: float | None = None
-    """Focal length x in px; default None = the intrinsics file (required one way or the other)."""
-    fy: float | None = None
-    """Focal length y in px; default None = the intrinsics file."""
-    cx: float | None = None
-    """Principal point x in px; default None = the intrinsics file."""
-    cy: float | None = None
-    """Principal point y in px; default None = the intrinsics file."""
-    width: int | None = None
-    """Image width; default None = intrinsics JSON, else the first colour image."""
-    height: int | None = None
-    """Image height; default None = intrinsics JSON, else the first colour image."""
-    distortion: tuple[float, ...] | None = None
-    """k1 k2 p1 p2 k3, recorded (images are not undistorted); default None = none."""
+    Camera overrides (:class:`~gsffkit.io.camera.LensOverrides`): fx, fy, cx, cy default to
+    the intrinsics file (required one way or the other); width, height to the intrinsics JSON,
+    else the first colour image; distortion (recorded, images are not undistorted) to none.
+    """
+
     intrinsics: str | None = None
     """Intrinsics file (3x3 txt or JSON); default None = intrinsics.json/.txt in the folder."""
     depth_scale: float = DEPTH_SCALE
@@ -183,18 +174,19 @@ class FolderReader(SequenceReader):
         if ipath is not None:
             file_vals, _ = read_intrinsics_file(ipath)
             calib.append(ipath)
-        have = {k: getattr(opts, k) if getattr(opts, k) is not None else file_vals.get(k)
-                for k in ("fx", "fy", "cx", "cy", "width", "height")}
-        missing = [k for k in ("fx", "fy", "cx", "cy") if have[k] is None]
+        pinhole = PinholeOverrides(opts.fx, opts.fy, opts.cx, opts.cy)
+        missing = [k for k in ("fx", "fy", "cx", "cy") if getattr(pinhole, k) is None and k not in file_vals]
         if missing:
             raise DatasetError(f"no intrinsics: missing {', '.join(missing)}{_HINT}{where(root, param='intrinsics')}")
-        if have["width"] is None or have["height"] is None:
+        # The size falls back to the first image and the distortion is recorded as given, so
+        # only the camera matrix goes through apply_overrides.
+        size = [getattr(opts, k) if getattr(opts, k) is not None else file_vals.get(k) for k in ("width", "height")]
+        if None in size:
             w, h = images.image_size(pairs[0][0], 0, "rgb")
-            have["width"] = have["width"] or w
-            have["height"] = have["height"] or h
-        base = Intrinsics(have["fx"], have["fy"], have["cx"], have["cy"], int(have["width"]), int(have["height"]),
+            size = [size[0] or w, size[1] or h]
+        base = Intrinsics(*(file_vals.get(k, 0.0) for k in ("fx", "fy", "cx", "cy")), int(size[0]), int(size[1]),
                           tuple(opts.distortion or ()))
-        intr = check_intrinsics(base, ipath or root)
+        intr = apply_overrides(base, pinhole, ipath or root)
 
         # poses
         poses, pose_src = self._poses(opts, root, stems, ts if use_stem else None, calib)

@@ -80,11 +80,6 @@ def to_float_rgb(rgb_u8: np.ndarray) -> np.ndarray:
     return rgb_u8.astype(np.float32) / np.float32(255.0)
 
 
-def read_color(path: Path, frame: int | None, param: str = "rgb") -> np.ndarray:
-    """float32 HxWx3 RGB in [0, 1]."""
-    return to_float_rgb(color_u8(path, frame, param))
-
-
 def depth_raw(path: Path, frame: int | None, param: str = "depth") -> np.ndarray:
     """Single-channel uint16 or float32 depth as stored."""
     img = decode(path, frame, param)
@@ -105,12 +100,6 @@ def depth_to_metres(raw: np.ndarray, depth_scale: float, invalid_values: tuple[i
         if v != 0:  # raw 0 is already 0 m
             d[raw == v] = 0.0
     return d
-
-
-def read_depth(path: Path, frame: int | None, depth_scale: float,
-               invalid_values: tuple[int, ...] = (), param: str = "depth") -> np.ndarray:
-    """float32 HxW metres with 0 = invalid."""
-    return depth_to_metres(depth_raw(path, frame, param), depth_scale, invalid_values)
 
 
 def read_labels(path: Path, frame: int | None, param: str = "labels") -> np.ndarray:

@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, load_json,
-                             override_intrinsics, pair_numbered, parse_options, pose_or_invalid,
-                             require_dir, require_file)
+from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, load_json, pair_numbered,
+                             parse_options, pose_or_invalid, require_dir, require_file)
+from gsffkit.io.camera import CameraOverrides, apply_overrides
 from gsffkit.structures import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -41,21 +41,13 @@ FPS = 30.0  # assumed frame rate for timestamps (Replica renders have none)
 
 
 @dataclass(frozen=True)
-class ReplicaOptions:
-    """Options of :class:`ReplicaReader`."""
+class ReplicaOptions(CameraOverrides):
+    """Options of :class:`ReplicaReader`.
 
-    fx: float | None = None
-    """Focal length x; default None = cam_params.json, else 600 (NICE-SLAM)."""
-    fy: float | None = None
-    """Focal length y; default None = cam_params.json, else 600 (NICE-SLAM)."""
-    cx: float | None = None
-    """Principal point x; default None = cam_params.json, else 599.5 (NICE-SLAM)."""
-    cy: float | None = None
-    """Principal point y; default None = cam_params.json, else 339.5 (NICE-SLAM)."""
-    width: int | None = None
-    """Image width; default None = cam_params.json, else 1200 (NICE-SLAM)."""
-    height: int | None = None
-    """Image height; default None = cam_params.json, else 680 (NICE-SLAM)."""
+    Camera overrides (:class:`~gsffkit.io.camera.CameraOverrides`) default to cam_params.json,
+    else to :data:`CAMERA` (NICE-SLAM: 1200 x 680, fx = fy = 600, cx 599.5, cy 339.5).
+    """
+
     depth_scale: float | None = None
     """Raw depth units per metre; default None = cam_params.json, else 6553.5 (NICE-SLAM)."""
     cam_params: str | None = None
@@ -138,7 +130,7 @@ class ReplicaReader(SequenceReader):
         else:
             base = Intrinsics(CAMERA["fx"], CAMERA["fy"], CAMERA["cx"], CAMERA["cy"], CAMERA["w"], CAMERA["h"])
             scale = CAMERA["scale"]
-        intr = override_intrinsics(base, opts, root)
+        intr = apply_overrides(base, opts, root)
         scale = opts.depth_scale if opts.depth_scale is not None else scale
         traj_path = root / "traj.txt"
         need = max(n for n, _, _ in pairs) + 1

@@ -47,9 +47,10 @@ from typing import Any
 import numpy as np
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io import images
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, load_json,
-                             override_intrinsics, pair_numbered, parse_options, require_dir, require_file)
+import gsffkit.io.images as images
+from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, load_json, pair_numbered,
+                             parse_options, require_dir, require_file)
+from gsffkit.io.camera import CameraOverrides, apply_overrides
 from gsffkit.io.replica import read_matrix_lines
 from gsffkit.structures import Intrinsics
 
@@ -76,8 +77,8 @@ MAPPINGS = ("raw", "remap_unique", "pkl", "json")
 
 
 @dataclass(frozen=True)
-class ReplicaSemanticOptions:
-    """Options of :class:`ReplicaSemanticReader`."""
+class _LayoutAndLabels:
+    """The :class:`ReplicaSemanticOptions` fields listed before the camera overrides."""
 
     layout: str | None = None
     """'semantic-nerf' | 'sni' | 'sgs'; default None = detected from the folders."""
@@ -89,18 +90,17 @@ class ReplicaSemanticOptions:
     """pkl/json map path; default None = semantic_classes.{pkl,json} here or in the parent."""
     num_classes: int | None = None
     """Raw id bound; default None = 101 (Replica) for 'raw', derived for the other mappings."""
-    fx: float | None = None
-    """Default None = the layout row (semantic-nerf: W / 2 / tan(hfov / 2))."""
-    fy: float | None = None
-    """Default None = the layout row (semantic-nerf: = fx)."""
-    cx: float | None = None
-    """Default None = the layout row (semantic-nerf: (W - 1) / 2)."""
-    cy: float | None = None
-    """Default None = the layout row (semantic-nerf: (H - 1) / 2)."""
-    width: int | None = None
-    """Default None = the layout row (640 semantic-nerf, 1200 sni/sgs)."""
-    height: int | None = None
-    """Default None = the layout row (480 semantic-nerf, 680 sni/sgs)."""
+
+
+@dataclass(frozen=True)
+class ReplicaSemanticOptions(CameraOverrides, _LayoutAndLabels):
+    """Options of :class:`ReplicaSemanticReader`.
+
+    Camera overrides (:class:`~gsffkit.io.camera.CameraOverrides`) default to the layout's row
+    of :data:`LAYOUTS`: 640 x 480 semantic-nerf (fx = fy = W / 2 / tan(hfov / 2), cx = (W - 1) / 2,
+    cy = (H - 1) / 2), 1200 x 680 sni/sgs (fx = fy = 600, cx 599.5, cy 339.5).
+    """
+
     hfov: float = 90.0
     """Semantic-NeRF horizontal field of view in degrees; default 90 (Semantic-NeRF)."""
     depth_scale: float | None = None
@@ -235,7 +235,7 @@ class ReplicaSemanticReader(SequenceReader):
             base = Intrinsics(f, f, (W - 1) / 2.0, (H - 1) / 2.0, W, H)
         else:
             base = Intrinsics(row["fx"], row["fy"], row["cx"], row["cy"], W, H)
-        intr = override_intrinsics(base, opts, folder)
+        intr = apply_overrides(base, opts, folder)
         scale = opts.depth_scale if opts.depth_scale is not None else row["depth_scale"]
 
         # poses

@@ -29,8 +29,6 @@ of each serialised message, no image decoding) and decoded on access.
 from __future__ import annotations
 
 import logging
-import struct
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
@@ -38,10 +36,11 @@ from typing import Any, Iterator
 import numpy as np
 
 from gsffkit.errors import DatasetError, require, where
-from gsffkit.geometry import invert_se3, pose_from_tq, xyzw_to_wxyz
 from gsffkit.io.associate import associate
-from gsffkit.io.base import drops_from_association, override_intrinsics, parse_options
-from gsffkit.io.images import depth_to_metres, to_float_rgb
+from gsffkit.io.base import drops_from_association, parse_options
+from gsffkit.io.camera import LensOverrides, apply_overrides
+from gsffkit.io.images import to_float_rgb
+from gsffkit.io.ros_msgs import TfTree, depth_metres, pose_msg_matrix, raw_header_stamp, rgb_u8, stamp_of, tf_matrix
 from gsffkit.structures import Frame, Intrinsics, SequenceInfo
 
 log = logging.getLogger(__name__)
@@ -53,8 +52,8 @@ TF_TOPICS = ("/tf", "/tf_static")
 
 
 @dataclass(frozen=True)
-class RosOptions:
-    """Options of :class:`RosbagReader`."""
+class _Streams:
+    """The :class:`RosOptions` fields listed before the camera overrides: topics and ground truth."""
 
     rgb_topic: str | None = None
     """Colour topic; default None = the first of /camera/rgb/image_color, /camera/rgb/image_raw
@@ -79,180 +78,19 @@ class RosOptions:
     """Association window in s; default None = the method's (0.02 tum20ms, 0.08 slam80ms)."""
     depth_scale: float = 1000.0
     """16UC1 depth units per metre; default 1000 (openni millimetres). 32FC1 is metres."""
-    fx: float | None = None
-    """Override; default None = CameraInfo K[0]."""
-    fy: float | None = None
-    """Override; default None = CameraInfo K[4]."""
-    cx: float | None = None
-    """Override; default None = CameraInfo K[2]."""
-    cy: float | None = None
-    """Override; default None = CameraInfo K[5]."""
-    width: int | None = None
-    """Override; default None = CameraInfo / the images."""
-    height: int | None = None
-    """Override; default None = CameraInfo / the images."""
-    distortion: tuple[float, ...] | None = None
-    """k1 k2 p1 p2 k3 override; default None = CameraInfo D (all zeros -> none)."""
+
+
+@dataclass(frozen=True)
+class RosOptions(LensOverrides, _Streams):
+    """Options of :class:`RosbagReader`.
+
+    Camera overrides (:class:`~gsffkit.io.camera.LensOverrides`) default to the CameraInfo
+    message: fx, fy, cx, cy = K[0], K[4], K[2], K[5]; width and height = its size, else the
+    images'; distortion = D (all zeros -> none).
+    """
+
     name: str | None = None
     """Sequence name; default None = the recording's file name without suffix."""
-
-
-# ----------------------------------------------------------------------------- helpers
-
-
-def _norm_frame(name: str) -> str:
-    return name.lstrip("/")
-
-
-def _stamp_of(header: Any) -> float:
-    st = header.stamp
-    sec = getattr(st, "sec", None)
-    if sec is None:
-        sec = st.secs
-    nsec = getattr(st, "nanosec", None)
-    if nsec is None:
-        nsec = st.nsecs
-    return float(sec) + float(nsec) * 1e-9
-
-
-def _raw_header_stamp(raw: bytes | memoryview, is2: bool) -> float:
-    """Header stamp of a serialised message that starts with a std_msgs/Header.
-
-    ROS1: uint32 seq, uint32 secs, uint32 nsecs (little endian). ROS2 CDR: a 4-byte
-    encapsulation header (byte 1: 1 = little endian), then int32 sec, uint32 nanosec.
-    """
-    b = bytes(raw[:12])
-    if is2:
-        fmt = "<iI" if b[1] == 1 else ">iI"
-        sec, nsec = struct.unpack(fmt, b[4:12])
-    else:
-        sec, nsec = struct.unpack("<II", b[4:12])
-    return float(sec) + float(nsec) * 1e-9
-
-
-def _tf_matrix(translation: Any, rotation: Any) -> np.ndarray:
-    q = xyzw_to_wxyz(np.array([rotation.x, rotation.y, rotation.z, rotation.w], np.float64))
-    return pose_from_tq(np.array([translation.x, translation.y, translation.z], np.float64), q)
-
-
-def _pose_msg_matrix(msg: Any) -> tuple[float, np.ndarray]:
-    """(stamp, cam_to_world) from PoseStamped, PoseWithCovarianceStamped, TransformStamped or Odometry."""
-    if hasattr(msg, "transform"):
-        return _stamp_of(msg.header), _tf_matrix(msg.transform.translation, msg.transform.rotation)
-    pose = msg.pose
-    if hasattr(pose, "pose"):  # ...WithCovariance
-        pose = pose.pose
-    return _stamp_of(msg.header), _tf_matrix(pose.position, pose.orientation)
-
-
-def image_array(msg: Any, path: Path, frame: int | None, param: str) -> tuple[np.ndarray, str]:
-    """sensor_msgs/Image -> (HxW or HxWxC array, encoding), honouring step and endianness."""
-    enc = str(msg.encoding).lower()
-    spec = {"rgb8": (np.uint8, 3), "bgr8": (np.uint8, 3), "rgba8": (np.uint8, 4),
-            "bgra8": (np.uint8, 4), "mono8": (np.uint8, 1), "8uc1": (np.uint8, 1),
-            "8uc3": (np.uint8, 3), "16uc1": (np.uint16, 1), "mono16": (np.uint16, 1),
-            "32fc1": (np.float32, 1)}.get(enc)
-    if spec is None:
-        raise DatasetError(f"unsupported image encoding '{msg.encoding}'{where(path, frame, param)}")
-    dtype, ch = spec
-    h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    row = w * ch * np.dtype(dtype).itemsize
-    data = np.frombuffer(memoryview(msg.data), np.uint8)
-    if step < row or data.size < step * h:
-        raise DatasetError(f"image data has {data.size} bytes, expected {h} rows of step {step} "
-                           f">= {row}{where(path, frame, param)}")
-    rows = data[: step * h].reshape(h, step)[:, :row]
-    order = ">" if int(getattr(msg, "is_bigendian", 0)) else "<"
-    arr = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(order)).astype(dtype, copy=False)
-    arr = arr.reshape(h, w, ch) if ch > 1 else arr.reshape(h, w)
-    return arr, enc
-
-
-def rgb_u8(msg: Any, path: Path, frame: int | None) -> np.ndarray:
-    arr, enc = image_array(msg, path, frame, "rgb_topic")
-    if arr.ndim == 2:
-        return np.ascontiguousarray(np.repeat(arr[:, :, None], 3, axis=2))
-    if enc.startswith("bgr"):
-        return np.ascontiguousarray(arr[:, :, 2::-1])
-    return np.ascontiguousarray(arr[:, :, :3])
-
-
-def depth_metres(msg: Any, depth_scale: float, path: Path, frame: int | None) -> np.ndarray:
-    arr, enc = image_array(msg, path, frame, "depth_topic")
-    if arr.ndim != 2 or arr.dtype not in (np.uint16, np.float32):
-        raise DatasetError(f"depth must be 16UC1 or 32FC1, got '{msg.encoding}'"
-                           f"{where(path, frame, 'depth_topic')}")
-    if arr.dtype == np.float32:
-        return depth_to_metres(arr, 1.0)
-    return depth_to_metres(arr, depth_scale, (0,))
-
-
-class _TfTree:
-    """Transforms per (parent, child) edge over time; pose of one frame in another at time t."""
-
-    def __init__(self) -> None:
-        self.edges: dict[tuple[str, str], tuple[list[float], list[np.ndarray]]] = {}
-        self.static: dict[tuple[str, str], np.ndarray] = {}
-
-    def add(self, parent: str, child: str, stamp: float, T: np.ndarray, static: bool) -> None:
-        key = (_norm_frame(parent), _norm_frame(child))
-        if static:
-            self.static[key] = T
-        else:
-            ts, Ts = self.edges.setdefault(key, ([], []))
-            ts.append(stamp)
-            Ts.append(T)
-
-    def frames(self) -> list[str]:
-        return sorted({f for k in list(self.edges) + list(self.static) for f in k})
-
-    def chain(self, parent: str, child: str) -> list[tuple[tuple[str, str], bool]] | None:
-        """Edges from parent to child (breadth-first); bool = traversed forward."""
-        parent, child = _norm_frame(parent), _norm_frame(child)
-        adj: dict[str, list[tuple[str, tuple[str, str], bool]]] = {}
-        for a, b in list(self.edges) + list(self.static):
-            adj.setdefault(a, []).append((b, (a, b), True))
-            adj.setdefault(b, []).append((a, (a, b), False))
-        prev: dict[str, tuple[str, tuple[str, str], bool] | None] = {parent: None}
-        todo = deque([parent])
-        while todo:
-            f = todo.popleft()
-            if f == child:
-                break
-            for g, e, fwd in adj.get(f, []):
-                if g not in prev:
-                    prev[g] = (f, e, fwd)
-                    todo.append(g)
-        if child not in prev:
-            return None
-        out = []
-        f = child
-        while prev[f] is not None:
-            p, e, fwd = prev[f]
-            out.append((e, fwd))
-            f = p
-        return out[::-1]
-
-    def finalize(self) -> None:
-        for key, (ts, Ts) in self.edges.items():
-            order = np.argsort(np.asarray(ts), kind="stable")
-            self.edges[key] = (np.asarray(ts)[order], np.stack(Ts)[order])
-
-    def lookup(self, chain: list, t: float, max_dt: float) -> np.ndarray | None:
-        T = np.eye(4)
-        for e, fwd in chain:
-            if e in self.static:
-                E = self.static[e]
-            else:
-                ts, Ts = self.edges[e]
-                k = int(np.searchsorted(ts, t))
-                cand = [j for j in (k - 1, k) if 0 <= j < len(ts)]
-                j = min(cand, key=lambda j: abs(ts[j] - t))
-                if abs(ts[j] - t) > max_dt:
-                    return None
-                E = Ts[j]
-            T = T @ (E if fwd else invert_se3(E))
-        return T
 
 
 # ----------------------------------------------------------------------------- the reader
@@ -303,7 +141,7 @@ class RosbagReader:
         is2 = self._reader.is2
         stamps, where_ = [], []
         for conn, lt, raw in self._reader.messages(connections=self._conns(topic)):
-            stamps.append(_raw_header_stamp(raw, is2))
+            stamps.append(raw_header_stamp(raw, is2))
             where_.append((conn, lt))
         order = np.argsort(np.asarray(stamps), kind="stable")
         return np.asarray(stamps, np.float64)[order], [where_[k] for k in order]
@@ -342,7 +180,7 @@ class RosbagReader:
             if not have_all and (base.fx <= 0 or base.fy <= 0):
                 raise DatasetError(f"camera info has no focal length; pass fx/fy/cx/cy"
                                    f"{where(self.path, param='camera_info_topic')}")
-        self._intr = override_intrinsics(base, opts, self.path)
+        self._intr = apply_overrides(base, opts, self.path)
 
         # ground truth
         pose_ts = None
@@ -385,15 +223,15 @@ class RosbagReader:
 
     def _read_poses(self, opts: RosOptions):
         if opts.pose_topic == "/tf":
-            tree = _TfTree()
+            tree = TfTree()
             conns = [c for c in self._reader.connections if c.topic in TF_TOPICS]
             if not conns:
                 self._topic("/tf", (), "pose_topic")
             for conn, _, raw in self._reader.messages(connections=conns):
                 msg = self._reader.deserialize(raw, conn.msgtype)
                 for tr in msg.transforms:
-                    tree.add(tr.header.frame_id, tr.child_frame_id, _stamp_of(tr.header),
-                             _tf_matrix(tr.transform.translation, tr.transform.rotation),
+                    tree.add(tr.header.frame_id, tr.child_frame_id, stamp_of(tr.header),
+                             tf_matrix(tr.transform.translation, tr.transform.rotation),
                              static=conn.topic == "/tf_static")
             chain = tree.chain(opts.tf_parent, opts.tf_child)
             if chain is None:
@@ -405,7 +243,7 @@ class RosbagReader:
         topic = self._topic(opts.pose_topic, (), "pose_topic")
         stamps, mats = [], []
         for conn, _, raw in self._reader.messages(connections=self._conns(topic)):
-            s, T = _pose_msg_matrix(self._reader.deserialize(raw, conn.msgtype))
+            s, T = pose_msg_matrix(self._reader.deserialize(raw, conn.msgtype))
             stamps.append(s)
             mats.append(T)
         if not stamps:
@@ -426,7 +264,7 @@ class RosbagReader:
         conn, lt = at
         for c, _, raw in self._reader.messages(connections=[conn], start=lt, stop=lt + 1):
             msg = self._reader.deserialize(raw, c.msgtype)
-            if abs(_stamp_of(msg.header) - stamp) < 1e-9:
+            if abs(stamp_of(msg.header) - stamp) < 1e-9:
                 return msg
         raise DatasetError(f"message at {stamp:.9f} vanished from '{topic}'{where(self.path)}")  # pragma: no cover
 
@@ -510,15 +348,3 @@ def detect_ros2(path: Path) -> bool:
     if summary is None:
         return False
     return any(s.encoding in ("ros2msg", "ros2idl") for s in summary.schemas.values())
-
-
-def _register() -> None:
-    try:
-        from gsffkit.io.sources import register_format
-    except ImportError:  # registry not available (yet)
-        return
-    register_format("rosbag1", RosbagReader, detect_rosbag1, "a ROS1 .bag file (TUM RGB-D bags)")
-    register_format("ros2", RosbagReader, detect_ros2, "a ROS2 .mcap file or rosbag2 folder")
-
-
-_register()

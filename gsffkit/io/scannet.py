@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, intrinsics_from_K, list_numbered,
-                             override_intrinsics, pair_numbered, parse_options, read_matrix,
-                             read_pose_file, require_dir, require_file)
+from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, pair_numbered, parse_options,
+                             read_matrix, read_pose_file, require_dir, require_file)
+from gsffkit.io.camera import PinholeOverrides, apply_overrides, intrinsics_from_K
 
 log = logging.getLogger(__name__)
 
@@ -48,19 +48,21 @@ NUM_NYU40 = 41  # ids 0 (void) .. 40
 
 
 @dataclass(frozen=True)
-class ScanNetOptions:
-    """Options of :class:`ScanNetReader`."""
+class _IntrinsicsFile:
+    """The :class:`ScanNetOptions` field listed before the camera overrides."""
 
     intrinsics: str = "color"
     """'color' (scaled intrinsic_color, SplaTAM) | 'depth' (intrinsic_depth, Gaussian-SLAM)."""
-    fx: float | None = None
-    """Override, at the output (depth) resolution; default None = from intrinsic/*.txt."""
-    fy: float | None = None
-    """Override, at the output resolution; default None = from intrinsic/*.txt."""
-    cx: float | None = None
-    """Override, at the output resolution; default None = from intrinsic/*.txt."""
-    cy: float | None = None
-    """Override, at the output resolution; default None = from intrinsic/*.txt."""
+
+
+@dataclass(frozen=True)
+class ScanNetOptions(PinholeOverrides, _IntrinsicsFile):
+    """Options of :class:`ScanNetReader`.
+
+    Camera overrides (:class:`~gsffkit.io.camera.PinholeOverrides`) are at the output (depth)
+    resolution and default to intrinsic/*.txt; the image sizes are the fields below.
+    """
+
     color_width: int = COLOR_SIZE[0]
     """Colour image width; default 1296 (SensReader)."""
     color_height: int = COLOR_SIZE[1]
@@ -150,7 +152,7 @@ class ScanNetReader(SequenceReader):
             K = read_matrix(f, [(4, 4), (3, 3)], None, "intrinsic_depth")
             base = intrinsics_from_K(K, W, H)
         calib.append(f)
-        intr = override_intrinsics(base, opts, f)
+        intr = apply_overrides(base, opts, f)
 
         # labels
         label_dir = root / "label-filt"

@@ -27,9 +27,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, intrinsics_from_K, list_numbered,
-                             override_intrinsics, pair_numbered, parse_options, read_matrix,
-                             read_pose_file, require_dir, require_file)
+from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, pair_numbered, parse_options,
+                             read_matrix, read_pose_file, require_dir, require_file)
+from gsffkit.io.camera import CameraOverrides, apply_overrides, intrinsics_from_K
 from gsffkit.structures import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -46,23 +46,22 @@ _POSE = r"frame-(\d+)\.pose\.txt"
 
 
 @dataclass(frozen=True)
-class SevenScenesOptions:
-    """Options of :class:`SevenScenesReader`."""
+class _Sequence:
+    """The :class:`SevenScenesOptions` field listed before the camera overrides."""
 
     seq: str | None = None
     """Sequence folder in a scene folder ('seq-01' or '1'); default None = the only one."""
-    fx: float | None = None
-    """Default None = camera-intrinsics.txt, else 585 (Microsoft)."""
-    fy: float | None = None
-    """Default None = camera-intrinsics.txt, else 585 (Microsoft)."""
-    cx: float | None = None
-    """Default None = camera-intrinsics.txt, else 320 (Microsoft)."""
-    cy: float | None = None
-    """Default None = camera-intrinsics.txt, else 240 (Microsoft)."""
-    width: int | None = None
-    """Default None = 640 (Kinect v1)."""
-    height: int | None = None
-    """Default None = 480 (Kinect v1)."""
+
+
+@dataclass(frozen=True)
+class SevenScenesOptions(CameraOverrides, _Sequence):
+    """Options of :class:`SevenScenesReader`.
+
+    Camera overrides (:class:`~gsffkit.io.camera.CameraOverrides`): fx, fy, cx, cy default to
+    camera-intrinsics.txt, else :data:`CAMERA` (Microsoft: 585, 585, 320, 240); width and height
+    to 640 x 480 (Kinect v1).
+    """
+
     intrinsics: str | None = None
     """A 3x3 intrinsics file; default None = camera-intrinsics.txt when present."""
     depth_scale: float = DEPTH_SCALE
@@ -138,7 +137,7 @@ class SevenScenesReader(SequenceReader):
             calib.append(intr_file)
         else:
             base = Intrinsics(CAMERA["fx"], CAMERA["fy"], CAMERA["cx"], CAMERA["cy"], w, h)
-        intr = override_intrinsics(base, opts, intr_file or folder)
+        intr = apply_overrides(base, opts, intr_file or folder)
         pose_of = {}
         if poses:
             pose_pairs = pair_numbered([(n, c) for n, c, _ in pairs], poses, "colour", "pose", folder)

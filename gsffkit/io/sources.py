@@ -5,8 +5,10 @@
 - :func:`resolve_dataset_spec` turns ``tum/fr1_desk``, ``replica/room0``,
   ``scannet/scene0000_00``, ``7scenes/redkitchen`` or an explicit path into
   ``(dataset, name, path)``.
-- :func:`register_format` lets other modules add readers (``synthetic``, ``ros``); those
-  modules are imported lazily the first time the registry is used.
+- :data:`READERS` is the static table of the built-in readers (module, class and detector
+  names); their modules are imported the first time the registry is used, so the dependency
+  runs one way: this module knows the readers, no reader imports this module.
+  :func:`register_format` adds a reader from outside that table.
 - :func:`fingerprint` hashes the (relative path, size, mtime_ns) of every file a reader uses.
 """
 
@@ -43,10 +45,44 @@ class FormatEntry:
     resolve: Callable[[str, Path], Path | None] | None = None
 
 
+@dataclass(frozen=True)
+class ReaderEntryPoint:
+    """One built-in reader, by name: ``module.cls`` reads it, ``module.detect`` recognises it.
+
+    ``optional``: the module may be absent from an installation (it is then left out).
+    """
+
+    name: str
+    module: str
+    cls: str
+    detect: str
+    looks_for: str
+    optional: bool = False
+
+
+# The built-in readers, in registry order (the order detection lists what it looked for).
+READERS: tuple[ReaderEntryPoint, ...] = (
+    ReaderEntryPoint("tum", "gsffkit.io.tum", "TumReader", "detect", "rgb.txt + depth.txt (TUM RGB-D)"),
+    ReaderEntryPoint("replica", "gsffkit.io.replica", "ReplicaReader", "detect",
+                     "results/frame*.jpg + traj.txt (Replica NICE-SLAM)"),
+    ReaderEntryPoint("replica-semantic", "gsffkit.io.replica_semantic", "ReplicaSemanticReader", "detect",
+                     "rgb/ depth/ semantic_class/ + traj(_w_c).txt or frames/ depths/ semantic_ids/ "
+                     "(Replica semantic)"),
+    ReaderEntryPoint("scannet", "gsffkit.io.scannet", "ScanNetReader", "detect",
+                     "color/ depth/ intrinsic/ (ScanNet export)"),
+    ReaderEntryPoint("7scenes", "gsffkit.io.sevenscenes", "SevenScenesReader", "detect",
+                     "frame-XXXXXX.color.png|jpg or seq-XX/ (7-Scenes)"),
+    ReaderEntryPoint("folder", "gsffkit.io.folder", "FolderReader", "detect", "rgb/ + depth/ (plain folder)"),
+    ReaderEntryPoint("synthetic", "gsffkit.io.synthetic", "SyntheticSource", "detect_synthetic",
+                     "synthetic/<name> (the built-in procedural room)", optional=True),
+    ReaderEntryPoint("rosbag1", "gsffkit.io.ros", "RosbagReader", "detect_rosbag1",
+                     "a ROS1 .bag file (TUM RGB-D bags)", optional=True),
+    ReaderEntryPoint("ros2", "gsffkit.io.ros", "RosbagReader", "detect_ros2",
+                     "a ROS2 .mcap file or rosbag2 folder", optional=True),
+)
+
 _REGISTRY: dict[str, FormatEntry] = {}
 _BUILTINS_LOADED = False
-# Modules owned by other parts of gsffkit that register themselves when importable.
-_PLUGIN_MODULES = ("gsffkit.io.synthetic", "gsffkit.io.ros")
 
 # Spellings accepted for a dataset prefix -> registry name.
 _DATASET_ALIASES = {
@@ -72,35 +108,27 @@ _FAMILIES = {"replica": ("replica", "replica-semantic"), "replica-semantic": ("r
 def register_format(name: str, cls: Callable[..., FrameSource], detect_fn: Callable[[Path], bool],
                     looks_for: str = "", resolve_fn: Callable[[str, Path], Path | None] | None = None,
                     replace: bool = False) -> None:
-    """Add a reader to the registry (other modules call this at import time)."""
+    """Add a reader that :data:`READERS` does not list (a plugin calls this when imported)."""
     if name in _REGISTRY and not replace and _REGISTRY[name].cls is not cls:
         raise ValueError(f"format '{name}' is already registered by {_REGISTRY[name].cls!r}")
     _REGISTRY[name] = FormatEntry(name, cls, detect_fn, looks_for, resolve_fn)
 
 
 def _load_builtins() -> None:
+    """Import the modules of :data:`READERS` (once) and register their readers."""
     global _BUILTINS_LOADED
     if _BUILTINS_LOADED:
         return
     _BUILTINS_LOADED = True
-    from gsffkit.io import folder, replica, replica_semantic, scannet, sevenscenes, tum
-
-    register_format("tum", tum.TumReader, tum.detect, "rgb.txt + depth.txt (TUM RGB-D)")
-    register_format("replica", replica.ReplicaReader, replica.detect,
-                    "results/frame*.jpg + traj.txt (Replica NICE-SLAM)")
-    register_format("replica-semantic", replica_semantic.ReplicaSemanticReader, replica_semantic.detect,
-                    "rgb/ depth/ semantic_class/ + traj(_w_c).txt or frames/ depths/ semantic_ids/ (Replica semantic)")
-    register_format("scannet", scannet.ScanNetReader, scannet.detect, "color/ depth/ intrinsic/ (ScanNet export)")
-    register_format("7scenes", sevenscenes.SevenScenesReader, sevenscenes.detect,
-                    "frame-XXXXXX.color.png|jpg or seq-XX/ (7-Scenes)")
-    register_format("folder", folder.FolderReader, folder.detect, "rgb/ + depth/ (plain folder)")
-    for mod in _PLUGIN_MODULES:
+    for ep in READERS:
         try:
-            importlib.import_module(mod)  # registers itself
+            mod = importlib.import_module(ep.module)
         except ModuleNotFoundError as exc:
-            if exc.name != mod:
+            if not ep.optional or exc.name != ep.module:
                 raise
-            log.debug("optional reader module %s not present", mod)
+            log.debug("optional reader module %s not present", ep.module)
+            continue
+        register_format(ep.name, getattr(mod, ep.cls), getattr(mod, ep.detect), ep.looks_for)
 
 
 def known_formats() -> list[str]:

@@ -32,8 +32,9 @@ import numpy as np
 
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.associate import DEFAULT_FRAME_RATE, associate
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, drops_from_association,
-                             override_intrinsics, parse_options, require_dir, require_file)
+from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, drops_from_association, parse_options,
+                             require_dir, require_file)
+from gsffkit.io.camera import LensOverrides, apply_overrides
 from gsffkit.structures import Intrinsics
 from gsffkit.trajectory import read_tum
 
@@ -58,25 +59,22 @@ ALIASES = {"fr3_office": "fr3_long_office_household"}
 
 
 @dataclass(frozen=True)
-class TumOptions:
-    """Options of :class:`TumReader` (every constant above can be overridden)."""
+class _TumCamera:
+    """The :class:`TumOptions` field listed before the camera overrides."""
 
     camera: str | None = None
     """'fr1' | 'fr2' | 'fr3'; default None = from the folder name (freiburgN)."""
-    fx: float | None = None
-    """Focal length x in px; default None = CAMERAS[camera] (MonoGS/TUM calibration)."""
-    fy: float | None = None
-    """Focal length y in px; default None = CAMERAS[camera]."""
-    cx: float | None = None
-    """Principal point x in px; default None = CAMERAS[camera]."""
-    cy: float | None = None
-    """Principal point y in px; default None = CAMERAS[camera]."""
-    width: int | None = None
-    """Image width; default None = 640 (TUM)."""
-    height: int | None = None
-    """Image height; default None = 480 (TUM)."""
-    distortion: tuple[float, ...] | None = None
-    """k1 k2 p1 p2 k3; default None = CAMERAS[camera] (MonoGS; fr3 none)."""
+
+
+@dataclass(frozen=True)
+class TumOptions(LensOverrides, _TumCamera):
+    """Options of :class:`TumReader` (every constant above can be overridden).
+
+    Camera overrides (:class:`~gsffkit.io.camera.LensOverrides`): fx, fy, cx, cy and distortion
+    default to CAMERAS[camera] (MonoGS/TUM calibration; fr3 has no distortion), width and height
+    to 640 x 480 (TUM).
+    """
+
     depth_scale: float = DEPTH_SCALE
     """Raw depth units per metre; default 5000 (TUM, all anchors)."""
     undistort: str | None = None
@@ -159,7 +157,7 @@ class TumReader(SequenceReader):
             c = CAMERAS[cam]
             base = Intrinsics(c["fx"], c["fy"], c["cx"], c["cy"], WIDTH, HEIGHT, c["distortion"])
         sized = dataclasses.replace(opts, width=opts.width or WIDTH, height=opts.height or HEIGHT)
-        intr = override_intrinsics(base, sized, root, " (pass camera=fr1|fr2|fr3, or fx, fy, cx, cy)")
+        intr = apply_overrides(base, sized, root, " (pass camera=fr1|fr2|fr3, or fx, fy, cx, cy)")
         undistort = opts.undistort or ("color" if intr.distortion else "none")
         if undistort not in ("color", "none"):
             raise DatasetError(f"undistort must be 'color' or 'none', got {undistort!r}"

@@ -22,8 +22,8 @@ Modules: :mod:`.config` (SyntheticConfig, its validation, class names, DEPTH_SCA
 SCENE_VERSION), :mod:`.geometry` (primitives, the furniture layout, SceneObject / SceneMesh),
 :mod:`.texture` (view-consistent value noise and class patterns, shading), :mod:`.trajectory`
 (the hand-held camera loop), :mod:`.reader` (SyntheticSource, open_synthetic, the raycast,
-registration with the format registry). Dependencies run one way: config <- geometry,
-texture, trajectory <- reader.
+detect_synthetic, which the format table of :mod:`gsffkit.io.sources` names). Dependencies
+run one way: config <- geometry, texture, trajectory <- reader.
 """
 
 from gsffkit.io.synthetic.config import (

@@ -1,5 +1,6 @@
 """The synthetic FrameSource: builds the scene from a :class:`SyntheticConfig`, raycasts frames
-on demand and registers the ``synthetic/<name>`` format.
+on demand, and detects ``synthetic/<name>`` specs (the ``synthetic`` entry of the format
+table in :mod:`gsffkit.io.sources`).
 
 RGB is quantised to 1/255, depth (z along the optical axis) to 1/5000 m, so a TUM-style store
 (uint16, depth_scale 5000) holds it exactly.
@@ -401,18 +402,3 @@ def detect_synthetic(path) -> bool:
 
     s = str(path).replace("\\", "/")
     return s.startswith("synthetic/") and len(s) > len("synthetic/") and not Path(path).exists()
-
-
-def _register() -> None:
-    try:
-        from gsffkit.io.sources import register_format
-    except ImportError:  # the readers' registry is optional for this module
-        return
-    try:
-        register_format("synthetic", SyntheticSource, detect_synthetic,
-                        looks_for="synthetic/<name> (the built-in procedural room)")
-    except TypeError as exc:  # pragma: no cover - registry signature drift
-        log.warning("could not register the synthetic format: %s", exc)
-
-
-_register()
