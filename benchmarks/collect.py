@@ -1,11 +1,12 @@
 """Rebuild BENCHMARKS.md from benchmarks/results/: the summary (machine + goals table) first,
 then every per-area results file in a fixed order, each under a marker naming its source.
 
-    python benchmarks/collect.py            # writes BENCHMARKS.md at the repo root
+    python -m benchmarks.collect            # writes BENCHMARKS.md at the repo root
 """
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,7 +26,9 @@ def build() -> str:
     return "\n\n".join(parts)
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    argparse.ArgumentParser(prog="python -m benchmarks.collect", description=__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
     (ROOT / "BENCHMARKS.md").write_text(build())
     return 0
 

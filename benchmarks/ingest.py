@@ -11,7 +11,7 @@ bit-exactly, raw = RawImage rgb8 in zstd chunks, png = CompressedImage PNG):
 
 Every stored frame read back is compared bit for bit with the reader's frame.
 
-    python benchmarks/ingest.py [--data PATH] [--frames 300] [--samples 50]
+    python -m benchmarks.ingest [--data PATH] [--frames 300] [--samples 50]
                                 [--modes auto,auto:64:3,auto:1024,raw,png]
 """
 
@@ -152,7 +152,7 @@ def payload_options(files: list[Path], k: int = 20) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.ingest", description=__doc__.split("\n")[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--samples", type=int, default=50)

@@ -1,6 +1,6 @@
 """Dataset-reader costs on the shared real data, each with a same-run baseline.
 
-    python benchmarks/readers.py [--data ../shared/data] [--repeats 5]
+    python -m benchmarks.readers [--data ../shared/data] [--repeats 5]
 
 1. Constructor (eager validation: listing, pairing, pose parsing + rigidity) for 7-Scenes
    redkitchen (300 frames) and Replica office0 (4 frames, 2000-line traj.txt).
@@ -53,7 +53,7 @@ def bare(color: Path, depth: Path, scale: float):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.readers")
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[1] / ".." / "shared" / "data")
     ap.add_argument("--repeats", type=int, default=5)
     a = ap.parse_args()

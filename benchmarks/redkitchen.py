@@ -1,6 +1,6 @@
 """Real-data benchmark: 7-Scenes redkitchen (300 frames) at 320x240, gsffkit vs Open3D.
 
-    python benchmarks/redkitchen.py [--frames 300] [--skip-gsffkit] [--threads 2]
+    python -m benchmarks.redkitchen [--frames 300] [--skip-gsffkit] [--threads 2]
                                     [--out benchmarks/results/redkitchen.md]
 
 In one script, on the same frames (colour INTER_AREA, depth INTER_NEAREST to 320x240,
@@ -175,7 +175,7 @@ def ate_cm(est, gt):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.redkitchen", description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--skip-gsffkit", action="store_true")
@@ -220,7 +220,7 @@ def main(argv=None) -> int:
 def write_markdown(args, rows, t_load, total, load=(0.0, 0.0)) -> None:
     import open3d
 
-    cmd = "python benchmarks/redkitchen.py " + " ".join(sys.argv[1:])
+    cmd = "python -m benchmarks.redkitchen " + " ".join(sys.argv[1:])
     lines = [
         "# 7-Scenes redkitchen: gsffkit vs Open3D (real data)", "",
         f"Command: `{cmd.strip()}`  ", f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU, "

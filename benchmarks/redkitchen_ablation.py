@@ -1,12 +1,12 @@
 """Engine ablations on 7-Scenes redkitchen: ATE over the first 100/150/.../N frames.
 
-    python benchmarks/redkitchen_ablation.py N [--set key=value ...] [--tag NAME]
+    python -m benchmarks.redkitchen_ablation N [--set key=value ...] [--tag NAME]
                                               [--intrinsics resized|benchmark] [--threads T]
 
 The frames are loaded and resized exactly as in benchmarks/redkitchen.py (colour INTER_AREA,
 depth INTER_NEAREST to 320x240) and fed to ``gsffkit.engine.slam.run_slam`` directly (no store,
 no run folder), with the cpu preset plus ``--set`` overrides. Note that this calls the engine
-below ``gsffkit.runs``, so the run layer's sequence adaptation (7-Scenes: tracking on depth
+below ``gsffkit.pipeline.run_source``, so the run layer's sequence adaptation (7-Scenes: tracking on depth
 alone) is *not* applied: pass ``--set tracking.lambda_t=0`` to get it. ``--intrinsics
 resized`` (default) scales the 640x480 intrinsics with the pixel-centre convention as the run
 layer does (cx 159.75); ``benchmark`` uses redkitchen.py's plain halving (cx 160).
@@ -19,25 +19,22 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import redkitchen as rk  # noqa: E402
-
-from gsffkit.config import apply_overrides  # noqa: E402
-from gsffkit.engine.config import preset  # noqa: E402
-from gsffkit.engine.slam import run_slam  # noqa: E402
-from gsffkit.eval import ate  # noqa: E402
-from gsffkit.structures import Intrinsics, Observation  # noqa: E402
+from benchmarks import redkitchen as rk
+from gsffkit.config import apply_overrides
+from gsffkit.engine.config import preset
+from gsffkit.engine.slam import run_slam
+from gsffkit.eval import ate
+from gsffkit.structures import Intrinsics, Observation
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.redkitchen_ablation", description=__doc__.splitlines()[0])
     ap.add_argument("n", type=int)
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--tag", default="")

@@ -9,10 +9,10 @@ peak-memory figure (peak RSS, VmHWM reset through /proc/self/clear_refs before t
 render, minus the RSS then) is that config's alone.
 
 Usage:
-    python benchmarks/render.py                      # full sweep, prints a table
-    python benchmarks/render.py --write benchmarks/results/render.md
-    python benchmarks/render.py --quick              # 320x240 / 30k / 4 channels only
-    python benchmarks/render.py --worker --res 320x240 --n 30000 --channels 4 --backend cpu
+    python -m benchmarks.render                      # full sweep, prints a table
+    python -m benchmarks.render --write benchmarks/results/render.md
+    python -m benchmarks.render --quick              # 320x240 / 30k / 4 channels only
+    python -m benchmarks.render --worker --res 320x240 --n 30000 --channels 4 --backend cpu
 
 Flop bound: ~30 flops per evaluated (Gaussian, pixel) pair (Mahalanobis distance, exp,
 alpha, transmittance, 4-channel blend), against the measured sgemm rate of torch.mm (the
@@ -242,11 +242,10 @@ def nominal_gflops() -> tuple[float, str]:
 
 
 def _spawn(res, n, channels, backend, reps, max_seconds) -> dict | None:
-    cmd = [sys.executable, __file__, "--worker", "--res", f"{res[0]}x{res[1]}", "--n", str(n),
+    cmd = [sys.executable, "-m", "benchmarks.render", "--worker", "--res", f"{res[0]}x{res[1]}", "--n", str(n),
            "--channels", str(channels), "--backend", backend, "--reps", str(reps),
            "--max-seconds", str(max_seconds)]
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     if proc.returncode != 0:
         print(f"worker failed: {' '.join(cmd)}\n{proc.stderr[-2000:]}", file=sys.stderr)
         return None
@@ -254,7 +253,8 @@ def _spawn(res, n, channels, backend, reps, max_seconds) -> dict | None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.render", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", action="store_true")
     ap.add_argument("--res", default="320x240")
     ap.add_argument("--n", type=int, default=30_000)

@@ -1,6 +1,6 @@
 """Time the pure-torch render backend on a SLAM-like scene (forward, forward+backward).
 
-    python benchmarks/render_torch.py --width 320 --height 240 --n 30000 --threads 1
+    python -m benchmarks.render_torch --width 320 --height 240 --n 30000 --threads 1
 
 The scene is a depth-map-like cloud: Gaussians back-projected from random pixels at 1-4 m with
 the pixel-footprint scale a MonoGS-style initialisation gives (1-3 px sigma on screen), random
@@ -68,7 +68,7 @@ def time_backend(scene, reps: int, n_features: int, composite_tile):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.render_torch", description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--n", type=int, default=30000)

@@ -1,14 +1,14 @@
 """SLAM engine benchmarks on the synthetic room (results: benchmarks/results/slam.md).
 
-    python benchmarks/slam.py quality  [--frames 100] [--set key=value ...]
+    python -m benchmarks.slam quality  [--frames 100] [--set key=value ...]
         (1) default synthetic scene (320x240), cpu preset, GT priors: ATE RMSE, PSNR, mIoU,
             wall time, through gsffkit.runs.run_source + gsffkit.eval.evaluate_run.
-    python benchmarks/slam.py solvers  [--frames 30]
+    python -m benchmarks.slam solvers  [--frames 30]
         (3a) tracking solvers in the full loop (cpu preset, tracking.solver adam vs gn):
              ATE and tracking time per frame.
-    python benchmarks/slam.py presets  [--frames 10]
+    python -m benchmarks.slam presets  [--frames 10]
         (3b) paper vs cpu presets on a short frame range (paper is very slow on CPU).
-    python benchmarks/slam.py redkitchen [--frames 300]
+    python -m benchmarks.slam redkitchen [--frames 300]
         (2, engine side only) 7-Scenes redkitchen at 320x240 (--downscale 2), cpu preset,
         priors none, ATE against its ground truth; the Open3D baselines in the same script
         are benchmarks/redkitchen.py (eval engineer).
@@ -26,8 +26,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def run_one(frames: int, preset: str, overrides: list[str], width: int, height: int, priors: str = "gt",
@@ -65,7 +63,7 @@ def fmt(v, spec: str = ".3f") -> str:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.slam")
     ap.add_argument("what", choices=["quality", "solvers", "presets", "redkitchen"])
     ap.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes"
                     / "redkitchen")

@@ -8,7 +8,7 @@
    pose, ATE RMSE after SE(3) Umeyama alignment; baseline: the same odometry on the first frames of real 7-Scenes
    redkitchen (Kinect v1, resized to 320x240) when ../shared/data is present.
 
-    python benchmarks/synthetic_scene.py [--repeats 3] [--frames 100] [--skip-tracking]
+    python -m benchmarks.synthetic_scene [--repeats 3] [--frames 100] [--skip-tracking]
 """
 
 from __future__ import annotations
@@ -147,7 +147,7 @@ def bench_tracking(src, shared: Path, frames: int):
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.synthetic_scene")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--skip-tracking", action="store_true", help="generation timings only")

@@ -2,15 +2,16 @@
 
 Two workloads:
 
-* ``corner``: the hand-built room-corner Gaussian scene of tests/engine/test_tracking.py at
-  80x60 (~8k Gaussians); the observation is the render at the true pose (exact model), the
-  start pose is perturbed by 2 cm and 1 deg in random directions (seeded).
+* ``corner``: the hand-built room-corner Gaussian scene of the tracking tests
+  (tests/helpers/tracking_scene.py) at 80x60 (~8k Gaussians); the observation is the render at
+  the true pose (exact model), the start pose is perturbed by 2 cm and 1 deg in random
+  directions (seeded).
 * ``synthetic``: gsffkit's synthetic room at 80x60 (and the mapped case at 160x120). For frame pairs (k, k+gap), gap 1 (the
   SLAM case, ~1.5 cm) and 3, frame k+gap is tracked from frame k's pose against a map of frame
   k: "raw" = frame k back-projected (one Gaussian per pixel) with its depth fitted to frame k
   (2 passes), "mapped" = gsffkit.engine.mapping's growth (rho 1/4) + 150 iterations.
 
-    python benchmarks/tracking.py [--trials 5] [--pairs 4] [--out benchmarks/results/tracking.md]
+    python -m benchmarks.tracking [--trials 5] [--pairs 4] [--out benchmarks/results/tracking.md]
 
 Prints a Markdown table and writes it (with the command and machine) to ``--out``.
 """
@@ -21,20 +22,17 @@ import argparse
 import os
 import platform
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from gsffkit.engine.render.api import Camera, RenderSettings, render
+from gsffkit.engine.tracking import TrackingConfig, track
+from gsffkit.structures import Intrinsics
+from tests.helpers.tracking_scene import backprojected_map, corner_scene, fit_depth, perturb, pose_error, true_pose
 
-from gsffkit.engine.render.api import Camera, RenderSettings, render  # noqa: E402
-from gsffkit.engine.tracking import TrackingConfig, track  # noqa: E402
-from gsffkit.structures import Intrinsics  # noqa: E402
-from tests.engine.test_tracking import (_backprojected_map, _fit_depth, corner_scene, perturb,  # noqa: E402
-                                        pose_error, true_pose)
+ROOT = Path(__file__).resolve().parents[1]
 
 SOLVERS = {
     "adam (paper/MonoGS, 100 it)": TrackingConfig(solver="adam"),
@@ -95,7 +93,7 @@ def bench_synthetic(pairs: int, settings: RenderSettings, gap: int, build: str,
     maps = {}
     motion = []
     for k in ks:
-        maps[k] = _fit_depth(_backprojected_map(src[k]), src[k]) if build == "raw" else _mapped(src[k], settings)
+        maps[k] = fit_depth(backprojected_map(src[k]), src[k]) if build == "raw" else _mapped(src[k], settings)
         motion.append(pose_error(torch.linalg.inv(torch.from_numpy(src[k].cam_to_world)).float(),
                                  torch.linalg.inv(torch.from_numpy(src[k + gap].cam_to_world)).float()))
     rows = []
@@ -120,7 +118,7 @@ def bench_synthetic(pairs: int, settings: RenderSettings, gap: int, build: str,
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.tracking")
     ap.add_argument("--trials", type=int, default=5)
     ap.add_argument("--pairs", type=int, default=4)
     ap.add_argument("--backend", default="auto")
@@ -145,7 +143,7 @@ def main() -> None:
     text = "\n".join([
         "## Tracking: adam (paper) vs gn (ours)",
         "",
-        f"Command: `python benchmarks/tracking.py --trials {args.trials} --pairs {args.pairs} --backend {args.backend}`",
+        f"Command: `python -m benchmarks.tracking --trials {args.trials} --pairs {args.pairs} --backend {args.backend}`",
         f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads; renderer backend: **{backend}**. Other engineers were using the CPU "
         f"at the same time (load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}), so times are "

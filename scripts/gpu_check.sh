@@ -40,7 +40,7 @@ run)
   rc=${PIPESTATUS[0]}
   for ch in 4 20; do
     for b in gsplat torch; do
-      python3 benchmarks/render.py --worker --device cuda --backend "$b" --res 320x240 --n 30000 \
+      python3 -m benchmarks.render --worker --device cuda --backend "$b" --res 320x240 --n 30000 \
         --channels "$ch" --reps 21 --max-seconds 20
     done
   done 2>&1 | tee "$out/speed.jsonl"

@@ -7,6 +7,10 @@ from pathlib import Path
 
 import pytest
 
+# tests/helpers holds the shared builders (tests/test_suite_layout.py keeps test modules out of
+# imports); their asserts (e.g. cli_runner.ok) get pytest's failure messages like a test's own.
+pytest.register_assert_rewrite("tests.helpers")
+
 SHARED_DATA = Path(os.environ.get("GSFFKIT_SHARED_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data")).resolve()
 
 
@@ -33,9 +37,9 @@ def shared_data() -> Path:
 
 @pytest.fixture
 def gsplat_on_cpu(monkeypatch):
-    """gsplat's rasterization() on CPU tensors (tests/engine/gsplat_cpu.py), or skip."""
+    """gsplat's rasterization() on CPU tensors (tests/helpers/gsplat_cpu.py), or skip."""
     pytest.importorskip("gsplat")
-    from tests.engine.gsplat_cpu import patch_gsplat_for_cpu
+    from tests.helpers.gsplat_cpu import patch_gsplat_for_cpu
 
     patch_gsplat_for_cpu(monkeypatch)
 

@@ -8,7 +8,7 @@ import pytest
 from click.testing import CliRunner
 
 from gsffkit.cli.main import cli
-from tests.eval import fakerun
+from tests.helpers import fakerun
 
 
 @pytest.fixture(scope="module")

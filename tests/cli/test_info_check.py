@@ -10,8 +10,8 @@ import pytest
 
 from gsffkit.io.store import MANIFEST_NAME, MCAP_NAME
 from gsffkit.workspace import Workspace
-from tests.cli.test_ingest import invoke, ok, opt_args
-from tests.io import fixtures as fx
+from tests.helpers import fixtures as fx
+from tests.helpers.cli_runner import invoke, ok, opt_args
 
 
 def _mb(folder: Path) -> str:

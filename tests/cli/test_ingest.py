@@ -1,7 +1,7 @@
 """`gsffkit ingest` end to end through click's CliRunner.
 
-Every format is ingested from a tiny layout written into tmp_path (tests/io/fixtures.py, the
-ROS writers of tests/io/test_ros.py) and the stored frames are compared with the reader's,
+Every format is ingested from a tiny layout written into tmp_path (tests/helpers/fixtures.py, the
+ROS writers of tests/helpers/ros_bags.py) and the stored frames are compared with the reader's,
 every pixel, label, pose, stamp and intrinsic, bit for bit; depth and colour are also checked
 against the raw values the fixture wrote. Bad input: one test per failure mode, each asserting
 exit code 2, one error line naming the path (and frame/parameter) and an untouched workspace.
@@ -16,35 +16,19 @@ from typing import Any
 
 import numpy as np
 import pytest
-from click.testing import CliRunner, Result
+from click.testing import Result
 
-from gsffkit.cli.main import cli
 from gsffkit.io.sources import open_source
 from gsffkit.io.store import SequenceStore
 from gsffkit.workspace import Workspace
-from tests.io import fixtures as fx
+from tests.helpers import fixtures as fx
+from tests.helpers.cli_runner import invoke, ok, opt_args
 
 SYNTH_OPTS = ("-o", "width=64", "-o", "height=48", "-o", "num_frames=6")
 SYNTH_KW = dict(width=64, height=48, num_frames=6)
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def invoke(ws: Path, data_root: Path, *args: str, quiet: bool = True) -> Result:
-    """Run ``gsffkit --workspace ws --data-root data_root [-q] args`` in-process."""
-    pre = ["--workspace", str(ws), "--data-root", str(data_root)] + (["-q"] if quiet else [])
-    return CliRunner().invoke(cli, [*pre, *args])
-
-
-def ok(r: Result) -> Result:
-    assert r.exit_code == 0, f"exit {r.exit_code}\nstdout: {r.stdout}\nstderr: {r.stderr}\n{r.exception!r}"
-    return r
-
-
-def opt_args(options: dict) -> list[str]:
-    """A fixture's reader options as repeated ``-o key=value``."""
-    return [a for k, v in options.items() for a in ("-o", f"{k}={v}")]
 
 
 def store_files(folder: Path) -> dict[str, tuple[str, int]]:
@@ -180,9 +164,9 @@ def _synthetic(tmp):
 
 def _ros_writer():
     pytest.importorskip("rosbags")
-    from tests.io import test_ros
+    from tests.helpers import ros_bags
 
-    return test_ros
+    return ros_bags
 
 
 def _ros_check(mm_or_metres, depth16: bool):
@@ -198,7 +182,7 @@ def _rosbag1(tmp):  # regression: the store used to be named after the file with
     tr = _ros_writer()
     tmp.mkdir(parents=True, exist_ok=True)
     p = tmp / "rgbd_dataset_freiburg1_xyz.bag"
-    rgb, mm, metres, poses, cam_poses, ts = tr._write(p, ros2=False, depth16=True)
+    rgb, mm, metres, poses, cam_poses, ts = tr.write_bag(p, ros2=False, depth16=True)
     return [str(p)], lambda: open_source(p), "ros/rgbd_dataset_freiburg1_xyz", _ros_check(mm, True)
 
 
@@ -206,7 +190,7 @@ def _ros2(tmp):
     tr = _ros_writer()
     tmp.mkdir(parents=True, exist_ok=True)
     p = tmp / "rec2"
-    rgb, mm, metres, poses, cam_poses, ts = tr._write(p, ros2=True, bgr=True)
+    rgb, mm, metres, poses, cam_poses, ts = tr.write_bag(p, ros2=True, bgr=True)
     return [str(p)], lambda: open_source(p), "ros/rec2", _ros_check(metres, False)
 
 
@@ -645,7 +629,7 @@ def test_readme_commands_work_on_fixtures(tmp_path, monkeypatch):
     ros = "rosbag1" in {_row_format(c) for _, c, _ in _readme_rows()}
     if ros:
         tr = _ros_writer()
-        tr._write(tmp_path / "rgbd.bag", ros2=False, depth16=True)
+        tr.write_bag(tmp_path / "rgbd.bag", ros2=False, depth16=True)
         extra["rosbag1"] = (None, [])
     monkeypatch.chdir(tmp_path)  # `gsffkit ingest rgbd.bag` is relative
     ws = tmp_path / "ws"

@@ -9,7 +9,7 @@ from gsffkit.engine import checkpoint as ckpt
 from gsffkit.engine.slam import FrameTracked, run_slam
 from gsffkit.errors import EngineError
 from gsffkit.priors import build_priors
-from tests.engine.test_slam import tiny_config
+from tests.helpers.slam_config import tiny_config
 
 
 class Kill(Exception):

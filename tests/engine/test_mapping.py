@@ -153,7 +153,7 @@ def test_choose_views_keeps_current_keyframe():
 def test_optimise_refines_a_free_pose_towards_the_true_one():
     # the tracking tests' textured room corner, observed exactly from the true pose; the
     # keyframe's pose starts 2 cm / 1 deg off and the map is frozen, so only the pose can move
-    from tests.engine.test_tracking import K, corner_scene, perturb, pose_error, true_pose
+    from tests.helpers.tracking_scene import K, corner_scene, perturb, pose_error, true_pose
 
     gmap, T = corner_scene(), true_pose()
     with torch.no_grad():

@@ -22,8 +22,8 @@ import torch
 from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.engine import native
 from gsffkit.engine.render import backends, cpu_backend
-from tests.engine.render_grads import XI, render_with_grads
-from tests.engine.render_reference import make_scene, reference_render
+from tests.helpers.render_grads import XI, render_with_grads
+from tests.helpers.render_reference import make_scene, reference_render
 
 BG = (0.2, 0.4, 0.6)
 CPU = RenderSettings(backend="cpu", background=BG)

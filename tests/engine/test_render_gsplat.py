@@ -2,7 +2,7 @@
 
 The parity tests run only with CUDA (``gpu`` marker, skipped otherwise) and gsplat installed;
 the same checks also run on CPU through gsplat's own ``rasterization()`` with its CUDA
-primitives swapped for CPU ones (``tests/engine/gsplat_cpu.py``), which tests the adapter but
+primitives swapped for CPU ones (``tests/helpers/gsplat_cpu.py``), which tests the adapter but
 not gsplat's kernels. The scenes use
 opacities below 0.3 so that gsplat's compiled constants (alpha clamp 0.999, no per-pixel
 3-sigma cut-off) give the same result as the api math (see gsplat_backend's docstring):
@@ -17,8 +17,8 @@ import pytest
 import torch
 
 from gsffkit.engine.render import RenderSettings, render
-from tests.engine.render_grads import render_with_grads
-from tests.engine.render_reference import make_scene
+from tests.helpers.render_grads import render_with_grads
+from tests.helpers.render_reference import make_scene
 
 BG = (0.2, 0.4, 0.6)
 
@@ -131,7 +131,7 @@ def test_gsplat_not_available_on_cpu():
 def test_cpu_tile_intersection_matches_gsplats_reference(gsplat_on_cpu):
     from gsplat.cuda import _torch_impl
 
-    from tests.engine.gsplat_cpu import isect_tiles
+    from tests.helpers.gsplat_cpu import isect_tiles
 
     g = torch.Generator().manual_seed(0)
     means2d = torch.rand(1, 300, 2, generator=g) * torch.tensor([100.0, 70.0]) - 10

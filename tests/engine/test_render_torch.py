@@ -11,7 +11,7 @@ import torch
 from gsffkit.engine.lie import se3_exp
 from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.engine.render import torch_backend
-from tests.engine.render_reference import make_scene, reference_render
+from tests.helpers.render_reference import make_scene, reference_render
 
 @pytest.fixture(autouse=True)
 def _one_thread():
@@ -370,7 +370,7 @@ def test_cuda_matches_cpu():
 # ---- the oracle itself -----------------------------------------------------------------------
 
 def test_oracle_twist_exponential_matches_lie():
-    from tests.engine.render_reference import twist_matrix_exp
+    from tests.helpers.render_reference import twist_matrix_exp
 
     xi = torch.tensor([0.3, -0.2, 0.5, 0.9, -1.4, 0.7], dtype=torch.float64)
     np.testing.assert_allclose(twist_matrix_exp(xi), se3_exp(xi).numpy(), atol=1e-12, rtol=0)

@@ -12,17 +12,7 @@ from gsffkit.errors import ConfigError, EngineError
 from gsffkit.eval.trajectory_metrics import ate
 from gsffkit.geometry import invert_se3
 from gsffkit.priors import build_priors
-
-# small and fast, still the cpu preset's algorithm (our measurement: ~10 s per run here)
-# (adam at full resolution: at 80x60 the cpu preset's half-resolution gn tracking would run on 40x30)
-TEST_OVERRIDES = ["tracking.solver=adam", "tracking_downscale=1", "tracking.iters=40", "tracking.lr_trans=0.003",
-                  "mapping.rho_pc=0.25", "mapping.iterations=15", "mapping.first_iterations=120",
-                  "features.iterations=8", "keyframes.max_interval=8"]
-
-
-def tiny_config(**over) -> SlamConfig:
-    cfg = apply_overrides(preset("cpu"), TEST_OVERRIDES)
-    return apply_overrides(cfg, [f"{k}={v}" for k, v in over.items()])
+from tests.helpers.slam_config import tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +120,7 @@ def _short_runs(room, short_ref, backend, device="cpu"):
 def test_loop_runs_through_gsplats_front_end(room, short_ref, gsplat_on_cpu):
     """render.backend=gsplat, as on a GPU (per-Gaussian outputs only where the loop asks for
     them, features in a pass of their own), through gsplat's rasterization() on CPU
-    (tests/engine/gsplat_cpu.py): the same map and trajectory as the cpu backend up to the
+    (tests/helpers/gsplat_cpu.py): the same map and trajectory as the cpu backend up to the
     differences of gsplat's rules (its alpha clamp and no 3-sigma cut: 0.83 against 0.86 cm
     of ATE when written)."""
     ref, res, errs = _short_runs(room, short_ref, "gsplat")

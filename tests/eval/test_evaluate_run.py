@@ -9,7 +9,7 @@ import pytest
 
 from gsffkit.errors import EvalError
 from gsffkit.eval import AteProtocol, ate, evaluate_run
-from tests.eval import fakerun
+from tests.helpers import fakerun
 
 
 @pytest.fixture(scope="module")

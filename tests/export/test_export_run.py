@@ -11,7 +11,7 @@ from gsffkit.eval import decode_labels
 from gsffkit.export.ply import read_ply_gaussians
 from gsffkit.export.trajectory import read_kitti
 from gsffkit.trajectory import read_tum
-from tests.eval import fakerun
+from tests.helpers import fakerun
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import pytest
 
 from gsffkit.errors import DatasetError
 from gsffkit.io.folder import FolderReader
-from tests.io.fixtures import expected_depth, expected_rgb, random_depth, rng, write_folder, write_gray
+from tests.helpers.fixtures import expected_depth, expected_rgb, random_depth, rng, write_folder, write_gray
 
 
 def test_round_trip_by_stem_with_pose_dir_and_json_intrinsics(tmp_path):

@@ -9,7 +9,7 @@ import pytest
 
 from gsffkit.errors import DatasetError
 from gsffkit.io.replica import ReplicaReader
-from tests.io.fixtures import expected_depth, expected_rgb, random_depth, rng, write_gray, write_replica
+from tests.helpers.fixtures import expected_depth, expected_rgb, random_depth, rng, write_gray, write_replica
 
 
 def test_round_trip_with_cam_params_in_parent_and_longer_traj(tmp_path):

@@ -10,7 +10,7 @@ import pytest
 
 from gsffkit.errors import DatasetError
 from gsffkit.io.replica_semantic import ReplicaSemanticReader
-from tests.io.fixtures import expected_depth, expected_rgb, write_gray, write_replica_semantic
+from tests.helpers.fixtures import expected_depth, expected_rgb, write_gray, write_replica_semantic
 
 
 @pytest.mark.parametrize("layout,scale", [("sni", 1000.0), ("sgs", 6553.5), ("semantic-nerf", 1000.0)])

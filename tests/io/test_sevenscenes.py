@@ -8,7 +8,7 @@ import pytest
 from gsffkit.errors import DatasetError
 from gsffkit.io.sevenscenes import SevenScenesReader
 from gsffkit.structures import SequenceInfo
-from tests.io.fixtures import expected_depth, expected_rgb, write_7scenes
+from tests.helpers.fixtures import expected_depth, expected_rgb, write_7scenes
 
 
 def test_original_layout_round_trip_and_65535_invalid(tmp_path):

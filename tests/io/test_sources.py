@@ -18,8 +18,8 @@ from gsffkit.io.sources import (detect_format, fingerprint, known_formats, open_
                                 resolve_dataset_spec)
 from gsffkit.io.tum import TumReader
 from gsffkit.structures import FrameSource
-from tests.io.fixtures import (write_7scenes, write_folder, write_replica, write_replica_semantic, write_scannet,
-                               write_tum)
+from tests.helpers.fixtures import (write_7scenes, write_folder, write_replica, write_replica_semantic, write_scannet,
+                                    write_tum)
 
 
 def test_known_formats_has_builtins():

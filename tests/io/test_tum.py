@@ -7,7 +7,7 @@ import pytest
 
 from gsffkit.errors import ConfigError, DatasetError, SyncError
 from gsffkit.io.tum import CAMERAS, TumReader, camera_from_folder, folder_name, short_name
-from tests.io.fixtures import expected_depth, expected_rgb, truncate, write_rgb, write_tum
+from tests.helpers.fixtures import expected_depth, expected_rgb, truncate, write_rgb, write_tum
 
 
 def test_round_trip_every_pixel_pose_and_stamp(tmp_path):

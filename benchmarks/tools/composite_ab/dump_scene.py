@@ -1,7 +1,7 @@
 """Write the benchmark scene (benchmarks/render.py::surface_scene) as a flat binary file for
-the standalone kernel harness in this folder.
+the standalone kernel harness in this folder. From the repository root:
 
-    python benchmarks/experiments/composite_ab/dump_scene.py 30000 320 240 /tmp/scene30k.bin
+    python -m benchmarks.tools.composite_ab.dump_scene 30000 320 240 /tmp/scene30k.bin
 
 Layout: int64 n, width, height; float32 fx, fy, cx, cy; then float32 means [n, 3],
 log_scales [n], opacity_logits [n], colors [n, 3], world_to_cam [4, 4] (row major).
@@ -10,17 +10,16 @@ log_scales [n], opacity_logits [n], colors [n, 3], world_to_cam [4, 4] (row majo
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # benchmarks/
-sys.path.insert(0, str(Path(__file__).resolve().parents[3]))  # the repository
-
-import render as render_bench  # noqa: E402  (benchmarks/render.py)
+from benchmarks import render as render_bench
+from benchmarks.tools import asked_for_help
 
 
 def main() -> None:
+    if asked_for_help(__doc__):
+        return
     n, width, height, out = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
     means, log_scales, opacity_logits, colors, cam = render_bench.surface_scene(n, width, height)
     with open(out, "wb") as fh:

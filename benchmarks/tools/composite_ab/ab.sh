@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # A/B of render_cpu.cpp versions with the standalone harness (no torch rebuilds, no Python
 # between calls). Usage, from the repository root:
-#   bash benchmarks/experiments/composite_ab/ab.sh ROUNDS THREADS OLD.cpp NEW.cpp [...]
+#   bash benchmarks/tools/composite_ab/ab.sh ROUNDS THREADS OLD.cpp NEW.cpp [...]
 # e.g. OLD.cpp from `git show <commit>:gsffkit/engine/csrc/render_cpu.cpp > old.cpp`;
 # when the header changed too, put that commit's render_cpu.h in OLD.cpp's folder.
 # Each round runs every version once (40 forward+backward calls, single-threaded runs pinned
@@ -11,10 +11,18 @@
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(cd "$here/../../.." && pwd)"
+usage() {
+  echo "usage: bash benchmarks/tools/composite_ab/ab.sh ROUNDS THREADS OLD.cpp [NEW.cpp ...]"
+  echo "  (env: AB_WORK=folder for the scene and binaries, T_MIN=0, FEATURES=16; see this script's header)"
+}
+case "${1:-}" in -h|--help) usage; exit 0 ;; esac
+[ $# -ge 3 ] || { usage >&2; exit 2; }
 rounds=$1; threads=$2; shift 2
 work="${AB_WORK:-/tmp/gsff_composite_ab}"
 mkdir -p "$work"
-[ -f "$work/scene.bin" ] || "$root/.venv/bin/python" "$here/dump_scene.py" 30000 320 240 "$work/scene.bin"
+work="$(cd "$work" && pwd)"
+[ -f "$work/scene.bin" ] || (cd "$root" && .venv/bin/python -m benchmarks.tools.composite_ab.dump_scene 30000 320 240 \
+  "$work/scene.bin")
 flags="-O3 -fopenmp -ffp-contract=off -fno-math-errno -Wno-psabi -mavx512f -mavx512vl -mavx512bw -mavx512dq -mavx2 -mfma"
 bins=()
 for src in "$@"; do

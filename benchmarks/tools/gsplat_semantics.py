@@ -2,11 +2,11 @@
 extents) move a render away from the api's math, on scenes with SLAM-like opacities.
 
 Runs gsplat 1.5.3's own ``rasterization()`` on CPU with its CUDA primitives swapped for CPU
-ones (tests/engine/gsplat_cpu.py, whose rasterizer follows the CUDA kernel's rules) and
+ones (tests/helpers/gsplat_cpu.py, whose rasterizer follows the CUDA kernel's rules) and
 compares it with the cpu backend on the same inputs. From the repository root:
 
-    PYTHONPATH=. .venv/bin/python benchmarks/experiments/gsplat_semantics.py [N] [WxH]
-    PYTHONPATH=. .venv/bin/python benchmarks/experiments/gsplat_semantics.py --run RUN_FOLDER
+    .venv/bin/python -m benchmarks.tools.gsplat_semantics [N] [WxH]
+    .venv/bin/python -m benchmarks.tools.gsplat_semantics --run RUN_FOLDER
 
 (--run: a finished run's final map, rendered from every 10th of its estimated poses at the
 store's intrinsics.)
@@ -20,6 +20,8 @@ import sys
 from pathlib import Path
 
 import torch
+
+from benchmarks.tools import asked_for_help
 
 
 class _Patch:
@@ -70,8 +72,10 @@ def _run_views(folder: str) -> None:
 
 
 def main() -> None:
+    if asked_for_help(__doc__):
+        return
     from benchmarks.render import surface_scene
-    from tests.engine.gsplat_cpu import patch_gsplat_for_cpu
+    from tests.helpers.gsplat_cpu import patch_gsplat_for_cpu
 
     patch_gsplat_for_cpu(_Patch())
     if len(sys.argv) > 2 and sys.argv[1] == "--run":

@@ -1,6 +1,6 @@
 """Fit of the polynomial in render_cpu.cpp's vexp2_poly: 2^f ~ 1 + f q(f) on [-1/2, 1/2].
 
-    python benchmarks/experiments/fit_exp2.py [degree]     (default 6)
+    python -m benchmarks.tools.fit_exp2 [degree]     (default 6)
 
 Minimax in relative error by Lawson's iteratively reweighted least squares on Chebyshev
 nodes (float64), then the coefficients rounded to float32 and the error measured for
@@ -14,6 +14,8 @@ from __future__ import annotations
 import sys
 
 import numpy as np
+
+from benchmarks.tools import asked_for_help
 
 
 def fit(degree: int, iterations: int = 300) -> np.ndarray:
@@ -40,6 +42,8 @@ def horner_f32(c: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 
 def main() -> None:
+    if asked_for_help(__doc__):
+        return
     degree = int(sys.argv[1]) if len(sys.argv) > 1 else 6
     c = fit(degree)
     f = np.linspace(-0.5, 0.5, 200001).astype(np.float32)
