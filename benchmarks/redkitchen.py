@@ -16,7 +16,7 @@ intrinsics 585/585/320/240 halved; depth in mm with 0 and 65535 invalid):
     frame i-1 with an identity initial guess, poses chained (a failed pair keeps the previous
     pose and is counted);
 (c) gsffkit: the frames are ingested into a sequence store in a temporary workspace and run with
-    ``gsffkit.runs.run_sequence`` (preset cpu, --downscale 2, priors none: 7-Scenes has no
+    ``gsffkit.pipeline.run`` (preset cpu, --downscale 2, priors none: 7-Scenes has no
     labels); the run stage then calls ``gsffkit.eval.evaluate_run``.
 
 ATE: RMSE with our SE(3) Umeyama (gsffkit.eval.ate) over all frames against the 7-Scenes
@@ -132,11 +132,11 @@ def run_odometry(rgbs, depths):
 
 
 def run_gsffkit(data: Path, n: int):
-    """Ingest + run_sequence (cpu preset, downscale 2). Returns (cam_to_world, per-frame s, info)
+    """Ingest + pipeline.run (cpu preset, downscale 2). Returns (cam_to_world, per-frame s, info)
     or None when the run stage is not available."""
     try:
         from gsffkit import pipeline
-        from gsffkit.runs import RunOptions, run_sequence
+        from gsffkit.runinfo import RunOptions
     except ImportError as exc:  # the hook stays until the engine exists
         print(f"gsffkit run stage unavailable: {exc}", file=sys.stderr)
         return None
@@ -151,7 +151,7 @@ def run_gsffkit(data: Path, n: int):
         opts = RunOptions(priors="none", preset="cpu", downscale=2.0, frames=f"0:{n}", device="cpu",
                           run_id="bench")
         t0 = time.perf_counter()
-        out = run_sequence(ws, ing.sequence.key, opts)
+        out = pipeline.run(ing.sequence.key, workspace=ws, options=opts)
         wall = time.perf_counter() - t0
         traj = read_tum(out.run_dir / "trajectory.txt")
         metrics = json.loads((out.run_dir / "metrics.json").read_text()) if (out.run_dir / "metrics.json").is_file() else {}

@@ -18,8 +18,7 @@ import time
 
 import torch
 
-from gsffkit.engine.render import Camera, RenderSettings, render
-from gsffkit.engine.render import torch_backend
+from gsffkit.engine.render import Camera, RenderSettings, render, torch_backend
 
 
 def make_scene(n: int, width: int, height: int, seed: int = 0, dtype=torch.float32, device="cpu"):

@@ -2,7 +2,7 @@
 
     python -m benchmarks.slam quality  [--frames 100] [--set key=value ...]
         (1) default synthetic scene (320x240), cpu preset, GT priors: ATE RMSE, PSNR, mIoU,
-            wall time, through gsffkit.runs.run_source + gsffkit.eval.evaluate_run.
+            wall time, through gsffkit.pipeline.run_source + gsffkit.eval.evaluate_run.
     python -m benchmarks.slam solvers  [--frames 30]
         (3a) tracking solvers in the full loop (cpu preset, tracking.solver adam vs gn):
              ATE and tracking time per frame.
@@ -31,7 +31,8 @@ from pathlib import Path
 def run_one(frames: int, preset: str, overrides: list[str], width: int, height: int, priors: str = "gt",
             evaluate: bool = True, source=None, downscale: float | None = None) -> dict:
     from gsffkit.io.synthetic import open_synthetic
-    from gsffkit.runs import RunOptions, run_source
+    from gsffkit.pipeline import run_source
+    from gsffkit.runinfo import RunOptions
 
     src = source or open_synthetic("room", width=width, height=height, num_frames=frames)
     with tempfile.TemporaryDirectory() as tmp:

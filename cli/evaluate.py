@@ -9,26 +9,6 @@ import click
 from gsffkit.cli._common import CliContext, pass_ctx, progress
 
 
-def _store_for(ctx: CliContext, info, store: Path | None):
-    """The store to evaluate against: --store, else the one the run read, else the workspace's
-    sequence of the same name."""
-    from gsffkit.errors import WorkspaceError
-    from gsffkit.io.store import SequenceStore
-
-    if store is not None:
-        return SequenceStore(store)
-    p = Path(info.store_path) if info.store_path else None
-    if p is not None and (p / "manifest.json").is_file():
-        return SequenceStore(p)
-    ws = ctx.ws()
-    if "/" in info.sequence:
-        ds, name = info.sequence.split("/", 1)
-        cand = ws.sequence_dir(ds, name)
-        if (cand / "manifest.json").is_file():
-            return SequenceStore(cand)
-    raise WorkspaceError(f"the run's sequence store is gone; pass --store (path={info.store_path})")
-
-
 @click.command()
 @click.argument("run", required=False)
 @click.option("--store", type=click.Path(path_type=Path, file_okay=False), default=None,
@@ -42,18 +22,15 @@ def _store_for(ctx: CliContext, info, store: Path | None):
 def evaluate(ctx: CliContext, run: str | None, store: Path | None, every: int, backend: str | None, device: str):
     """Evaluate RUN (a run id, dataset/name/run-id or a run folder; default: the last run):
     ATE, RPE, PSNR/SSIM/depth L1, mIoU; writes metrics.json and report/."""
-    from gsffkit.eval import evaluate_run
+    from gsffkit import pipeline
     from gsffkit.eval.report import metrics_table
-    from gsffkit.runinfo import RunPaths, read_run_info
+    from gsffkit.runinfo import RunPaths
 
-    ref = ctx.ws().resolve_run(run)
-    info = read_run_info(ref.path)
-    src = _store_for(ctx, info, store)
     with progress("eval", ctx.quiet) as cb:
-        m = evaluate_run(ref.path, src, every=every, backend=backend,
-                         device=None if device == "auto" else device, progress=cb)
-    click.echo(f"{info.sequence} / {ref.run_id}")
+        m = pipeline.evaluate(run, workspace=ctx.ws(), store=store, every=every, backend=backend, device=device,
+                              progress=cb)
+    paths = RunPaths(Path(m.run_dir))
+    click.echo(f"{m.sequence} / {paths.root.name}")
     for name, value, proto in metrics_table(m):
         click.echo(f"  {name:<22} {value:<14} {proto}" if ctx.verbose else f"  {name:<22} {value}")
-    paths = RunPaths(ref.path)
     click.echo(f"wrote {paths.metrics} and {paths.report / 'report.md'}")

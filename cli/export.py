@@ -21,16 +21,14 @@ from gsffkit.cli._common import CliContext, pass_ctx
 def export(ctx: CliContext, run: str | None, fmt: str | None, out: Path | None, overwrite: bool,
            list_formats: bool):
     """Export RUN (default: the last run) to FORMAT."""
-    from gsffkit import export as ex
+    from gsffkit import pipeline
     from gsffkit.errors import ExportError
 
     if list_formats:
-        for name, hint in ex.available_formats().items():
-            click.echo(f"{name:<18} {ex.FORMATS[name].description}{'  [' + hint + ']' if hint else ''}")
+        for name, line in pipeline.export_formats().items():
+            click.echo(f"{name:<18} {line}")
         return
     if not fmt:
-        raise ExportError(f"--format is required; available: {', '.join(ex.available_formats())} (param=--format)")
-    ex.get_format(fmt)  # unknown format fails before the run is resolved
-    ref = ctx.ws().resolve_run(run)
-    for p in ex.export(ref.path, fmt, out, overwrite=overwrite):
+        raise ExportError(f"--format is required; available: {', '.join(pipeline.export_formats())} (param=--format)")
+    for p in pipeline.export(fmt, run, workspace=ctx.ws(), out=out, overwrite=overwrite):
         click.echo(f"wrote {p} ({p.stat().st_size / 1e6:.2f} MB)")

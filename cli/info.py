@@ -16,14 +16,15 @@ def info(ctx: CliContext, system: bool):
     """List sequences (and runs) in the workspace and what they hold."""
     from gsffkit import pipeline
 
+    report = pipeline.info(ctx.ws(), system=system)
     if system:
-        from gsffkit.system import format_report, system_report
+        from gsffkit.system import format_report
 
-        for line in format_report(system_report()):
+        for line in format_report(report.system):
             click.echo(line)
         return
 
-    seqs = pipeline.list_sequences(ctx.ws())
+    seqs = report.sequences
     if not seqs:
         click.echo(f"no sequences in {ctx.workspace}; try: gsffkit ingest synthetic/room")
         return
@@ -36,7 +37,7 @@ def info(ctx: CliContext, system: bool):
         dropped = f", {len(m.get('dropped', []))} dropped" if m.get("dropped") else ""
         click.echo(f"{s.sequence.key}: {m.get('num_frames')} frames {intr.get('width')}x{intr.get('height')} "
                    f"[{'+'.join(['rgbd', *flags])}{extra}{bad}{dropped}] {s.size_bytes / 1e6:.1f} MB")
-        for r in ctx.ws().runs(s.sequence):
+        for r in s.runs:
             click.echo(f"    run {r.run_id}")
 
 
@@ -48,7 +49,8 @@ def check(ctx: CliContext, sequence: str | None):
     from gsffkit import pipeline
 
     with progress("check", ctx.quiet) as cb:
-        ref, result = pipeline.check(sequence, workspace=ctx.ws(), progress=cb)
+        outcome = pipeline.check(sequence, workspace=ctx.ws(), progress=cb)
+    ref, result = outcome.sequence, outcome.result
     if result.ok:
         click.echo(f"{ref.key}: ok, {result.frames} frames")
         return

@@ -37,12 +37,7 @@ class GsffGroup(click.Group):
         if name not in COMMANDS:
             return None
         mod, attr = COMMANDS[name]
-        try:
-            return getattr(importlib.import_module(mod), attr)
-        except ModuleNotFoundError as exc:
-            if exc.name == mod:  # command not built yet
-                return None
-            raise
+        return getattr(importlib.import_module(mod), attr)
 
     def invoke(self, ctx):
         from gsffkit.errors import GsffError

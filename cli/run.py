@@ -27,13 +27,15 @@ from gsffkit.cli._common import echo, pass_ctx, progress
 def run(ctx, sequence, priors, preset, overrides, frames, resolution, downscale, device, run_id, resume,
         overwrite, no_eval):
     """Run the SLAM engine on SEQUENCE (default: the last ingested sequence)."""
-    from gsffkit.runs import RunOptions, parse_resolution, run_sequence
+    from gsffkit import pipeline
+    from gsffkit.frames import parse_resolution
+    from gsffkit.runinfo import RunOptions
 
     opts = RunOptions(priors=priors, preset=preset, overrides=tuple(overrides), frames=frames,
                       resolution=parse_resolution(resolution) if resolution else None, downscale=downscale,
                       device=device, run_id=run_id, resume=resume, overwrite=overwrite, evaluate=not no_eval)
     with progress("run", quiet=ctx.quiet) as cb:
-        out = run_sequence(ctx.ws(), sequence, opts, progress=cb)
+        out = pipeline.run(sequence, workspace=ctx.ws(), options=opts, progress=cb)
     info = out.info
     echo(f"run {out.run_dir.name}: {len(info.frame_indices)} frames, {len(info.keyframe_indices)} keyframes, "
          f"{info.num_gaussians} Gaussians, {info.timings_s.get('total', 0.0):.1f} s ({info.fps:.2f} fps), "

@@ -1,30 +1,47 @@
-"""The stage functions the CLI calls, one per command; everything the CLI does is possible here.
+"""The stage API: one function per stage, each over typed records; every CLI command calls one.
 
-Data flows one way: ingest (dataset -> sequence store) -> run (store -> run folder) ->
-eval / export (run folder -> metrics / files). This module is the only one that knows every
-stage; the stages themselves never call upstream.
+Data flows one way, each stage reading what the one before persisted:
+
+    ingest    dataset folder / recording / synthetic scene -> sequence store   (gsffkit.io)
+    (priors)  the prior-cache stage goes here, between ingest and run          (gsffkit.priors)
+    run       sequence store + priors -> SLAM engine -> run folder             (gsffkit.engine)
+    evaluate  run folder + the store's ground truth -> metrics.json, report/   (gsffkit.eval)
+    export    run folder -> files other tools open                             (gsffkit.export)
+    info      what the workspace holds (and what this installation can run)
+    check     re-read a sequence store and verify it
+
+This module is the only one that knows every stage; the stages never call upstream.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from gsffkit.errors import ConfigError, DatasetError, WorkspaceError
+from gsffkit.errors import ConfigError, DatasetError, StoreError, WorkspaceError, where
 from gsffkit.log import ProgressFn
-from gsffkit.structures import SequenceInfo
-from gsffkit.workspace import SequenceRef, Workspace
+from gsffkit.runinfo import RunInfo, RunOptions
+from gsffkit.structures import FrameSource, SequenceInfo
+from gsffkit.workspace import RunRef, SequenceRef, Workspace
+
+if TYPE_CHECKING:  # the heavy stages load on first use, so `gsffkit --help` stays instant
+    from gsffkit.engine.state import SlamResult
+    from gsffkit.eval import RunMetrics
+    from gsffkit.io.store import StoreCheck
+    from gsffkit.system import SystemReport
 
 log = logging.getLogger(__name__)
 
 SYNTHETIC_PREFIX = "synthetic/"
 
 
+# ----------------------------------------------------------------------------- ingest
 @dataclass(frozen=True)
 class IngestResult:
     sequence: SequenceRef
@@ -36,17 +53,24 @@ class IngestResult:
         return self.info.num_frames / self.seconds if self.seconds > 0 else float("inf")
 
 
+@dataclass(frozen=True)
+class OpenedDataset:
+    dataset: str  # the workspace's dataset folder: tum, replica, synthetic, ...
+    name: str  # the store's default name
+    source: FrameSource  # the reader (close it when done: ROS readers hold the recording open)
+
+
 def open_dataset(spec: str, *, data_root: str | Path = "./data", fmt: str = "auto",
-                 options: dict[str, Any] | None = None):
-    """Resolve ``spec`` (``tum/fr1_desk``, ``synthetic/room``, or a path) to (dataset, name, source)."""
+                 options: dict[str, Any] | None = None) -> OpenedDataset:
+    """Resolve ``spec`` (``tum/fr1_desk``, ``synthetic/room``, or a path) to its reader."""
+    from gsffkit.io.sources import open_source, resolve_dataset_spec
+    from gsffkit.io.synthetic import open_synthetic
+    from gsffkit.io.tum import short_name as tum_short_name
+
     options = dict(options or {})
     if spec.startswith(SYNTHETIC_PREFIX) and not Path(spec).exists():
-        from gsffkit.io.synthetic import open_synthetic
-
         name = spec[len(SYNTHETIC_PREFIX):].strip("/") or "room"
-        return "synthetic", name, open_synthetic(name, **options)
-    from gsffkit.io.sources import open_source, resolve_dataset_spec
-
+        return OpenedDataset("synthetic", name, open_synthetic(name, **options))
     try:
         dataset, name, path = resolve_dataset_spec(spec, Path(data_root))
     except DatasetError:
@@ -57,13 +81,11 @@ def open_dataset(spec: str, *, data_root: str | Path = "./data", fmt: str = "aut
             raise
         dataset, name = fmt, path.resolve().name
         if fmt in ("tum", "tum-rgbd", "tum_rgbd"):
-            from gsffkit.io.tum import short_name
-
-            name = short_name(name)
+            name = tum_short_name(name)
     if Path(path).is_file():  # a recording file (rgbd.bag, rec.mcap): name it without the suffix
         name = Path(path).stem
     source = open_source(path, fmt, **options)
-    return source.info.dataset or dataset, name, source
+    return OpenedDataset(source.info.dataset or dataset, name, source)
 
 
 def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Path = "./data",
@@ -76,11 +98,12 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
     leaves the workspace as it was; an existing store is kept unless ``overwrite``.
     ``store_overrides`` are ``store.<StoreConfig field>=value`` strings (CLI ``--set``).
     """
+    from gsffkit.io.sources import fingerprint
     from gsffkit.io.store import write_store
-
     store_config = _store_config(store_overrides)
     ws = workspace or Workspace()
-    dataset, seq_name, source = open_dataset(spec, data_root=data_root, fmt=fmt, options=options)
+    opened = open_dataset(spec, data_root=data_root, fmt=fmt, options=options)
+    dataset, seq_name, source = opened.dataset, opened.name, opened.source
     try:
         seq_name = name or seq_name
         if not seq_name or seq_name.startswith(".") or any(c in seq_name for c in "/\\"):
@@ -89,13 +112,9 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
                               f" (param=--name)")
         dest = ws.sequence_dir(dataset, seq_name)
         if dest.exists() and not overwrite:
-            from gsffkit.errors import StoreError
-
             raise StoreError(f"sequence store already exists; pass --overwrite to replace it (path={dest})")
         if len(source) == 0:
             raise DatasetError(f"no frames found (path={getattr(source.info, 'source_path', spec)})")
-        from gsffkit.io.sources import fingerprint
-
         fp = fingerprint(source)  # sources without files (synthetic) hash their SequenceInfo
         # folders this call creates above the store; removed again if the write fails
         created = [d for d in (dest.parent, dest.parent.parent, ws.root) if not d.exists()]
@@ -135,11 +154,247 @@ def _store_config(overrides: tuple[str, ...] | list[str]):
         raise ConfigError(f"{exc} (param=--set store.*)") from None
 
 
+# ----------------------------------------------------------------------------- run
+@dataclass(frozen=True)
+class RunOutcome:
+    run_dir: Path
+    info: RunInfo
+    metrics: RunMetrics | None  # None: not evaluated (no ground truth, or evaluate=False)
+    result: SlamResult
+
+
+def run(sequence: str | None = None, *, workspace: Workspace | None = None, options: RunOptions | None = None,
+        progress: ProgressFn | None = None, callback=None, **fields) -> RunOutcome:
+    """``gsffkit run``: SLAM on a stored sequence (default: the last ingested) -> a run folder.
+
+    ``options`` (or its fields as keywords: priors, preset, overrides, frames, resolution,
+    downscale, device, run_id, resume, overwrite, evaluate) is a :class:`RunOptions`;
+    ``callback`` also receives the engine's events (tests use it to interrupt a run).
+    """
+    from gsffkit.io.store import SequenceStore
+
+    options = _options(options, fields)
+    ws = workspace or Workspace()
+    ref = ws.resolve_sequence(sequence)
+    with SequenceStore(ref.path) as store:
+        out = run_source(store, ws.runs_dir(ref.dataset, ref.name), options, sequence=ref.key,
+                         store_path=str(ref.path), progress=progress, callback=callback)
+    ws.remember_run(RunRef(ref, out.run_dir.name, out.run_dir))
+    return out
+
+
+def _options(options: RunOptions | None, fields: dict[str, Any]) -> RunOptions:
+    if options is not None and fields:
+        raise ConfigError(f"give options= or its fields, not both ({', '.join(sorted(fields))}) (param=options)")
+    return options if options is not None else RunOptions(**fields)
+
+
+def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = RunOptions(), *,
+               sequence: str = "", store_path: str = "", progress: ProgressFn | None = None,
+               callback=None) -> RunOutcome:
+    """Run the engine on any FrameSource (a SequenceStore, an in-memory scene) into
+    ``runs_dir/<run-id>/``, evaluated against ``source`` when it has ground truth.
+
+    Steps: resolve the device once, pick the preset (cpu on CPU, paper on CUDA) and apply the
+    ``--set`` overrides, select and resize frames (:mod:`gsffkit.frames`), build the priors,
+    run the engine with checkpoints in the partial folder (what ``resume`` continues; its saved
+    options win, except device, evaluate and overwrite), write the run folder atomically.
+    """
+    from gsffkit.config import apply_overrides
+    from gsffkit.engine.checkpoint import exists as checkpoint_exists
+    from gsffkit.engine.config import adapt_to_sequence, default_preset, hint_resolution, resolve_device
+    from gsffkit.engine.config import preset as make_preset
+    from gsffkit.engine.render import select_backend
+    from gsffkit.engine.slam import run_slam
+    from gsffkit.frames import ObservationSequence, ResizedSource, parse_frames, target_size
+    from gsffkit.priors import build_priors
+    from gsffkit.runinfo import find_partial, start_partial
+
+    runs_dir = Path(runs_dir)
+    t_start = time.perf_counter()
+    if options.resume:
+        partial, saved = find_partial(runs_dir, options.run_id)
+        options = dataclasses.replace(saved, resume=True, device=options.device, evaluate=options.evaluate,
+                                      overwrite=options.overwrite)
+    device = resolve_device(options.device)
+    preset_name = options.preset or default_preset(device)
+    cfg = apply_overrides(make_preset(preset_name), list(options.overrides))
+    if not options.resume:
+        run_id = options.run_id or f"{preset_name}-{options.priors}-{time.strftime('%Y%m%d-%H%M%S')}"
+        options = dataclasses.replace(options, run_id=run_id, preset=preset_name)
+        partial = start_partial(runs_dir, options)
+    final = runs_dir / options.run_id
+    if final.exists() and not options.overwrite:
+        raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
+
+    cfg = adapt_to_sequence(cfg, source.info, options.overrides)
+    size = target_size(source.info.intrinsics, options.resolution, options.downscale)
+    view = ResizedSource(source, size)
+    positions = parse_frames(options.frames, len(view))
+    observations = ObservationSequence(view, positions)
+    priors = build_priors(options.priors, view)
+    backend = select_backend(cfg.render, device)
+    log.info("run %s: %d frames of %s at %s, preset %s, priors %s, device %s, backend %s", options.run_id,
+             len(positions), sequence or "source", size or source.info.intrinsics.size, preset_name, options.priors,
+             device, backend)
+    hint_resolution(size or source.info.intrinsics.size, preset_name, device)
+
+    ckpt_dir = partial / "checkpoint"
+    resume = options.resume and checkpoint_exists(ckpt_dir)
+    if options.resume and not resume:
+        log.info("no checkpoint in %s yet; starting from the first frame", partial)
+    result = run_slam(observations, priors, cfg, callback=_progress_callback(progress, callback),
+                      checkpoint_dir=ckpt_dir, resume=resume, device=device)
+    info = _write_run(partial, final, options, cfg, result, observations, view, source, size,
+                      sequence=sequence, store_path=str(store_path), device=device, backend=backend)
+    log.info("run written to %s (%.1f s, %d keyframes, %d Gaussians)", final, time.perf_counter() - t_start,
+             len(result.keyframe_indices), len(result.gmap))
+    metrics = None
+    if options.evaluate:
+        metrics = _evaluate_after_run(final, source, progress, device)
+    return RunOutcome(final, info, metrics, result)
+
+
+def _progress_callback(progress: ProgressFn | None, user_callback=None):
+    from gsffkit.engine.slam import FrameTracked
+    from gsffkit.log import report
+
+    def cb(ev) -> None:
+        if isinstance(ev, FrameTracked):
+            report(progress, "run", ev.position + 1, ev.total, keyframes=ev.num_keyframes,
+                   gaussians=ev.num_gaussians, fps=round(ev.fps, 2))
+        if user_callback is not None:
+            user_callback(ev)
+
+    return cb
+
+
+def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, observations, view, source, size, *,
+               sequence: str, store_path: str, device, backend: str) -> RunInfo:
+    """run.json, config.json, trajectory.txt and checkpoint/ of a finished engine run."""
+    import numpy as np
+
+    from gsffkit import __version__
+    from gsffkit.config import to_dict
+    from gsffkit.geometry import invert_se3
+    from gsffkit.runinfo import finish_run
+    from gsffkit.trajectory import Trajectory, write_tum
+
+    c2w = np.stack([invert_se3(T) for T in result.world_to_cam])
+    frame_idx = list(result.frame_indices)
+    timestamps = np.array([observations.timestamp(i) for i in range(len(observations))])
+    total_s = result.timings.get("total", 0.0)
+    info = RunInfo(
+        sequence=sequence, store_path=store_path, frame_indices=tuple(frame_idx),
+        keyframe_indices=tuple(result.keyframe_indices), num_classes=int(result.num_classes),
+        class_names=tuple(source.info.class_names) if result.num_classes else (),
+        feature_dim=int(cfg.feature_dim), priors=options.priors, preset=options.preset, device=str(device),
+        backend=backend, status="complete", timings_s=dict(result.timings), peak_memory_mb=float(result.peak_memory_mb),
+        fps=len(frame_idx) / total_s if total_s > 0 else 0.0, num_gaussians=len(result.gmap), version=__version__,
+        extra={"resolution": list(size) if size else list(source.info.intrinsics.size),
+               "intrinsics": view.info.intrinsics.to_dict(), "run_id": options.run_id, "counts": result.counts,
+               "keyframe_positions": list(result.keyframe_positions), "frames": options.frames,
+               "downscale": options.downscale, "resumed": bool(options.resume)},
+    )
+    config = {"version": __version__, "engine": to_dict(cfg), "run": options.to_dict(), "sequence": sequence,
+              "store_path": store_path, "device": str(device), "backend": backend}
+    trajectory = Trajectory(timestamps, c2w, np.array(frame_idx))
+    finish_run(partial, final, config=config, info=info, write_trajectory=lambda p: write_tum(p, trajectory),
+               overwrite=options.overwrite)
+    return info
+
+
+def _evaluate_after_run(run_dir: Path, store: FrameSource, progress, device) -> RunMetrics | None:
+    from gsffkit.eval import evaluate_run
+
+    if not (store.info.has_pose or store.info.has_labels):
+        log.info("the sequence has no ground truth; skipping metrics")
+        return None
+    return evaluate_run(run_dir, store, progress=progress, device=str(device))
+
+
+# ----------------------------------------------------------------------------- evaluate
+def evaluate(run: str | None = None, *, workspace: Workspace | None = None, store: str | Path | None = None,
+             every: int = 5, backend: str | None = None, device: str | None = None,
+             progress: ProgressFn | None = None) -> RunMetrics:
+    """``gsffkit eval``: metrics + report for a run (default: the last run).
+
+    The ground truth comes from ``store`` (a sequence store folder), else the store the run
+    read, else the workspace's sequence of the run's name (a store moved or re-ingested).
+    ``device`` None or "auto": the run's device when available, else cpu.
+    """
+    from gsffkit.eval import evaluate_run
+    from gsffkit.io.store import SequenceStore
+    from gsffkit.runinfo import read_run_info
+
+    ws = workspace or Workspace()
+    ref = ws.resolve_run(run)
+    info = read_run_info(ref.path)
+    with SequenceStore(_ground_truth_store(ws, info, store)) as src:
+        return evaluate_run(ref.path, src, every=every, backend=backend,
+                            device=None if device in (None, "auto") else device, progress=progress)
+
+
+def _ground_truth_store(ws: Workspace, info: RunInfo, store: str | Path | None) -> Path:
+    if store is not None:
+        return Path(store)
+    candidates = [Path(info.store_path)] if info.store_path else []
+    if "/" in info.sequence:
+        candidates.append(ws.sequence_dir(*info.sequence.split("/", 1)))
+    for cand in candidates:
+        if (cand / "manifest.json").is_file():
+            return cand
+    raise WorkspaceError(f"the run's sequence store is gone; pass --store (path={info.store_path})")
+
+
+# ----------------------------------------------------------------------------- export
+def export(fmt: str, run: str | None = None, *, workspace: Workspace | None = None, out: str | Path | None = None,
+           overwrite: bool = False) -> list[Path]:
+    """``gsffkit export``: a run's map/trajectory as files (``export_formats()`` lists them).
+    An unknown format fails before the run is resolved."""
+    from gsffkit.export import export as export_run
+    from gsffkit.export import get_format
+
+    get_format(fmt)
+    ws = workspace or Workspace()
+    return export_run(ws.resolve_run(run).path, fmt, out, overwrite=overwrite)
+
+
+def export_formats() -> dict[str, str]:
+    """``gsffkit export --list``: format name -> one-line description (with an install hint
+    when its optional extra is missing)."""
+    from gsffkit.export import FORMATS, available_formats
+
+    return {name: FORMATS[name].description + (f"  [{hint}]" if hint else "")
+            for name, hint in available_formats().items()}
+
+
+# ----------------------------------------------------------------------------- info / check
 @dataclass(frozen=True)
 class SequenceSummary:
     sequence: SequenceRef
     manifest: dict[str, Any]
     size_bytes: int
+    runs: tuple[RunRef, ...] = ()
+
+
+@dataclass(frozen=True)
+class WorkspaceInfo:
+    root: Path
+    sequences: tuple[SequenceSummary, ...]
+    system: SystemReport | None = None  # with info(system=True)
+
+
+def info(workspace: Workspace | None = None, *, system: bool = False) -> WorkspaceInfo:
+    """``gsffkit info``: the workspace's sequences with their runs; with ``system`` also what
+    this installation can run (builds the compiled CPU renderer on first use)."""
+    ws = workspace or Workspace()
+    report = None
+    if system:
+        from gsffkit.system import system_report
+
+        report = system_report()
+    return WorkspaceInfo(ws.root, tuple(list_sequences(ws)), report)
 
 
 def list_sequences(workspace: Workspace | None = None) -> list[SequenceSummary]:
@@ -151,48 +406,21 @@ def list_sequences(workspace: Workspace | None = None) -> list[SequenceSummary]:
         except json.JSONDecodeError as exc:
             raise WorkspaceError(f"manifest is not valid JSON (path={ref.path / 'manifest.json'}): {exc}") from None
         size = sum(p.stat().st_size for p in ref.path.iterdir() if p.is_file())
-        out.append(SequenceSummary(ref, manifest, size))
+        out.append(SequenceSummary(ref, manifest, size, tuple(ws.runs(ref))))
     return out
 
 
-def check(spec: str | None = None, *, workspace: Workspace | None = None, progress: ProgressFn | None = None):
-    """Re-read a sequence store and verify every message against the manifest."""
+@dataclass(frozen=True)
+class CheckOutcome:
+    sequence: SequenceRef
+    result: StoreCheck  # ok, frames, problems
+
+
+def check(spec: str | None = None, *, workspace: Workspace | None = None,
+          progress: ProgressFn | None = None) -> CheckOutcome:
+    """``gsffkit check``: re-read a sequence store and verify every message against the manifest."""
     from gsffkit.io.store import check_store
 
     ws = workspace or Workspace()
     ref = ws.resolve_sequence(spec)
-    return ref, check_store(ref.path, progress=progress)
-
-
-def run(sequence: str | None = None, *, workspace: Workspace | None = None, progress: ProgressFn | None = None,
-        **options):
-    """``gsffkit run``: SLAM on a stored sequence (default: the last ingested) -> a run folder.
-
-    ``options`` are the fields of :class:`gsffkit.runs.RunOptions` (priors, preset, overrides,
-    frames, resolution, downscale, device, run_id, resume, overwrite, evaluate).
-    """
-    from gsffkit.runs import RunOptions, run_sequence
-
-    return run_sequence(workspace or Workspace(), sequence, RunOptions(**options), progress=progress)
-
-
-def evaluate(run: str | None = None, *, workspace: Workspace | None = None, **kwargs):
-    """``gsffkit eval``: metrics + report for a run (default: the last run)."""
-    from gsffkit.eval import evaluate_run
-    from gsffkit.io.store import SequenceStore
-
-    ws = workspace or Workspace()
-    ref = ws.resolve_run(run)
-    from gsffkit.runinfo import read_run_info
-
-    with SequenceStore(read_run_info(ref.path).store_path) as store:
-        return evaluate_run(ref.path, store, **kwargs)
-
-
-def export(fmt: str, run: str | None = None, *, workspace: Workspace | None = None, out=None,
-           overwrite: bool = False):
-    """``gsffkit export``: a run's map/trajectory as files (ply, ply-semantic, trajectory-tum, ...)."""
-    from gsffkit.export import export as export_run
-
-    ws = workspace or Workspace()
-    return export_run(ws.resolve_run(run).path, fmt, out, overwrite=overwrite)
+    return CheckOutcome(ref, check_store(ref.path, progress=progress))

@@ -1,5 +1,7 @@
-"""The on-disk layout of a run, shared by the writer (engine stage) and readers (eval, export).
+"""The on-disk layout of a run, shared by the writer (the run stage) and readers (eval, export).
 
+    runs/<dataset>/<name>/.<run-id>.partial/   a run in progress: options.json + checkpoint/
+                                               (what ``--resume`` continues)
     runs/<dataset>/<name>/<run-id>/
         config.json            resolved engine config + run options (plain data, with version)
         run.json               RunInfo below
@@ -15,11 +17,58 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from gsffkit.errors import WorkspaceError
+from gsffkit.atomic import atomic_dir, atomic_write_text
+from gsffkit.errors import WorkspaceError, where
+
+OPTIONS_FILE = "options.json"
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Options of one run (the flags of ``gsffkit run``)."""
+
+    priors: str = "gt"
+    """Prior provider: gt | none (gsffkit.priors.PROVIDERS)."""
+    preset: str | None = None
+    """paper | speedup | cpu; None: cpu on CPU, paper on CUDA."""
+    overrides: tuple[str, ...] = ()
+    """``key=value`` overrides of the SlamConfig (``--set``)."""
+    frames: str | None = None
+    """``A:B[:stride]`` over store positions (Python slice semantics); None = all."""
+    resolution: tuple[int, int] | None = None
+    """(width, height) to resize frames to."""
+    downscale: float | None = None
+    """Divide width and height by this (exclusive with resolution)."""
+    device: str = "auto"
+    """auto | cpu | cuda (resolved once, by the run stage)."""
+    run_id: str | None = None
+    """Run folder name; default ``<preset>-<priors>-<YYYYmmdd-HHMMSS>``."""
+    resume: bool = False
+    """Continue the partial run ``run_id`` (default: the newest partial run of the sequence)."""
+    overwrite: bool = False
+    """Replace an existing run folder of the same id."""
+    evaluate: bool = True
+    """Evaluate the run afterwards when the sequence has ground truth."""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["overrides"] = list(self.overrides)
+        d["resolution"] = list(self.resolution) if self.resolution else None
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "RunOptions":
+        d = dict(d)
+        d["overrides"] = tuple(d.get("overrides", ()))
+        d["resolution"] = tuple(d["resolution"]) if d.get("resolution") else None
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
 
 
 @dataclass(frozen=True)
@@ -100,3 +149,66 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
     if not p.is_file():
         raise WorkspaceError(f"not a run folder: run.json missing (path={run_dir})")
     return RunInfo.from_dict(json.loads(p.read_text()))
+
+
+def run_resolution(info: RunInfo, store_size: tuple[int, int]) -> tuple[int, int]:
+    """(W, H) the run processed frames at, from RunInfo.extra (``resolution`` [W, H], or
+    ``width``/``height``, or ``downscale`` k -> round(W0 / k), round(H0 / k)), else the store's."""
+    ex = info.extra or {}
+    if ex.get("resolution"):
+        w, h = ex["resolution"]
+        return int(w), int(h)
+    if ex.get("width") and ex.get("height"):
+        return int(ex["width"]), int(ex["height"])
+    if ex.get("downscale") and float(ex["downscale"]) != 1.0:
+        k = float(ex["downscale"])
+        return int(round(store_size[0] / k)), int(round(store_size[1] / k))
+    return store_size
+
+
+# ----------------------------------------------------------------------------- runs in progress
+def partial_dir(runs_dir: Path, run_id: str) -> Path:
+    return Path(runs_dir) / f".{run_id}.partial"
+
+
+def start_partial(runs_dir: Path, options: RunOptions) -> Path:
+    """A fresh partial folder for ``options.run_id`` holding its options (a previous one of
+    the same id is replaced). Fails when the finished run exists and ``overwrite`` is off."""
+    final = Path(runs_dir) / options.run_id
+    if final.exists() and not options.overwrite:
+        raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
+    partial = partial_dir(runs_dir, options.run_id)
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
+    atomic_write_text(partial / OPTIONS_FILE, json.dumps(options.to_dict(), indent=1))
+    return partial
+
+
+def find_partial(runs_dir: Path, run_id: str | None) -> tuple[Path, RunOptions]:
+    """The interrupted run ``run_id`` (default: the newest) and the options it was started with."""
+    runs_dir = Path(runs_dir)
+    if run_id:
+        p = partial_dir(runs_dir, run_id)
+        if not (p / OPTIONS_FILE).is_file():
+            raise WorkspaceError(f"no interrupted run '{run_id}' to resume" + where(p))
+    else:
+        cands = sorted((p for p in runs_dir.glob(".*.partial") if (p / OPTIONS_FILE).is_file()),
+                       key=lambda p: p.stat().st_mtime) if runs_dir.is_dir() else []
+        if not cands:
+            raise WorkspaceError("no interrupted run to resume" + where(runs_dir))
+        p = cands[-1]
+    return p, RunOptions.from_dict(json.loads((p / OPTIONS_FILE).read_text()))
+
+
+def finish_run(partial: Path, final: Path, *, config: dict[str, Any], info: RunInfo, write_trajectory,
+               overwrite: bool) -> None:
+    """Write the run folder ``final`` atomically from the partial folder: config.json, run.json,
+    the trajectory (``write_trajectory(path)``) and the partial's checkpoint, then drop the partial."""
+    with atomic_dir(final, overwrite=overwrite, what="run") as tmp:
+        paths = RunPaths(tmp)
+        atomic_write_text(paths.config, json.dumps(config, indent=1))
+        atomic_write_text(paths.info, json.dumps(info.to_dict(), indent=1))
+        write_trajectory(paths.trajectory)
+        os.replace(partial / "checkpoint", paths.checkpoint)  # last: a failure before keeps the partial resumable
+    shutil.rmtree(partial, ignore_errors=True)

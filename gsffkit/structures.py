@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Protocol, Sequence, runtime_checkable
+from typing import Any, Iterator, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -201,9 +201,3 @@ class PriorSource(Protocol):
     feature_dim: int
 
     def get(self, index: int) -> PriorFrame | None: ...
-
-
-def frames_of(source: Sequence[Frame] | FrameSource, indices: Sequence[int]) -> Iterator[Frame]:
-    """Yield ``source[i]`` for each index (small helper used by samplers)."""
-    for i in indices:
-        yield source[i]

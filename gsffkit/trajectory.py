@@ -40,11 +40,6 @@ class Trajectory:
         """Camera centres in world coordinates [N, 3]."""
         return self.cam_to_world[:, :3, 3]
 
-    def subset(self, mask_or_index) -> "Trajectory":
-        return Trajectory(self.timestamps[mask_or_index], self.cam_to_world[mask_or_index],
-                          self.frame_indices[mask_or_index])
-
-
 def write_tum(path: str | Path, traj: Trajectory) -> None:
     """Write ``timestamp tx ty tz qx qy qz qw`` lines (TUM's xyzw order), full precision."""
     from gsffkit.atomic import atomic_write_text

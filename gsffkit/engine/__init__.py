@@ -12,8 +12,8 @@ import importlib
 
 _EXPORTS = {
     "run_slam": "gsffkit.engine.slam",
-    "SlamResult": "gsffkit.engine.slam",
-    "SlamState": "gsffkit.engine.slam",
+    "SlamResult": "gsffkit.engine.state",
+    "SlamState": "gsffkit.engine.state",
     "FrameTracked": "gsffkit.engine.slam",
     "KeyframeAdded": "gsffkit.engine.slam",
     "MapUpdated": "gsffkit.engine.slam",

@@ -24,6 +24,7 @@ from gsffkit.atomic import atomic_dir
 from gsffkit.config import to_dict
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.keyframes import Keyframe, KeyframeSet
+from gsffkit.engine.state import SlamState
 from gsffkit.errors import EngineError, where
 
 SCHEMA = 1
@@ -41,8 +42,8 @@ def _fingerprint(observations: Sequence) -> dict:
             "size": [int(first.intrinsics.width), int(first.intrinsics.height)] if first is not None else []}
 
 
-def save(folder: str | Path, state, cfg, observations: Sequence) -> None:
-    """Write ``state`` (a :class:`gsffkit.engine.slam.SlamState`) into ``folder``."""
+def save(folder: str | Path, state: SlamState, cfg, observations: Sequence) -> None:
+    """Write ``state`` into ``folder``."""
     from safetensors.torch import save_file
 
     folder = Path(folder)
@@ -79,11 +80,9 @@ def save(folder: str | Path, state, cfg, observations: Sequence) -> None:
         (tmp / "state.json").write_text(json.dumps(meta, indent=1))
 
 
-def load(folder: str | Path, cfg, observations: Sequence, device: torch.device | str = "cpu"):
-    """Read a checkpoint back into a :class:`gsffkit.engine.slam.SlamState`."""
+def load(folder: str | Path, cfg, observations: Sequence, device: torch.device | str = "cpu") -> SlamState:
+    """Read a checkpoint back into a :class:`SlamState`."""
     from safetensors.torch import load_file
-
-    from gsffkit.engine.slam import SlamState
 
     folder = Path(folder)
     if not exists(folder):

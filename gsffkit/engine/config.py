@@ -10,8 +10,8 @@
   benchmarks/results/slam.md): the Gauss-Newton tracker, 50
   mapping iterations on 2 views per iteration, rho_pc 1/4 (meant for 320x240 input, where it
   gives the paper's 1/16-at-640x480 density), tau 0.9, N = 16, the feature pass on one view
-  per iteration. Frame downscaling (e.g. 320x240) is a run option (gsffkit.runs), not part
-  of the engine config.
+  per iteration. Frame downscaling (e.g. 320x240) is a run option (gsffkit.runinfo.RunOptions), not
+  part of the engine config.
 
 Every run writes the resolved config (``to_dict``) into its run folder.
 """
@@ -23,12 +23,12 @@ import logging
 from dataclasses import dataclass, field
 from typing import Sequence
 
+from gsffkit.config import split_override
 from gsffkit.engine.features import FeatureConfig
 from gsffkit.engine.keyframes import KeyframeConfig
 from gsffkit.engine.mapping import MappingConfig
 from gsffkit.engine.render.api import RenderSettings
 from gsffkit.engine.tracking import TrackingConfig
-from gsffkit.config import split_override
 from gsffkit.errors import ConfigError
 from gsffkit.structures import SequenceInfo
 
@@ -114,3 +114,40 @@ def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[s
                  "--set tracking.lambda_t=... to override)", info.name)
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, lambda_t=0.0))
     return cfg
+
+
+def resolve_device(name: str = "auto"):
+    """auto -> cuda when available else cpu; cuda without CUDA is an error. Called once, by
+    the run stage (the engine itself follows the device of its inputs)."""
+    import torch
+
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError("--device cuda but CUDA is not available on this machine (param=device)")
+        return torch.device(name)
+    raise ConfigError(f"unknown device {name!r} (auto | cpu | cuda) (param=device)")
+
+
+def default_preset(device) -> str:
+    """paper on CUDA, cpu elsewhere."""
+    return "paper" if getattr(device, "type", str(device)) == "cuda" else "cpu"
+
+
+# The cpu preset's densities and iteration counts were chosen at 320x240 (benchmarks/results/
+# slam.md). Measured on 40 redkitchen frames: 640x480 took 3.1x the engine time of 320x240
+# (27.2 vs 8.9 s, 4x the Gaussians).
+CPU_PRESET_SIZE = (320, 240)
+
+
+def hint_resolution(size: tuple[int, int], preset_name: str, device) -> None:
+    """Warn when the cpu preset runs on a CPU at more pixels than it was tuned for."""
+    w, h = int(size[0]), int(size[1])
+    ratio = w * h / (CPU_PRESET_SIZE[0] * CPU_PRESET_SIZE[1])
+    if preset_name == "cpu" and str(device).startswith("cpu") and ratio > 1.5:
+        log.warning("preset cpu at %dx%d on a CPU: %.1fx the pixels of %dx%d, the size it was tuned at (640x480 "
+                    "measured ~3x the time per frame); add --resolution %dx%d or --downscale for speed "
+                    "(param=resolution)", w, h, ratio, *CPU_PRESET_SIZE, *CPU_PRESET_SIZE)

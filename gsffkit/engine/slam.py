@@ -24,20 +24,22 @@ import logging
 import math
 import resource
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence, Union
 
 import numpy as np
 import torch
 
+from gsffkit.engine import checkpoint as ckpt
 from gsffkit.engine import features as feat
-from gsffkit.engine import mapping
+from gsffkit.engine import mapping, tracking
 from gsffkit.engine.config import SlamConfig
-from gsffkit.engine.gaussians import GaussianMap
-from gsffkit.engine.keyframes import Keyframe, KeyframeSet, decide
+from gsffkit.engine.keyframes import Keyframe, KeyframeDecision, decide
+from gsffkit.engine.render import RenderOutput
+from gsffkit.engine.state import SlamResult, SlamState, new_state
 from gsffkit.errors import EngineError, where
-from gsffkit.structures import Observation, PriorSource
+from gsffkit.structures import Intrinsics, Observation, PriorSource
 
 log = logging.getLogger(__name__)
 
@@ -83,42 +85,31 @@ SlamEvent = Union[FrameTracked, KeyframeAdded, MapUpdated]
 EventFn = Callable[[SlamEvent], None]
 
 
-# ----------------------------------------------------------------------------- state / result
-@dataclass
-class SlamState:
-    """Everything the loop carries between frames (checkpointed at keyframes)."""
+@dataclass(frozen=True)
+class _Run:
+    """What stays fixed over one run of the loop."""
 
-    position: int  # next observation position to process
-    world_to_cams: list[torch.Tensor]  # [4, 4] float64 per processed frame (CPU)
-    frame_indices: list[int]  # Observation.index per processed frame
-    keyframes: KeyframeSet
-    gmap: GaussianMap
-    generator: torch.Generator
-    scene_radius: float = 0.0
-    frames_since_keyframe: int = 0
-    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
-    counts: dict[str, int] = field(default_factory=dict)
-    views: dict[int, mapping.View] = field(default_factory=dict)  # keyframe position -> cached view (not saved)
+    observations: Sequence[Observation]
+    priors: PriorSource | None
+    num_classes: int  # label channels the feature pass trains (0: no feature pass)
+    cfg: SlamConfig
+    callback: EventFn | None
+    device: torch.device
 
 
 @dataclass(frozen=True)
-class SlamResult:
-    world_to_cam: np.ndarray  # [N, 4, 4] float64, one per processed frame
-    frame_indices: tuple[int, ...]  # Observation.index per processed frame
-    keyframe_positions: tuple[int, ...]
-    keyframe_indices: tuple[int, ...]  # Observation.index of each keyframe
-    gmap: GaussianMap
-    timings: dict[str, float]  # tracking, keyframes, growth, mapping, features, checkpoint, total
-    peak_memory_mb: float
-    counts: dict[str, int]
-    num_classes: int  # decoded label channels (0 without a label prior)
+class _NewKeyframe:
+    """The frame that was just tracked and chosen as a keyframe."""
 
-
-def new_state(cfg: SlamConfig, device: torch.device | str = "cpu") -> SlamState:
-    g = torch.Generator(device="cpu")
-    g.manual_seed(int(cfg.seed))
-    return SlamState(position=0, world_to_cams=[], frame_indices=[], keyframes=KeyframeSet(),
-                     gmap=GaussianMap.empty(cfg.feature_dim, device=torch.device(device)), generator=g)
+    position: int
+    obs: Observation
+    rgb: torch.Tensor  # [H, W, 3] on the run's device
+    depth: torch.Tensor  # [H, W]
+    tracking_intrinsics: Intrinsics  # of the tracking resolution (cfg.tracking_downscale)
+    world_to_cam: torch.Tensor  # [4, 4] float64, CPU
+    world_to_cam_dev: torch.Tensor  # the same on the device, in the map's dtype
+    rendered: RenderOutput | None  # the render at the tracked pose (tracking resolution)
+    decision: KeyframeDecision
 
 
 def _add_time(state: SlamState, stage: str, t0: float) -> float:
@@ -148,11 +139,9 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
             or if it was written with another config or sequence).
         device: torch device for the map and the images.
     """
-    from gsffkit.engine import checkpoint as ckpt
-    from gsffkit.engine import tracking
-
     device = torch.device(device)
     num_classes = _check_priors(priors, cfg)
+    run = _Run(observations, priors, num_classes, cfg, callback, device)
     total = len(observations)
     if total == 0:
         raise EngineError("no observations to process" + where(param="frames"))
@@ -210,8 +199,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         t0 = _add_time(state, "keyframes", t0)
 
         if decision.is_keyframe:
-            _keyframe(state, pos, obs, rgb, depth, tintr, w2c, w2c_dev, rendered, decision, priors, num_classes,
-                      observations, cfg, callback, device)
+            _keyframe(state, _NewKeyframe(pos, obs, rgb, depth, tintr, w2c, w2c_dev, rendered, decision), run)
             state.frames_since_keyframe = 0
         else:
             state.frames_since_keyframe += 1
@@ -278,18 +266,17 @@ def _images(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch
     return rgb, depth
 
 
-def keyframe_view(state: SlamState, position: int, observations: Sequence[Observation], priors: PriorSource | None,
-                  world_to_cam: torch.Tensor, device: torch.device, num_classes: int) -> mapping.View:
+def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, run: _Run) -> mapping.View:
     """The cached mapping view of the keyframe at ``position`` (re-read if not cached)."""
     v = state.views.get(position)
     if v is None:
-        obs = observations[position]
-        rgb, depth = _images(obs, device)
+        obs = run.observations[position]
+        rgb, depth = _images(obs, run.device)
         labels = None
-        if num_classes and priors is not None:
-            pf = priors.get(obs.index)
+        if run.num_classes and run.priors is not None:
+            pf = run.priors.get(obs.index)
             if pf is not None and pf.labels is not None:
-                labels = torch.as_tensor(np.asarray(pf.labels), dtype=torch.int64, device=device)
+                labels = torch.as_tensor(np.asarray(pf.labels), dtype=torch.int64, device=run.device)
                 if labels.shape != depth.shape:
                     raise EngineError(f"prior labels {tuple(labels.shape)} do not match the image "
                                       f"{tuple(depth.shape)}" + where(frame=obs.index, param="priors"))
@@ -298,8 +285,11 @@ def keyframe_view(state: SlamState, position: int, observations: Sequence[Observ
     return v
 
 
-def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, tintr, w2c, w2c_dev, rendered, decision,
-              priors, num_classes: int, observations, cfg: SlamConfig, callback, device) -> None:
+def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
+    """Grow, map, prune and (with a label prior) train features for keyframe ``new``."""
+    cfg, callback, device, num_classes = run.cfg, run.callback, run.device, run.num_classes
+    pos, obs, depth, rendered = new.position, new.obs, new.depth, new.rendered
+    w2c_dev = new.world_to_cam_dev
     t0 = time.perf_counter()
     full = rendered if cfg.tracking_downscale == 1 else None  # growth needs the full resolution
     if full is None and len(state.gmap):
@@ -313,20 +303,20 @@ def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, tintr, w
         max_depth = float(valid.max()) if valid.numel() else 0.0
         state.scene_radius = max_depth / cfg.mapping.scene_radius_depth_ratio
     rho = cfg.mapping.first_rho_pc if (first and cfg.mapping.first_rho_pc is not None) else cfg.mapping.rho_pc
-    state.gmap, added = mapping.grow(state.gmap, rgb, depth, obs.intrinsics, w2c_dev, full, cfg.mapping,
+    state.gmap, added = mapping.grow(state.gmap, new.rgb, depth, obs.intrinsics, w2c_dev, full, cfg.mapping,
                                      state.generator, kid, rho)
     _count(state, "added", added)
     t0 = _add_time(state, "growth", t0)
 
     # window cutoff with the visibility seen before growth (refreshed after mapping below)
     seen = rendered.visible.clone() if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
-    state.keyframes.add(Keyframe(pos, int(obs.index), w2c, seen), cfg.keyframes)
+    state.keyframes.add(Keyframe(pos, int(obs.index), new.world_to_cam, seen), cfg.keyframes)
     if callback is not None:
-        callback(KeyframeAdded(pos, int(obs.index), kid, decision.reason, decision.iou, added))
+        callback(KeyframeAdded(pos, int(obs.index), kid, new.decision.reason, new.decision.iou, added))
 
     ids = list(state.keyframes.window) + state.keyframes.replay(cfg.keyframes.replay, state.generator)
-    views = [keyframe_view(state, state.keyframes.keyframes[i].position, observations, priors,
-                           state.keyframes.keyframes[i].world_to_cam.to(device, torch.float32), device, num_classes)
+    views = [keyframe_view(state, state.keyframes.keyframes[i].position,
+                           state.keyframes.keyframes[i].world_to_cam.to(device, torch.float32), run)
              for i in ids]
     iters = cfg.mapping.first_iterations if first else cfg.mapping.iterations
     # the newest pose_window window keyframes (ids[0] is the new one) get their poses refined;
@@ -348,7 +338,7 @@ def _keyframe(state: SlamState, pos: int, obs: Observation, rgb, depth, tintr, w
     # refresh the new keyframe's visibility now that its own Gaussians exist (MonoGS updates
     # keyframe visibility during mapping)
     with torch.no_grad():
-        out = mapping.render_map(state.gmap, tintr, w2c_dev, cfg.render)  # same resolution as frames
+        out = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, cfg.render)  # as frames
     state.keyframes.keyframes[kid].visible = out.visible.clone()
     _count(state, "renders")
     t0 = _add_time(state, "mapping", t0)

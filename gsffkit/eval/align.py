@@ -40,14 +40,6 @@ class Alignment:
         p = np.asarray(points, dtype=np.float64)
         return self.s * p @ self.R.T + self.t
 
-    def apply_poses(self, poses: np.ndarray) -> np.ndarray:
-        """Apply to [N, 4, 4] cam_to_world poses: rotations rotate, positions move and scale
-        (the result stays a rigid pose; evo's ``PosePath3D.scale`` + ``transform`` convention)."""
-        T = np.array(poses, dtype=np.float64, copy=True)
-        T[..., :3, :3] = self.R @ T[..., :3, :3]
-        T[..., :3, 3] = self.apply_points(T[..., :3, 3].reshape(-1, 3)).reshape(T[..., :3, 3].shape)
-        return T
-
     def to_dict(self) -> dict:
         return {"kind": self.kind, "R": self.R.tolist(), "t": self.t.tolist(), "s": float(self.s)}
 

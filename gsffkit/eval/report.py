@@ -11,6 +11,8 @@ import json
 from pathlib import Path
 
 from gsffkit.atomic import atomic_dir
+from gsffkit.eval.records import json_safe
+from gsffkit.runinfo import RunPaths, read_run_info
 
 
 def _fmt(v, nd: int = 3) -> str:
@@ -97,8 +99,6 @@ def render_markdown(m, info, config: dict | None) -> str:
 
 def write_report(run_dir: str | Path, metrics) -> Path:
     """Write ``<run>/report/`` atomically (replacing a previous report). Returns the folder."""
-    from gsffkit.runinfo import RunPaths, read_run_info
-
     paths = RunPaths(Path(run_dir))
     info = read_run_info(run_dir)
     config = None
@@ -108,11 +108,9 @@ def write_report(run_dir: str | Path, metrics) -> Path:
         except json.JSONDecodeError:
             config = None
     md = render_markdown(metrics, info, config)
-    from gsffkit.eval import _finite
-
     doc = {"run": info.to_dict(), "config": config, "metrics": metrics.to_dict(),
            "table": [{"metric": a, "value": b, "protocol": c} for a, b, c in metrics_table(metrics)]}
     with atomic_dir(paths.report, overwrite=True, what="report") as tmp:
         (tmp / "report.md").write_text(md)
-        (tmp / "report.json").write_text(json.dumps(_finite(doc), indent=2, allow_nan=False, default=str) + "\n")
+        (tmp / "report.json").write_text(json.dumps(json_safe(doc), indent=2, allow_nan=False, default=str) + "\n")
     return paths.report

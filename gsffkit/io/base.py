@@ -26,9 +26,9 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+import gsffkit.io.images as images
 from gsffkit.config import from_dict, to_dict
 from gsffkit.errors import ConfigError, DatasetError, where
-import gsffkit.io.images as images
 from gsffkit.structures import DroppedFrame, Frame, Intrinsics, SequenceInfo
 from gsffkit.trajectory import check_pose
 

@@ -30,11 +30,21 @@ from pathlib import Path
 
 import numpy as np
 
-from gsffkit.errors import DatasetError, where
 import gsffkit.io.images as images
+from gsffkit.errors import DatasetError, where
 from gsffkit.io.associate import nearest
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, load_json, natural_key, parse_options,
-                             read_matrix, read_pose_file, require_dir, require_file)
+from gsffkit.io.base import (
+    FrameRecord,
+    ImageSpec,
+    SequenceReader,
+    load_json,
+    natural_key,
+    parse_options,
+    read_matrix,
+    read_pose_file,
+    require_dir,
+    require_file,
+)
 from gsffkit.io.camera import LensOverrides, PinholeOverrides, apply_overrides, intrinsics_from_K
 from gsffkit.structures import Intrinsics
 from gsffkit.trajectory import read_tum

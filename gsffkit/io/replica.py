@@ -27,8 +27,18 @@ from pathlib import Path
 import numpy as np
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, load_json, pair_numbered,
-                             parse_options, pose_or_invalid, require_dir, require_file)
+from gsffkit.io.base import (
+    FrameRecord,
+    ImageSpec,
+    SequenceReader,
+    list_numbered,
+    load_json,
+    pair_numbered,
+    parse_options,
+    pose_or_invalid,
+    require_dir,
+    require_file,
+)
 from gsffkit.io.camera import CameraOverrides, apply_overrides
 from gsffkit.structures import Intrinsics
 

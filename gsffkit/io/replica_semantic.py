@@ -46,10 +46,19 @@ from typing import Any
 
 import numpy as np
 
-from gsffkit.errors import DatasetError, where
 import gsffkit.io.images as images
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, load_json, pair_numbered,
-                             parse_options, require_dir, require_file)
+from gsffkit.errors import DatasetError, where
+from gsffkit.io.base import (
+    FrameRecord,
+    ImageSpec,
+    SequenceReader,
+    list_numbered,
+    load_json,
+    pair_numbered,
+    parse_options,
+    require_dir,
+    require_file,
+)
 from gsffkit.io.camera import CameraOverrides, apply_overrides
 from gsffkit.io.replica import read_matrix_lines
 from gsffkit.structures import Intrinsics

@@ -32,8 +32,18 @@ from pathlib import Path
 import numpy as np
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, pair_numbered, parse_options,
-                             read_matrix, read_pose_file, require_dir, require_file)
+from gsffkit.io.base import (
+    FrameRecord,
+    ImageSpec,
+    SequenceReader,
+    list_numbered,
+    pair_numbered,
+    parse_options,
+    read_matrix,
+    read_pose_file,
+    require_dir,
+    require_file,
+)
 from gsffkit.io.camera import PinholeOverrides, apply_overrides, intrinsics_from_K
 
 log = logging.getLogger(__name__)

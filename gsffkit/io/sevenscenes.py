@@ -27,14 +27,24 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from gsffkit.errors import DatasetError, where
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, list_numbered, pair_numbered, parse_options,
-                             read_matrix, read_pose_file, require_dir, require_file)
+from gsffkit.io.base import (
+    FrameRecord,
+    ImageSpec,
+    SequenceReader,
+    list_numbered,
+    pair_numbered,
+    parse_options,
+    read_matrix,
+    read_pose_file,
+    require_dir,
+    require_file,
+)
 from gsffkit.io.camera import CameraOverrides, apply_overrides, intrinsics_from_K
 from gsffkit.structures import Intrinsics
 
 log = logging.getLogger(__name__)
 
-# The constants of this reader (Microsoft 7-Scenes page; /work/shared/data/SOURCES.md).
+# The constants of this reader (Microsoft 7-Scenes page; the shared data notes, SOURCES.md).
 CAMERA = dict(fx=585.0, fy=585.0, cx=320.0, cy=240.0, width=640, height=480)
 DEPTH_SCALE = 1000.0  # millimetres
 INVALID_DEPTH = (0, 65535)  # 65535 = 7-Scenes "no depth"

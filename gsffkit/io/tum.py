@@ -32,8 +32,15 @@ import numpy as np
 
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.associate import DEFAULT_FRAME_RATE, associate
-from gsffkit.io.base import (FrameRecord, ImageSpec, SequenceReader, drops_from_association, parse_options,
-                             require_dir, require_file)
+from gsffkit.io.base import (
+    FrameRecord,
+    ImageSpec,
+    SequenceReader,
+    drops_from_association,
+    parse_options,
+    require_dir,
+    require_file,
+)
 from gsffkit.io.camera import LensOverrides, apply_overrides
 from gsffkit.structures import Intrinsics
 from gsffkit.trajectory import read_tum

@@ -8,7 +8,13 @@ import pytest
 import torch
 
 from gsffkit.engine.keyframes import (
-    Keyframe, KeyframeConfig, KeyframeSet, decide, overlap_coefficient, relative_motion, visibility_iou,
+    Keyframe,
+    KeyframeConfig,
+    KeyframeSet,
+    decide,
+    overlap_coefficient,
+    relative_motion,
+    visibility_iou,
 )
 
 

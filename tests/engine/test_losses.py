@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from gsffkit.engine.losses import (edge_mask, image_gradient, masked_l1, tracking_loss,
-                                   tracking_masks)
+from gsffkit.engine.losses import edge_mask, image_gradient, masked_l1, tracking_loss, tracking_masks
 from gsffkit.errors import EngineError
 
 

@@ -8,9 +8,9 @@ import types
 import pytest
 import torch
 
-from gsffkit.engine.render import Camera, RenderOutput, RenderSettings, render
-from gsffkit.engine.render import backends
+from gsffkit.engine.render import Camera, RenderOutput, RenderSettings, backends, render
 from gsffkit.errors import RenderError
+
 
 @pytest.fixture(autouse=True)
 def _one_thread():

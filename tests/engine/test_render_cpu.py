@@ -19,9 +19,8 @@ import numpy as np
 import pytest
 import torch
 
-from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.engine import native
-from gsffkit.engine.render import backends, cpu_backend
+from gsffkit.engine.render import Camera, RenderSettings, backends, cpu_backend, render
 from tests.helpers.render_grads import XI, render_with_grads
 from tests.helpers.render_reference import make_scene, reference_render
 

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from gsffkit.engine.lie import se3_exp
-from gsffkit.engine.render import Camera, RenderSettings, render
-from gsffkit.engine.render import torch_backend
+from gsffkit.engine.render import Camera, RenderSettings, render, torch_backend
 from tests.helpers.render_reference import make_scene, reference_render
+
 
 @pytest.fixture(autouse=True)
 def _one_thread():

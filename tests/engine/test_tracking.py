@@ -21,8 +21,16 @@ from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.lie import se3_exp
 from gsffkit.engine.tracking import TrackingConfig, initial_pose, track
 from gsffkit.errors import EngineError
-from tests.helpers.tracking_scene import (K, SETTINGS, backprojected_map, corner_scene, fit_depth, perturb, pose_error,
-                                          true_pose)
+from tests.helpers.tracking_scene import (
+    SETTINGS,
+    K,
+    backprojected_map,
+    corner_scene,
+    fit_depth,
+    perturb,
+    pose_error,
+    true_pose,
+)
 
 pytest.importorskip("gsffkit.engine.render.backends")
 
@@ -116,8 +124,8 @@ def test_gn_is_deterministic(scene):
 
 
 def _gn_levels_at(scene, T_render, use_color: bool):
-    from gsffkit.engine.render.api import Camera, render
     from gsffkit.engine.losses import edge_mask
+    from gsffkit.engine.render.api import Camera, render
     from gsffkit.engine.tracking import gn
 
     gmap, T, rgb, depth, _ = scene

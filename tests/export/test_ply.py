@@ -7,7 +7,11 @@ import pytest
 
 from gsffkit.errors import ExportError
 from gsffkit.export.ply import (
-    SH_C0, STANDARD_PROPERTIES, gaussians_ply_bytes, label_palette, read_ply_gaussians,
+    SH_C0,
+    STANDARD_PROPERTIES,
+    gaussians_ply_bytes,
+    label_palette,
+    read_ply_gaussians,
 )
 
 

@@ -54,7 +54,7 @@ def isect_tiles(means2d, radii, depths, tile_size, tile_width, tile_height, sort
     """gsplat's ``_isect_tiles`` (same tile ranges, ids and order), vectorised: the
     reference loops over Gaussians and tiles in Python, too slow for a SLAM run."""
     assert not packed and not segmented and sort
-    n_img, n = means2d.shape[0], means2d.shape[1]
+    n = means2d.shape[1]
     tmin = torch.floor(means2d / tile_size - radii / tile_size).int()
     tmax = torch.ceil(means2d / tile_size + radii / tile_size).int()
     lim = torch.tensor([tile_width, tile_height], dtype=torch.int32)

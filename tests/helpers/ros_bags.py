@@ -42,7 +42,7 @@ def bag_data(seed: int = 0):
 
 def write_bag(path: Path, ros2: bool, depth16: bool = False, bgr: bool = False, pose_topic: bool = False,
            skip_pose: int | None = None, with_info: bool = True, chain: bool = True):
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     rgb, mm, metres, poses, rgb_ts, depth_ts = bag_data()
     if ros2:

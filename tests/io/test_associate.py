@@ -6,8 +6,14 @@ import numpy as np
 import pytest
 
 from gsffkit.errors import SyncError
-from gsffkit.io.associate import (associate, associate_slam80ms, associate_tum20ms, greedy_pairs,
-                                  greedy_pairs_reference, nearest)
+from gsffkit.io.associate import (
+    associate,
+    associate_slam80ms,
+    associate_tum20ms,
+    greedy_pairs,
+    greedy_pairs_reference,
+    nearest,
+)
 
 
 def test_nearest_matches_argmin():

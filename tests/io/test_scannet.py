@@ -10,7 +10,15 @@ import pytest
 
 from gsffkit.errors import DatasetError
 from gsffkit.io.scannet import ScanNetReader
-from tests.helpers.fixtures import expected_depth, expected_rgb, random_depth, rng, write_gray, write_matrix, write_scannet
+from tests.helpers.fixtures import (
+    expected_depth,
+    expected_rgb,
+    random_depth,
+    rng,
+    write_gray,
+    write_matrix,
+    write_scannet,
+)
 
 NYU = {0: 0, 1: 1, 2: 5, 40: 39, 999: 0}  # the fixture's tsv; 999 is not in it
 

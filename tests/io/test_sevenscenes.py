@@ -68,8 +68,10 @@ def test_nan_pose_is_an_error(tmp_path):
 
 @pytest.mark.realdata
 def test_real_redkitchen(shared_data):
-    r = SevenScenesReader(shared_data / "7scenes" / "redkitchen")
-    assert len(r) == 300 and r.info.has_pose and r.info.extra["layout"] == "3dmatch"
+    root = shared_data / "7scenes" / "redkitchen"
+    r = SevenScenesReader(root)
+    frames = len(list(root.glob("frame-*.color.*")))  # the shared copy grows (0-299, then 0-599)
+    assert frames >= 300 and len(r) == frames and r.info.has_pose and r.info.extra["layout"] == "3dmatch"
     i = r.info.intrinsics
     assert (i.fx, i.fy, i.cx, i.cy, i.width, i.height) == (585.0, 585.0, 320.0, 240.0, 640, 480)
     for rec in r.records:  # every pose was checked rigid (1e-2) by the reader; check tighter here

@@ -14,12 +14,24 @@ from gsffkit.io.replica import ReplicaReader
 from gsffkit.io.replica_semantic import ReplicaSemanticReader
 from gsffkit.io.scannet import ScanNetReader
 from gsffkit.io.sevenscenes import SevenScenesReader
-from gsffkit.io.sources import (detect_format, fingerprint, known_formats, open_source, register_format,
-                                resolve_dataset_spec)
+from gsffkit.io.sources import (
+    detect_format,
+    fingerprint,
+    known_formats,
+    open_source,
+    register_format,
+    resolve_dataset_spec,
+)
 from gsffkit.io.tum import TumReader
 from gsffkit.structures import FrameSource
-from tests.helpers.fixtures import (write_7scenes, write_folder, write_replica, write_replica_semantic, write_scannet,
-                                    write_tum)
+from tests.helpers.fixtures import (
+    write_7scenes,
+    write_folder,
+    write_replica,
+    write_replica_semantic,
+    write_scannet,
+    write_tum,
+)
 
 
 def test_known_formats_has_builtins():

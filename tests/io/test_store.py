@@ -10,8 +10,20 @@ import pytest
 
 from gsffkit.errors import StoreError
 from gsffkit.io.store import (
-    MANIFEST_NAME, MCAP_NAME, TOPIC_CALIB, TOPIC_COLOR, TOPIC_DEPTH, TOPIC_LABELS, TOPIC_META,
-    TOPIC_POSE, TOPIC_TF, EncodedImage, SequenceStore, StoreConfig, check_store, write_store,
+    MANIFEST_NAME,
+    MCAP_NAME,
+    TOPIC_CALIB,
+    TOPIC_COLOR,
+    TOPIC_DEPTH,
+    TOPIC_LABELS,
+    TOPIC_META,
+    TOPIC_POSE,
+    TOPIC_TF,
+    EncodedImage,
+    SequenceStore,
+    StoreConfig,
+    check_store,
+    write_store,
 )
 from gsffkit.log import Progress
 from gsffkit.structures import Frame, FrameSource, Intrinsics, SequenceInfo

@@ -17,8 +17,7 @@ import pytest
 
 from gsffkit.config import to_dict
 from gsffkit.errors import ConfigError, DatasetError
-from gsffkit.io.synthetic import (CLASS_NAMES, SyntheticConfig, SyntheticSource, detect_synthetic,
-                                  open_synthetic)
+from gsffkit.io.synthetic import CLASS_NAMES, SyntheticConfig, SyntheticSource, detect_synthetic, open_synthetic
 from gsffkit.structures import FrameSource, Intrinsics
 
 SMALL = dict(width=80, height=60, num_frames=12)

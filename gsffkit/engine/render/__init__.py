@@ -1,5 +1,12 @@
 """Differentiable isotropic-Gaussian renderer: one API, backends torch / cpu / gsplat."""
 
-from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings, render
+from gsffkit.engine.render.api import (
+    Camera,
+    RenderOutput,
+    RenderSettings,
+    per_gaussian_is_free,
+    render,
+    select_backend,
+)
 
-__all__ = ["Camera", "RenderOutput", "RenderSettings", "render"]
+__all__ = ["Camera", "RenderOutput", "RenderSettings", "per_gaussian_is_free", "render", "select_backend"]

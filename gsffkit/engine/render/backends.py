@@ -27,7 +27,7 @@ import numbers
 import torch
 
 from gsffkit.engine.lie import se3_exp
-from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
+from gsffkit.engine.render.types import Camera, RenderOutput, RenderSettings
 from gsffkit.errors import RenderError, where
 
 log = logging.getLogger(__name__)

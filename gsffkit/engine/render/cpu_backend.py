@@ -25,7 +25,7 @@ import time
 import torch
 
 from gsffkit.engine import native
-from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
+from gsffkit.engine.render.types import Camera, RenderOutput, RenderSettings
 
 log = logging.getLogger(__name__)
 
@@ -77,8 +77,7 @@ def _ptr(t: torch.Tensor | None) -> int:
 POOLED_MIN_BYTES = 16 << 20
 """Feature images from this size on come from the extension's pool of reused blocks: glibc
 maps larger allocations fresh each time (above 32 MB at the latest), and their page faults
-made 320x240 x 132 channels cost more per pixel than 160x120 (benchmarks/results/render.md,
-"Session 6")."""
+made 320x240 x 132 channels cost more per pixel than 160x120 (benchmarks/results/render.md)."""
 
 
 def release_pooled_memory() -> int:

@@ -20,7 +20,7 @@ Known differences from the api math, all inside gsplat's compiled kernels:
   opacities below ~0.35 render identically to the torch backend up to float32 rounding.
   On a SLAM map (the demo's, median opacity 0.99) the two differ at silhouettes and behind
   opaque surfaces: rgb PSNR ~50 dB between them, alpha up to ~0.17 apart at single pixels
-  (benchmarks/experiments/gsplat_semantics.py). ``backend="torch"`` renders the api's math
+  (benchmarks/tools/gsplat_semantics.py). ``backend="torch"`` renders the api's math
   on CUDA too.
 - gsplat does not report the T > 0.5 visibility or per-Gaussian pixel counts, so
   ``visible``, ``touched`` and ``radii`` come from one no-grad pass of the torch backend
@@ -35,7 +35,7 @@ import time
 
 import torch
 
-from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
+from gsffkit.engine.render.types import Camera, RenderOutput, RenderSettings
 from gsffkit.errors import require
 
 _GSPLAT = None

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from gsffkit.engine.render.api import Camera, RenderSettings
+from gsffkit.engine.render.types import Camera, RenderSettings
 
 # Radii are reported as int32; a Gaussian a few pixels in front of the camera can have an
 # astronomically large radius, so it is clamped here (larger than any image we render).

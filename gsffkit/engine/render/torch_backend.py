@@ -28,8 +28,8 @@ import time
 
 import torch
 
-from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings
 from gsffkit.engine.render.projection import project
+from gsffkit.engine.render.types import Camera, RenderOutput, RenderSettings
 
 COMPOSITE_TILE: int | None = 4
 """Tile edge this backend bins and composites with, whatever ``settings.tile_size`` says (the

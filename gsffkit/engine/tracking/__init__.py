@@ -63,7 +63,7 @@ gn, whose geometric term trusts the rendered depth, is then less accurate than a
 where accuracy matters and renders are cheap (GPU, paper preset), gn where renders are the cost.
 """
 
-from gsffkit.engine.tracking.config import PoseInit, Solver, TrackingConfig, TrackingResult
 from gsffkit.engine.tracking.api import initial_pose, track
+from gsffkit.engine.tracking.config import PoseInit, Solver, TrackingConfig, TrackingResult
 
 __all__ = ["PoseInit", "Solver", "TrackingConfig", "TrackingResult", "initial_pose", "track"]

@@ -7,10 +7,9 @@ import math
 import torch
 
 from gsffkit.engine.lie import se3_exp
-
-from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
-from gsffkit.engine.render.backends import per_gaussian_is_free
+from gsffkit.engine.render.api import per_gaussian_is_free
 from gsffkit.engine.tracking.common import _detached, _loss, _render, _with_per_gaussian
+from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
 
 
 def _track_adam(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settings, frame) -> TrackingResult:

@@ -12,12 +12,12 @@ from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.lie import invert_se3
 from gsffkit.engine.losses import edge_mask
 from gsffkit.engine.render.api import RenderSettings
+from gsffkit.engine.tracking.adam import _track_adam
+from gsffkit.engine.tracking.common import _check_inputs
+from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
+from gsffkit.engine.tracking.gn import _track_gn
 from gsffkit.errors import EngineError, where
 from gsffkit.structures import Intrinsics
-from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
-from gsffkit.engine.tracking.common import _check_inputs
-from gsffkit.engine.tracking.adam import _track_adam
-from gsffkit.engine.tracking.gn import _track_gn
 
 log = logging.getLogger(__name__)
 

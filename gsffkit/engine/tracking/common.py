@@ -8,9 +8,9 @@ import torch
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.losses import tracking_loss
 from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings, render
+from gsffkit.engine.tracking.config import TrackingConfig
 from gsffkit.errors import EngineError, where
 from gsffkit.structures import Intrinsics
-from gsffkit.engine.tracking.config import TrackingConfig
 
 
 def _as_tensor(x) -> torch.Tensor:

@@ -9,8 +9,6 @@ import torch
 
 from gsffkit.engine.render.api import RenderOutput
 
-
-
 Solver = Literal["adam", "gn"]
 PoseInit = Literal["constant_velocity", "previous"]
 

@@ -11,11 +11,10 @@ import torch.nn.functional as F
 
 from gsffkit.engine.lie import invert_se3, se3_exp, se3_log
 from gsffkit.engine.losses import image_gradient
-from gsffkit.engine.render.api import RenderOutput
-from gsffkit.structures import Intrinsics
-from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
-from gsffkit.engine.render.backends import per_gaussian_is_free
+from gsffkit.engine.render.api import RenderOutput, per_gaussian_is_free
 from gsffkit.engine.tracking.common import _detached, _loss, _render, _with_per_gaussian
+from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
+from gsffkit.structures import Intrinsics
 
 log = logging.getLogger(__name__)
 

@@ -14,8 +14,17 @@ helpers shared by writer and reader), :mod:`.writer` (write_store), :mod:`.reade
 from gsffkit.io.store.check import StoreCheck, check_store
 from gsffkit.io.store.reader import SequenceStore, open_store
 from gsffkit.io.store.schema import (
-    MANIFEST_NAME, MCAP_NAME, TOPIC_CALIB, TOPIC_COLOR, TOPIC_DEPTH, TOPIC_LABELS, TOPIC_META,
-    TOPIC_POSE, TOPIC_TF, EncodedImage, StoreConfig,
+    MANIFEST_NAME,
+    MCAP_NAME,
+    TOPIC_CALIB,
+    TOPIC_COLOR,
+    TOPIC_DEPTH,
+    TOPIC_LABELS,
+    TOPIC_META,
+    TOPIC_POSE,
+    TOPIC_TF,
+    EncodedImage,
+    StoreConfig,
 )
 from gsffkit.io.store.writer import write_store
 

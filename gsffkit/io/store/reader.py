@@ -16,8 +16,17 @@ import numpy as np
 
 from gsffkit.errors import StoreError, where
 from gsffkit.io.store.schema import (
-    MANIFEST_NAME, MCAP_NAME, SCHEMA_VERSION, TOPIC_CALIB, TOPIC_COLOR, TOPIC_DEPTH, TOPIC_LABELS,
-    TOPIC_META, _decode_compressed, _float_recon, _pb,
+    MANIFEST_NAME,
+    MCAP_NAME,
+    SCHEMA_VERSION,
+    TOPIC_CALIB,
+    TOPIC_COLOR,
+    TOPIC_DEPTH,
+    TOPIC_LABELS,
+    TOPIC_META,
+    _decode_compressed,
+    _float_recon,
+    _pb,
 )
 from gsffkit.structures import Frame, Intrinsics, SequenceInfo
 

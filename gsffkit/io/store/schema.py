@@ -31,7 +31,6 @@ import numpy as np
 
 from gsffkit.errors import StoreError, where
 
-
 SCHEMA_VERSION = 1
 MCAP_NAME = "sequence.mcap"
 MANIFEST_NAME = "manifest.json"
@@ -93,7 +92,7 @@ class StoreConfig:
     chunk_size: int = 64 << 10
     # None (default, our measurement) = 6 when colour is stored compressed (JPEG/PNG: the
     # chunks are then mostly depth) and 3 for raw colour; or a level 1..22. The mcap writer
-    # always uses zstd's default 3; other levels go through :func:`_zstd_level`. On 7-Scenes
+    # always uses zstd's default 3; other levels go through :func:`zstd_level`. On 7-Scenes
     # depth, 3 gives 87 KB/frame (source PNG ~73 KB) and 6 gives 75 KB for ~20 ms more per frame
     # at ingest, decoding as fast; on raw rgb8, 6 saves <2 % and halves ingest speed.
     # 19 would give ~62 KB of depth but costs ~0.5 s per frame.

@@ -28,15 +28,13 @@ numbers in benchmarks/results/ingest.md):
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import math
-import threading
 import zlib
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -44,10 +42,35 @@ from gsffkit._version import __version__
 from gsffkit.atomic import atomic_dir
 from gsffkit.errors import StoreError, where
 from gsffkit.geometry import matrix_to_quat
+from gsffkit.io.store.encoding import (
+    LeveledZstd,
+    ProtobufChannels,
+    encoded_of,
+    exact_codes,
+    json_default,
+    pose_list,
+    raw_image,
+    stamp,
+    zstd_level,
+)
 from gsffkit.io.store.schema import (
-    _FRAME_META_SCHEMA, CAMERA_FRAME, MANIFEST_NAME, MCAP_NAME, SCHEMA_VERSION, TOPIC_CALIB,
-    TOPIC_COLOR, TOPIC_DEPTH, TOPIC_LABELS, TOPIC_META, TOPIC_POSE, TOPIC_TF, WORLD_FRAME,
-    EncodedImage, StoreConfig, _decode_compressed, _float_recon, _pb, _sha256,
+    _FRAME_META_SCHEMA,
+    CAMERA_FRAME,
+    MANIFEST_NAME,
+    MCAP_NAME,
+    SCHEMA_VERSION,
+    TOPIC_CALIB,
+    TOPIC_COLOR,
+    TOPIC_DEPTH,
+    TOPIC_LABELS,
+    TOPIC_META,
+    TOPIC_POSE,
+    TOPIC_TF,
+    WORLD_FRAME,
+    StoreConfig,
+    _decode_compressed,
+    _pb,
+    _sha256,
 )
 from gsffkit.log import ProgressFn, report
 from gsffkit.structures import Frame, FrameSource, SequenceInfo
@@ -55,154 +78,13 @@ from gsffkit.structures import Frame, FrameSource, SequenceInfo
 log = logging.getLogger(__name__)
 
 
-# --------------------------------------------------------------------------- encoding helpers
-_RECONS = ("div32", "div64", "mul32")
-
-
-def _exact_codes(x: np.ndarray, scale: float, vmax: int) -> tuple[np.ndarray, str] | None:
-    """Integer codes and the formula that reproduce float32 ``x`` bit for bit, or None."""
-    if x.dtype != np.float32 or not np.all(np.isfinite(x)):
-        return None
-    q = np.rint(x.astype(np.float64) * scale)
-    if q.size and (q.min() < 0 or q.max() > vmax):
-        return None
-    dtype = np.uint8 if vmax <= 255 else np.uint16
-    q = q.astype(dtype)
-    for how in _RECONS:
-        if np.array_equal(_float_recon(q, scale, how).view(np.uint32), x.view(np.uint32)):
-            return q, how
-    return None
-
-
-def _pose_list(T: np.ndarray | None) -> list | None:
-    if T is None:
-        return None
-    return [float(v) if math.isfinite(v) else repr(float(v)) for v in np.asarray(T, np.float64).ravel()]
-
-
-def _stamp(pb_ts: Any, log_time: int) -> None:
-    pb_ts.seconds, pb_ts.nanos = divmod(int(log_time), 1_000_000_000)
-
-
-def _raw_image(RawImage: Any, arr: np.ndarray, encoding: str, log_time: int, frame_id: str) -> Any:
-    arr = np.ascontiguousarray(arr)
-    h, w = arr.shape[:2]
-    msg = RawImage(frame_id=frame_id, width=w, height=h, encoding=encoding,
-                   step=int(arr.strides[0]), data=arr.tobytes())
-    _stamp(msg.timestamp, log_time)
-    return msg
-
-
-_IMAGE_SUFFIXES = {".jpg": "jpeg", ".jpeg": "jpeg", ".png": "png"}
-
-
-def _encoded_of(source: Any, i: int) -> tuple[EncodedImage | None, bool]:
-    """The original colour bytes of frame ``i`` and whether the source offered them itself.
-
-    Sources offer them through ``encoded_rgb(i)``. Failing that, a reader with per-frame
-    ``records`` whose ``color`` is a JPEG/PNG file (gsffkit.io.base.SequenceReader) is used;
-    either way the bytes are kept only if they decode to exactly the frame's pixels.
-    """
-    fn = getattr(source, "encoded_rgb", None)
-    if fn is not None:
-        enc = fn(i)
-        if enc is None:
-            return None, True
-        if isinstance(enc, tuple):
-            enc = EncodedImage(bytes(enc[0]), str(enc[1]))
-        return EncodedImage(bytes(enc.data), str(enc.format).lower().replace("jpg", "jpeg")), True
-    records = getattr(source, "records", None)
-    try:
-        color = Path(records[i].color)
-    except (TypeError, IndexError, AttributeError, KeyError):
-        return None, False
-    fmt = _IMAGE_SUFFIXES.get(color.suffix.lower())
-    if fmt is None or not color.is_file():
-        return None, False
-    return EncodedImage(color.read_bytes(), fmt), False
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    if dataclasses.is_dataclass(o) and not isinstance(o, type):
-        return dataclasses.asdict(o)
-    return str(o)
-
-
-# --------------------------------------------------------------------------- writer
-_ZSTD_LOCK = threading.Lock()
-
-
-class _LeveledZstd:
-    """Stands in for the ``zstandard`` module inside ``mcap.writer``, which compresses each
-    chunk with ``zstandard.compress(data)`` (zstd's default level 3, no option). Stateless
-    (a compressor per chunk), so it is safe for any other writer that runs meanwhile."""
-
-    def __init__(self, level: int):
-        import zstandard
-
-        self._zstd = zstandard
-        self.level = level  # may be changed while writing (set before the first chunk closes)
-
-    def compress(self, data: bytes) -> bytes:
-        return self._zstd.ZstdCompressor(level=self.level).compress(data)
-
-
-@contextlib.contextmanager
-def _zstd_level(level: int) -> Iterator[_LeveledZstd | None]:
-    """Make mcap's writer use zstd ``level`` inside the block (any level decodes the same).
-
-    Yields the stand-in (its ``level`` can be changed) or None when mcap.writer has no
-    ``zstandard`` attribute to replace (then chunks get zstd's default level)."""
-    import mcap.writer as mcap_writer
-
-    if getattr(mcap_writer, "zstandard", None) is None:
-        yield None
-        return
-    with _ZSTD_LOCK:
-        original = mcap_writer.zstandard
-        shim = _LeveledZstd(level)
-        mcap_writer.zstandard = shim
-        try:
-            yield shim
-        finally:
-            mcap_writer.zstandard = original
-
-
-class _ProtobufChannels:
-    """One protobuf channel per topic on an mcap Writer (schemas via mcap-protobuf-support)."""
-
-    def __init__(self, writer: Any):
-        from mcap_protobuf.schema import register_schema
-
-        self._register_schema = register_schema
-        self.writer = writer
-        self.channels: dict[str, int] = {}
-
-    def write_message(self, topic: str, msg: Any, log_time: int, publish_time: int, sequence: int) -> None:
-        cid = self.channels.get(topic)
-        if cid is None:
-            sid = self._register_schema(self.writer, type(msg))
-            cid = self.channels[topic] = self.writer.register_channel(
-                topic=topic, message_encoding="protobuf", schema_id=sid)
-        self.writer.add_message(channel_id=cid, log_time=log_time, publish_time=publish_time,
-                                data=msg.SerializeToString(), sequence=sequence)
-
-
 class _FrameWriter:
     """Encodes frames into an open mcap Writer (one per store)."""
 
     def __init__(self, raw_writer: Any, info: SequenceInfo, cfg: StoreConfig, source: Any,
-                 zstd: _LeveledZstd | None):
+                 zstd: LeveledZstd | None):
         self.zstd = zstd
-        self.w = _ProtobufChannels(raw_writer)
+        self.w = ProtobufChannels(raw_writer)
         self.raw = raw_writer
         self.info = info
         self.cfg = cfg
@@ -228,11 +110,11 @@ class _FrameWriter:
         if rgb.dtype == np.uint8:
             u8, how = rgb, "uint8"
         else:
-            codes = _exact_codes(rgb, 255.0, 255)
+            codes = exact_codes(rgb, 255.0, 255)
             u8, how = (codes if codes is not None else (None, None))
         enc, offered = (None, False)
         if self.cfg.color in ("auto", "source") and u8 is not None and self._try_source:
-            enc, offered = _encoded_of(self.source, pos)
+            enc, offered = encoded_of(self.source, pos)
         if enc is not None and not (enc.format in ("jpeg", "png")
                                     and np.array_equal(_decode_compressed(enc.data, path, pos), u8)):
             if not self._warned:
@@ -253,12 +135,12 @@ class _FrameWriter:
                 raise StoreError("colour is not exactly uint8/255, so it cannot be stored as "
                                  "JPEG/PNG; use --set store.color=raw" + where(path, pos, "store.color"))
             meta.update(encoding="32FC3", recon="float32")
-            msg = _raw_image(RawImage, np.ascontiguousarray(rgb, dtype="<f4"), "32FC3", lt, CAMERA_FRAME)
+            msg = raw_image(RawImage, np.ascontiguousarray(rgb, dtype="<f4"), "32FC3", lt, CAMERA_FRAME)
             return msg, meta
         meta["crc32"] = zlib.crc32(np.ascontiguousarray(u8).data)
         if self.color_schema == "raw":
             meta["encoding"] = "rgb8"
-            return _raw_image(RawImage, u8, "rgb8", lt, CAMERA_FRAME), meta
+            return raw_image(RawImage, u8, "rgb8", lt, CAMERA_FRAME), meta
         if enc is None and self.cfg.color == "source":
             raise StoreError("the source's colour bytes are missing or do not reproduce the frame; "
                              "use --set store.color=auto" + where(path, pos, "store.color"))
@@ -273,7 +155,7 @@ class _FrameWriter:
                 raise StoreError("PNG encoding failed" + where(path, pos, "rgb"))
             data, fmt = buf.tobytes(), "png"
         msg = CompressedImage(frame_id=CAMERA_FRAME, data=data, format=fmt)
-        _stamp(msg.timestamp, lt)
+        stamp(msg.timestamp, lt)
         meta["encoding"] = fmt
         return msg, meta
 
@@ -283,14 +165,14 @@ class _FrameWriter:
         if d.ndim != 2:
             raise StoreError(f"depth must be HxW, got shape {d.shape}" + where(path, pos, "depth"))
         scale = float(self.info.depth_scale or 0.0)
-        codes = _exact_codes(d, scale, 65535) if scale > 0 else None
+        codes = exact_codes(d, scale, 65535) if scale > 0 else None
         if codes is not None:
             q, how = codes
-            return (_raw_image(RawImage, q.astype("<u2"), "16UC1", lt, CAMERA_FRAME),
+            return (raw_image(RawImage, q.astype("<u2"), "16UC1", lt, CAMERA_FRAME),
                     {"encoding": "16UC1", "scale": scale, "recon": how})
         if d.dtype != np.float32:
             raise StoreError(f"depth must be float32 metres, got {d.dtype}" + where(path, pos, "depth"))
-        return (_raw_image(RawImage, d.astype("<f4"), "32FC1", lt, CAMERA_FRAME),
+        return (raw_image(RawImage, d.astype("<f4"), "32FC1", lt, CAMERA_FRAME),
                 {"encoding": "32FC1"})
 
     def _labels(self, pos: int, frame: Frame, lt: int, path: Path) -> tuple[Any, dict] | tuple[None, None]:
@@ -307,7 +189,7 @@ class _FrameWriter:
             enc, arr = "32SC1", lab.astype("<i4")
         else:
             raise StoreError("label ids exceed int32" + where(path, pos, "labels"))
-        return _raw_image(RawImage, arr, enc, lt, CAMERA_FRAME), {"encoding": enc, "dtype": lab.dtype.str}
+        return raw_image(RawImage, arr, enc, lt, CAMERA_FRAME), {"encoding": enc, "dtype": lab.dtype.str}
 
     def write(self, pos: int, frame: Frame, lt: int, path: Path) -> dict:
         _, _, CameraCalibration, PoseInFrame, FrameTransform = self.classes
@@ -325,7 +207,7 @@ class _FrameWriter:
         meta = {
             "position": pos, "index": int(frame.index), "timestamp": float(frame.timestamp),
             "source_name": str(frame.source_name), "pose_valid": bool(frame.pose_valid),
-            "cam_to_world": _pose_list(T), "color": color_meta, "depth": depth_meta,
+            "cam_to_world": pose_list(T), "color": color_meta, "depth": depth_meta,
             "labels": label_meta,
         }
         # meta first: a sequential reader starts a new frame at each meta message
@@ -338,18 +220,18 @@ class _FrameWriter:
                                 distortion_model="plumb_bob" if intr.distortion else "",
                                 D=[float(x) for x in intr.distortion], K=K,
                                 R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], P=P)
-        _stamp(cal.timestamp, lt)
+        stamp(cal.timestamp, lt)
         self.w.write_message(TOPIC_CALIB, cal, log_time=lt, publish_time=lt, sequence=pos)
         if has_pose:
             q = matrix_to_quat(T[:3, :3])  # wxyz
             pose = PoseInFrame(frame_id=WORLD_FRAME)
-            _stamp(pose.timestamp, lt)
+            stamp(pose.timestamp, lt)
             pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = (float(v) for v in T[:3, 3])
             o = pose.pose.orientation
             o.w, o.x, o.y, o.z = (float(v) for v in q)
             self.w.write_message(TOPIC_POSE, pose, log_time=lt, publish_time=lt, sequence=pos)
             tf = FrameTransform(parent_frame_id=WORLD_FRAME, child_frame_id=CAMERA_FRAME)
-            _stamp(tf.timestamp, lt)
+            stamp(tf.timestamp, lt)
             tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in T[:3, 3])
             tf.rotation.w, tf.rotation.x, tf.rotation.y, tf.rotation.z = (float(v) for v in q)
             self.w.write_message(TOPIC_TF, tf, log_time=lt, publish_time=lt, sequence=pos)
@@ -401,7 +283,7 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
     with atomic_dir(folder, overwrite=overwrite, what="sequence store") as tmp:
         mcap_path = tmp / MCAP_NAME
         rows: list[dict] = []
-        with open(mcap_path, "wb") as f, _zstd_level(cfg.zstd_level or 3) as zstd:
+        with open(mcap_path, "wb") as f, zstd_level(cfg.zstd_level or 3) as zstd:
             writer = Writer(f, chunk_size=cfg.chunk_size, compression=compression)
             writer.start(profile="", library=f"gsffkit {__version__}")
             fw = _FrameWriter(writer, info, cfg, source, zstd)
@@ -457,7 +339,7 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
             del manifest["topics"][TOPIC_LABELS]
         if not manifest["topics"][TOPIC_POSE]["messages"]:
             del manifest["topics"][TOPIC_POSE], manifest["topics"][TOPIC_TF]
-        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, default=_json_default))
+        (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, default=json_default))
     log.info("wrote store %s: %d frames, %.1f MB, colour %s, depth %s", folder, n,
              manifest["mcap"]["size"] / 1e6, fw.color_encodings, fw.depth_encodings)
     return stored_info

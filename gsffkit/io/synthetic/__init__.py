@@ -27,11 +27,19 @@ run one way: config <- geometry, texture, trajectory <- reader.
 """
 
 from gsffkit.io.synthetic.config import (
-    CLASS_NAMES, DEPTH_SCALE, SCENE_VERSION, SyntheticConfig, SyntheticFrameIndexError,
+    CLASS_NAMES,
+    DEPTH_SCALE,
+    SCENE_VERSION,
+    SyntheticConfig,
+    SyntheticFrameIndexError,
 )
 from gsffkit.io.synthetic.geometry import SceneMesh, SceneObject
 from gsffkit.io.synthetic.reader import (
-    SyntheticSource, SyntheticView, detect_synthetic, open_synthetic, scene_seed,
+    SyntheticSource,
+    SyntheticView,
+    detect_synthetic,
+    open_synthetic,
+    scene_seed,
 )
 from gsffkit.io.synthetic.trajectory import LOOP_FRAMES
 

@@ -21,7 +21,12 @@ import numpy as np
 
 from gsffkit.errors import ConfigError, DatasetError, where
 from gsffkit.io.synthetic.config import (
-    _C, CLASS_NAMES, DEPTH_SCALE, SyntheticConfig, SyntheticFrameIndexError, _validate,
+    _C,
+    CLASS_NAMES,
+    DEPTH_SCALE,
+    SyntheticConfig,
+    SyntheticFrameIndexError,
+    _validate,
 )
 from gsffkit.io.synthetic.geometry import _CYLINDER, _FLAT, _SPHERE, SceneMesh, SceneObject, _Group, _layout, _room
 from gsffkit.io.synthetic.texture import _PALETTE, _Lattice, _shade, _Texture

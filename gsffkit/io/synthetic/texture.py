@@ -16,7 +16,6 @@ import numpy as np
 
 from gsffkit.io.synthetic.config import _C
 
-
 # --------------------------------------------------------------------------------------------
 # Texture: value noise and class patterns, IEEE-exact arithmetic only.
 

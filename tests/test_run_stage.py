@@ -7,10 +7,11 @@ import json
 import numpy as np
 import pytest
 
+from gsffkit.engine.config import hint_resolution, resolve_device
 from gsffkit.errors import ConfigError, WorkspaceError
-from gsffkit.runs import (
-    RunOptions, parse_frames, parse_resolution, resize_frame, resolve_device, run_source, target_size,
-)
+from gsffkit.frames import parse_frames, parse_resolution, resize_frame, target_size
+from gsffkit.pipeline import run_source
+from gsffkit.runinfo import RunOptions
 from gsffkit.structures import Frame, Intrinsics
 
 TINY = ("mapping.rho_pc=0.25", "mapping.iterations=5", "mapping.first_iterations=20", "features.iterations=3")
@@ -51,14 +52,12 @@ def test_target_size_and_resolution():
 
 
 def test_cpu_preset_above_its_resolution_warns(caplog):
-    from gsffkit.runs import _hint_resolution
-
-    with caplog.at_level("WARNING", logger="gsffkit.runs"):
-        _hint_resolution((320, 240), "cpu", "cpu")
-        _hint_resolution((640, 480), "paper", "cpu")
-        _hint_resolution((640, 480), "cpu", "cuda:0")
+    with caplog.at_level("WARNING", logger="gsffkit.engine.config"):
+        hint_resolution((320, 240), "cpu", "cpu")
+        hint_resolution((640, 480), "paper", "cpu")
+        hint_resolution((640, 480), "cpu", "cuda:0")
         assert not caplog.records
-        _hint_resolution((640, 480), "cpu", "cpu")
+        hint_resolution((640, 480), "cpu", "cpu")
     assert len(caplog.records) == 1
     msg = caplog.records[0].getMessage()
     assert "640x480" in msg and "4.0x the pixels of 320x240" in msg and "--resolution 320x240" in msg

@@ -1,0 +1,51 @@
+"""What the SLAM loop carries between frames and what it returns: :class:`SlamState` (written
+and read by :mod:`gsffkit.engine.checkpoint`) and :class:`SlamResult`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from gsffkit.engine.config import SlamConfig
+from gsffkit.engine.gaussians import GaussianMap
+from gsffkit.engine.keyframes import KeyframeSet
+from gsffkit.engine.mapping import View
+
+
+@dataclass
+class SlamState:
+    """Everything the loop carries between frames (checkpointed at keyframes)."""
+
+    position: int  # next observation position to process
+    world_to_cams: list[torch.Tensor]  # [4, 4] float64 per processed frame (CPU)
+    frame_indices: list[int]  # Observation.index per processed frame
+    keyframes: KeyframeSet
+    gmap: GaussianMap
+    generator: torch.Generator
+    scene_radius: float = 0.0
+    frames_since_keyframe: int = 0
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    counts: dict[str, int] = field(default_factory=dict)
+    views: dict[int, View] = field(default_factory=dict)  # keyframe position -> cached view (not saved)
+
+
+@dataclass(frozen=True)
+class SlamResult:
+    world_to_cam: np.ndarray  # [N, 4, 4] float64, one per processed frame
+    frame_indices: tuple[int, ...]  # Observation.index per processed frame
+    keyframe_positions: tuple[int, ...]
+    keyframe_indices: tuple[int, ...]  # Observation.index of each keyframe
+    gmap: GaussianMap
+    timings: dict[str, float]  # tracking, keyframes, growth, mapping, features, checkpoint, total
+    peak_memory_mb: float
+    counts: dict[str, int]
+    num_classes: int  # decoded label channels (0 without a label prior)
+
+
+def new_state(cfg: SlamConfig, device: torch.device | str = "cpu") -> SlamState:
+    g = torch.Generator(device="cpu")
+    g.manual_seed(int(cfg.seed))
+    return SlamState(position=0, world_to_cams=[], frame_indices=[], keyframes=KeyframeSet(),
+                     gmap=GaussianMap.empty(cfg.feature_dim, device=torch.device(device)), generator=g)

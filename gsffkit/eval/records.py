@@ -1,0 +1,103 @@
+"""The records an evaluation produces; ``metrics.json`` is :meth:`RunMetrics.to_dict`."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from gsffkit.eval.render_metrics import DEPTH_L1_DESCRIPTION, PSNR_DESCRIPTION, SSIM_DESCRIPTION, Unavailable
+from gsffkit.eval.semantic_metrics import SemanticResult
+from gsffkit.eval.trajectory_metrics import AteProtocol, AteResult, RpeResult
+
+
+@dataclass(frozen=True)
+class FrameRenderMetrics:
+    index: int  # store frame index
+    psnr_db: float
+    ssim: float | None
+    depth_l1_cm: float
+    render_s: float
+
+
+@dataclass(frozen=True)
+class RenderEval:
+    """Rendering metrics over a stated frame set."""
+
+    psnr_db: float  # mean of per-frame PSNR
+    ssim: float | None  # mean of per-frame SSIM (None when pytorch-msssim is missing)
+    depth_l1_cm: float  # mean of per-frame depth L1
+    render_fps: float
+    frames: tuple[FrameRenderMetrics, ...]
+    resolution: tuple[int, int]  # (W, H) rendered
+    frame_set: str
+    render_features: bool
+    backend: str = ""
+    frames_without_depth: int = 0  # GT depth all invalid: PSNR over all pixels, no depth L1
+
+    def to_dict(self) -> dict:
+        return {
+            "frames_without_depth": self.frames_without_depth,
+            "psnr_db": self.psnr_db, "ssim": self.ssim, "depth_l1_cm": self.depth_l1_cm,
+            "render_fps": self.render_fps, "num_frames": len(self.frames), "resolution": list(self.resolution),
+            "frame_set": self.frame_set, "render_features": self.render_features, "backend": self.backend,
+            "protocols": {"psnr": PSNR_DESCRIPTION + "; mean over frames", "ssim": SSIM_DESCRIPTION,
+                          "depth_l1": DEPTH_L1_DESCRIPTION,
+                          "render_fps": "frames / seconds spent in render() over the evaluated frames"
+                          + (" (rgb + depth + features)" if self.render_features else " (rgb + depth)")},
+            "per_frame": [dataclasses.asdict(f) for f in self.frames],
+        }
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """Everything ``evaluate_run`` measured; ``metrics.json`` is ``to_dict()``."""
+
+    run_dir: str
+    sequence: str
+    num_frames: int  # processed frames
+    num_keyframes: int
+    ate: tuple[AteResult, ...]  # [all frames, keyframes only] (those computable)
+    rpe: RpeResult | None
+    render: RenderEval | None
+    semantic: SemanticResult | None
+    unavailable: tuple[Unavailable, ...]
+    eval_seconds: float
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def ate_rmse_cm(self) -> float | None:
+        """The headline ATE: RMSE, SE(3), all frames, in cm (None without GT poses)."""
+        for a in self.ate:
+            if a.protocol == AteProtocol():
+                return a.value_cm
+        return None
+
+    def to_dict(self) -> dict:
+        return json_safe({
+            "run_dir": self.run_dir, "sequence": self.sequence, "num_frames": self.num_frames,
+            "num_keyframes": self.num_keyframes,
+            "ate": [a.to_dict() for a in self.ate],
+            "ate_rmse_cm": self.ate_rmse_cm,
+            "rpe": self.rpe.to_dict() if self.rpe else None,
+            "render": self.render.to_dict() if self.render else None,
+            "semantic": self.semantic.to_dict() if self.semantic else None,
+            "unavailable": [u.to_dict() for u in self.unavailable],
+            "eval_seconds": self.eval_seconds, "extra": self.extra,
+        })
+
+
+def json_safe(x):
+    """JSON-safe copy: non-finite floats become None (e.g. PSNR of identical images)."""
+    if isinstance(x, dict):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
