@@ -23,7 +23,17 @@ mkdir -p "$work"
 work="$(cd "$work" && pwd)"
 [ -f "$work/scene.bin" ] || (cd "$root" && .venv/bin/python -m benchmarks.tools.composite_ab.dump_scene 30000 320 240 \
   "$work/scene.bin")
-flags="-O3 -fopenmp -ffp-contract=off -fno-math-errno -Wno-psabi -mavx512f -mavx512vl -mavx512bw -mavx512dq -mavx2 -mfma"
+# The instruction set of the package's build (gsffkit/engine/native.py): GSFFKIT_CPU_ISA, else
+# the best level /proc/cpuinfo lists.
+isa="${GSFFKIT_CPU_ISA:-$(cd "$root" && .venv/bin/python -c 'from gsffkit.engine import native; print(native.build_info()["isa"])')}"
+case "$isa" in
+  avx512) isa_flags="-mavx512f -mavx512vl -mavx512bw -mavx512dq -mavx2 -mfma" ;;
+  avx2) isa_flags="-mavx2 -mfma" ;;
+  base) isa_flags="" ;;
+  *) echo "unknown GSFFKIT_CPU_ISA=$isa (avx512 | avx2 | base)" >&2; exit 2 ;;
+esac
+echo "instruction set: $isa" >&2
+flags="-O3 -fopenmp -ffp-contract=off -fno-math-errno -Wno-psabi $isa_flags"
 bins=()
 for src in "$@"; do
   b="$work/$(basename "$src" .cpp)"

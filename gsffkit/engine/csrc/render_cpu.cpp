@@ -22,6 +22,7 @@
 // decision reads). 8- and 16-lane groups compute the same lane-wise operations, so the group
 // width never changes a value.
 #include "render_cpu.h"
+#include "simd.h"
 
 #include <algorithm>
 #include <chrono>
@@ -94,36 +95,28 @@ constexpr float kRadiusCap = 16777216.f;  // 1 << 24, as projection.RADIUS_CAP
 
 // Forward, feature pass and backward evaluate alpha with eval_rows(), so their skip
 // decisions agree bit for bit (an entry uses the same group width in every pass).
-typedef float vf __attribute__((vector_size(4 * kLanes)));
-typedef int32_t vi __attribute__((vector_size(4 * kLanes)));
-typedef float vf16 __attribute__((vector_size(4 * kTile)));
-typedef int32_t vi16 __attribute__((vector_size(4 * kTile)));
+// Lane groups from the portable vector layer (simd.h): native registers where the target has
+// them, pairs of half-width registers elsewhere; the same lane values on every target.
+typedef simd::f8 vf;
+typedef simd::i8 vi;
+typedef simd::f16 vf16;
+typedef simd::i16 vi16;
+static_assert(simd::lanes<vf>() == kLanes && simd::lanes<vf16>() == kTile, "lane group widths");
 
 template <class VF> struct VecTraits;
 template <> struct VecTraits<vf> { typedef vi I; static constexpr int L = kLanes; };
 template <> struct VecTraits<vf16> { typedef vi16 I; static constexpr int L = kTile; };
 template <class VF> using VI = typename VecTraits<VF>::I;
 
-// Broadcasts as initializer lists (a loop of lane stores compiles to masked moves).
-template <class V, class S>
-inline V bcast(S a) {
-  if constexpr (sizeof(V) == 32) return V{a, a, a, a, a, a, a, a};
-  else return V{a, a, a, a, a, a, a, a, a, a, a, a, a, a, a, a};
-}
-template <class VF> inline VF splat(float a) { return bcast<VF, float>(a); }
-template <class VI_> inline VI_ splati(int32_t a) { return bcast<VI_, int32_t>(a); }
+template <class VF> inline VF splat(float a) { return simd::bcast<VF, float>(a); }
+template <class VI_> inline VI_ splati(int32_t a) { return simd::bcast<VI_, int32_t>(a); }
 // Lane selects as bit operations (m lanes are all ones or all zeros). The vector ternary
 // `m ? a : b` means the same, but GCC lowers it through scalar mask code when AVX-512 is on.
 template <class VF> inline VF sel(VI<VF> m, VF a, VF b) {
   return (VF)(((VI<VF>)a & m) | ((VI<VF>)b & ~m));
 }
 template <class VI_> inline VI_ seli(VI_ m, VI_ a, VI_ b) { return (a & m) | (b & ~m); }
-template <typename V>
-V lane_index() {
-  V r;
-  for (int i = 0; i < static_cast<int>(sizeof(V) / 4); ++i) r[i] = i;
-  return r;
-}
+using simd::lane_index;
 // a < b ? a : b lane-wise (exactly what minps computes).
 inline vf vmin(vf a, vf b) {
 #if defined(__AVX__)
@@ -132,26 +125,24 @@ inline vf vmin(vf a, vf b) {
   return sel<vf>(a < b, a, b);
 #endif
 }
+template <class V> inline V vload(const float* p) { return simd::vload<V>(p); }
+template <class V> inline V vloadi(const int32_t* p) { return simd::vload<V>(p); }
+template <class V> inline void vstore(float* p, V a) { simd::vstore(p, a); }
+template <class V> inline void vstorei(int32_t* p, V a) { simd::vstore(p, a); }
+inline int32_t hsum(vi a) { return a[0] + a[1] + a[2] + a[3] + a[4] + a[5] + a[6] + a[7]; }
+// Halves of a 16-lane vector (no memory round trip: an address-taken accumulator would be
+// kept on the stack across the row loop).
+inline vf lo8(vf16 a) { return simd::lo_half(a); }
+inline vf hi8(vf16 a) { return simd::hi_half(a); }
+inline vi lo8(vi16 a) { return simd::lo_half(a); }
+inline vi hi8(vi16 a) { return simd::hi_half(a); }
+inline vf16 join8(vf a, vf b) { return simd::join_halves(a, b); }
 inline vf16 vmin(vf16 a, vf16 b) {
 #if defined(__AVX512F__)
   return _mm512_min_ps(a, b);
 #else
-  return sel<vf16>(a < b, a, b);
+  return join8(vmin(lo8(a), lo8(b)), vmin(hi8(a), hi8(b)));
 #endif
-}
-template <class V> inline V vload(const float* p) { V r; std::memcpy(&r, p, sizeof(r)); return r; }
-template <class V> inline V vloadi(const int32_t* p) { V r; std::memcpy(&r, p, sizeof(r)); return r; }
-template <class V> inline void vstore(float* p, V a) { std::memcpy(p, &a, sizeof(a)); }
-template <class V> inline void vstorei(int32_t* p, V a) { std::memcpy(p, &a, sizeof(a)); }
-inline int32_t hsum(vi a) { return a[0] + a[1] + a[2] + a[3] + a[4] + a[5] + a[6] + a[7]; }
-// Halves of a 16-lane vector (no memory round trip: an address-taken accumulator would be
-// kept on the stack across the row loop).
-inline vf lo8(vf16 a) { return __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7); }
-inline vf hi8(vf16 a) { return __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15); }
-inline vi lo8(vi16 a) { return __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7); }
-inline vi hi8(vi16 a) { return __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15); }
-inline vf16 join8(vf a, vf b) {
-  return __builtin_shufflevector(a, b, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
 }
 inline int32_t hsum(vi16 a) { return hsum(lo8(a) + hi8(a)); }
 // Any lane set (m lanes all ones or all zeros).
@@ -302,7 +293,7 @@ inline vf16 vmax(vf16 a, vf16 b) {
 #if defined(__AVX512F__)
   return _mm512_max_ps(a, b);
 #else
-  return sel<vf16>(a > b, a, b);
+  return join8(vmax(lo8(a), lo8(b)), vmax(hi8(a), hi8(b)));
 #endif
 }
 
@@ -334,7 +325,7 @@ inline VF vexp2(VF t) {
 #else
   const VF magic = splat<VF>(12582912.f);  // 1.5 * 2^23: t + magic rounds t to an integer
   const VF n = (t + magic) - magic;
-  const VI<VF> bits = (__builtin_convertvector(n, VI<VF>) + 127) << 23;
+  const VI<VF> bits = (simd::to_int(n) + 127) << 23;
   return vexp2_poly<VF>(t - n) * (VF)bits;  // same-size vector cast: a bit cast
 #endif
 }
@@ -488,9 +479,9 @@ inline vf16 load_first(const float* p, int n) {
 #if defined(__AVX512F__)
   return (vf16)_mm512_maskz_loadu_ps(static_cast<__mmask16>((1u << n) - 1u), p);
 #else
-  vf16 v = splat<vf16>(0.f);
+  float v[kTile] = {};
   for (int i = 0; i < n; ++i) v[i] = p[i];
-  return v;
+  return vload<vf16>(v);
 #endif
 }
 inline void store_first(float* p, vf16 v, int n) {
