@@ -31,6 +31,7 @@
 #include <limits>
 #include <type_traits>
 #include <cstdio>
+#include <dirent.h>
 #include <unistd.h>
 
 #if defined(__AVX__)
@@ -43,12 +44,35 @@
 
 namespace gsffcpu {
 
-// Threads for a render call's parallel regions: all of them (p.threads) on an idle machine,
-// one when other tasks already keep every CPU busy (Linux: /proc/loadavg's count of runnable
-// tasks, which includes the caller and at most one spinning helper of ours on an idle
-// 2-CPU machine). On a busy machine a parallel region waits at its end for a descheduled
+// Runnable threads of this process (Linux: state R in /proc/self/task/*/stat): the caller and
+// whichever of its OpenMP or torch helpers are spinning right now.
+int own_running_threads() {
+  int n = 0;
+  if (DIR* d = opendir("/proc/self/task")) {
+    while (const dirent* e = readdir(d)) {
+      if (e->d_name[0] == '.') continue;
+      char path[64], buf[256];
+      std::snprintf(path, sizeof(path), "/proc/self/task/%s/stat", e->d_name);
+      if (FILE* fh = std::fopen(path, "r")) {
+        const size_t len = std::fread(buf, 1, sizeof(buf) - 1, fh);
+        std::fclose(fh);
+        buf[len] = 0;
+        const char* close = std::strrchr(buf, ')');  // the name may hold spaces or parentheses
+        if (close && close[1] == ' ' && close[2] == 'R') ++n;
+      }
+    }
+    closedir(d);
+  }
+  return n;
+}
+
+// Threads for a render call's parallel regions: all of them (p.threads) unless other work
+// already keeps every CPU busy, in which case one. /proc/loadavg's count of runnable tasks
+// includes this process's own threads, so they are subtracted: counting them made a 2-CPU
+// machine with one other busy process render on one thread (engine 27% slower, measured). On
+// a machine that others keep busy a parallel region waits at its end for a descheduled
 // helper thread, which costs more than running the region on one thread. Read once per
-// forward and per backward.
+// forward and per backward; the per-thread scan runs only when the machine looks busy.
 int short_loop_threads(int nth) {
   if (nth <= 1) return 1;
   int running = 0;
@@ -58,7 +82,8 @@ int short_loop_threads(int nth) {
     std::fclose(fh);
   }
   const long cpus = sysconf(_SC_NPROCESSORS_ONLN);
-  return (cpus > 0 && running - 1 >= cpus) ? 1 : nth;
+  if (cpus <= 0 || running - 1 < cpus) return nth;
+  return running - own_running_threads() >= cpus ? 1 : nth;
 }
 namespace {
 
