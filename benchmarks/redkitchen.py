@@ -220,13 +220,15 @@ def main(argv=None) -> int:
 def write_markdown(args, rows, t_load, total, load=(0.0, 0.0)) -> None:
     import open3d
 
+    from benchmarks.machine import describe
+
     cmd = "python -m benchmarks.redkitchen " + " ".join(sys.argv[1:])
     lines = [
         "# 7-Scenes redkitchen: gsffkit vs Open3D (real data)", "",
-        f"Command: `{cmd.strip()}`  ", f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU, "
-        f"Python {platform.python_version()}, open3d {open3d.__version__}; other engineers were using the CPU "
-        f"at the same time (1-min load average {load[0]:.1f} at the start, {load[1]:.1f} at the end), "
-        "so times are noisy; cpu_s_per_frame (process CPU time, all threads) is less sensitive to that.  ",
+        f"Command: `{cmd.strip()}`  ", f"Machine: {describe()}, no GPU, "
+        f"Python {platform.python_version()}, open3d {open3d.__version__}; 1-min load average {load[0]:.1f} at the "
+        f"start, {load[1]:.1f} at the end (cpu_s_per_frame, process CPU time over all threads, is less sensitive "
+        "to load than wall time).  ",
         f"Data: {args.frames} frames of 7-Scenes redkitchen (frame-000000..), 640x480 resized to {W}x{H} "
         "(colour INTER_AREA, depth INTER_NEAREST), depth mm with 0/65535 invalid, fx=fy=292.5, cx=160, cy=120.  ",
         "ATE: RMSE over all frames after SE(3) Umeyama alignment (gsffkit.eval.ate), camera centres, against the "
@@ -239,8 +241,7 @@ def write_markdown(args, rows, t_load, total, load=(0.0, 0.0)) -> None:
     for name, r in rows.items():
         lines.append(f"| {name} | {r['ate_cm']:.2f} | {r['s_per_frame_median']:.3f} | {r['s_per_frame_mean']:.3f} "
                      f"| {r['wall_s']:.1f} | {r['frames']} |")
-    lines += ["", "Issue reference on this machine: dense SLAM 2.14 cm at 0.064 s/frame, odometry 2.43 cm at "
-              "0.081 s/frame.", "", "Details:", ""]
+    lines += ["", "Details:", ""]
     for name, r in rows.items():
         lines.append(f"- {name}: {json.dumps(r['extra'], default=str)}")
     if "gsffkit (cpu preset)" not in rows:

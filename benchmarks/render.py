@@ -25,7 +25,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -330,7 +329,9 @@ def _pixel_scaling(rows) -> str:
 def _header(peak_mm, peak_nom, nom_desc) -> str:
     import torch
 
-    return (f"machine: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
+    from benchmarks.machine import describe
+
+    return (f"machine: {describe()}, torch {torch.__version__}, "
             f"{torch.get_num_threads()} threads; sgemm (torch.mm 2048^2) {peak_mm:.0f} GFLOP/s; "
             f"nominal {peak_nom:.0f} GFLOP/s ({nom_desc}); flop model {FLOPS_PER_PAIR}/pair\n")
 

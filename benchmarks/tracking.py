@@ -20,13 +20,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import torch
 
+from benchmarks.machine import describe
 from gsffkit.engine.render.api import Camera, RenderSettings, render
 from gsffkit.engine.tracking import TrackingConfig, track
 from gsffkit.structures import Intrinsics
@@ -144,10 +144,9 @@ def main() -> None:
         "## Tracking: adam (paper) vs gn (ours)",
         "",
         f"Command: `python -m benchmarks.tracking --trials {args.trials} --pairs {args.pairs} --backend {args.backend}`",
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, no GPU, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads; renderer backend: **{backend}**. Other engineers were using the CPU "
-        f"at the same time (load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}), so times are "
-        "noisy; compare the solvers within this run only. Total run time "
+        f"Machine: {describe()}, no GPU, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads; renderer backend: **{backend}**. Load average at the end "
+        f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}; compare the solvers within this run only. Total run time "
         f"{time.perf_counter() - t0:.0f} s.",
         "",
         *[s + "\n" for s in sections],

@@ -2,7 +2,9 @@
 
 The kernels (``csrc/render_cpu.cpp``) implement the math of :mod:`gsffkit.engine.render.api`
 in float32, parallel over 16x16 tiles with OpenMP and vectorised over 16-pixel tile rows (the
-backward also over 8-pixel row halves), with AVX-512 mask registers where the CPU has them.
+backward also over 8-pixel row halves) through the portable lane groups of ``csrc/simd.h``
+(registers of the target's width, pairs of them for wider groups), with AVX-512 mask registers
+where the CPU has them.
 The pose delta is applied inside the kernel (``NATIVE_POSE_DELTA``),
 and the ``Raster`` objects that hold the state between forward and backward are pooled, so a
 render allocates nothing on the C++ side once warm.
