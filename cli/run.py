@@ -40,6 +40,10 @@ def run(ctx, sequence, priors, preset, overrides, frames, resolution, downscale,
     echo(f"run {out.run_dir.name}: {len(info.frame_indices)} frames, {len(info.keyframe_indices)} keyframes, "
          f"{info.num_gaussians} Gaussians, {info.timings_s.get('total', 0.0):.1f} s ({info.fps:.2f} fps), "
          f"peak memory {info.peak_memory_mb:.0f} MB")
+    q = info.extra.get("tracking_quality") or {}
+    if q.get("degraded_frames"):
+        echo(f"tracking: {q['degraded_frames']} of {q['frames']} frames degraded (first at frame "
+             f"{q['first_degraded_index']}); run.json tracking_quality lists them")
     for line in _metric_lines(out.metrics):
         echo(line)
     echo(f"written to {out.run_dir}")

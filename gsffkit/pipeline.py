@@ -276,6 +276,7 @@ def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, obs
 
     from gsffkit import __version__
     from gsffkit.config import to_dict
+    from gsffkit.engine.quality import summary as quality_summary
     from gsffkit.geometry import invert_se3
     from gsffkit.runinfo import finish_run
     from gsffkit.trajectory import Trajectory, write_tum
@@ -294,7 +295,8 @@ def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, obs
         extra={"resolution": list(size) if size else list(source.info.intrinsics.size),
                "intrinsics": view.info.intrinsics.to_dict(), "run_id": options.run_id, "counts": result.counts,
                "keyframe_positions": list(result.keyframe_positions), "frames": options.frames,
-               "downscale": options.downscale, "resumed": bool(options.resume)},
+               "downscale": options.downscale, "resumed": bool(options.resume),
+               "tracking_quality": quality_summary(result.quality)},
     )
     config = {"version": __version__, "engine": to_dict(cfg), "run": options.to_dict(), "sequence": sequence,
               "store_path": store_path, "device": str(device), "backend": backend}

@@ -24,6 +24,7 @@ from gsffkit.atomic import atomic_dir
 from gsffkit.config import to_dict
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.keyframes import Keyframe, KeyframeSet
+from gsffkit.engine.quality import FrameQuality
 from gsffkit.engine.state import SlamState
 from gsffkit.errors import EngineError, where
 
@@ -71,6 +72,7 @@ def save(folder: str | Path, state: SlamState, cfg, observations: Sequence) -> N
         "frames_since_keyframe": state.frames_since_keyframe,
         "timings": state.timings,
         "counts": state.counts,
+        "quality": [q.to_dict() for q in state.quality],
         "config": to_dict(cfg),
         "observations": _fingerprint(observations),
     }
@@ -119,6 +121,7 @@ def load(folder: str | Path, cfg, observations: Sequence, device: torch.device |
         frames_since_keyframe=int(meta["frames_since_keyframe"]),
         timings={k: float(v) for k, v in meta["timings"].items()},
         counts={k: int(v) for k, v in meta["counts"].items()},
+        quality=[FrameQuality.from_dict(q) for q in meta.get("quality", [])],
     )
 
 

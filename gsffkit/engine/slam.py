@@ -33,7 +33,7 @@ import torch
 
 from gsffkit.engine import checkpoint as ckpt
 from gsffkit.engine import features as feat
-from gsffkit.engine import mapping, tracking
+from gsffkit.engine import mapping, quality, tracking
 from gsffkit.engine.config import SlamConfig
 from gsffkit.engine.keyframes import Keyframe, KeyframeDecision, decide
 from gsffkit.engine.render import RenderOutput
@@ -160,7 +160,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         rgb, depth = _images(obs, device)
         t0 = time.perf_counter()
         trgb, tdepth, tintr = downscale_images(rgb, depth, obs.intrinsics, cfg.tracking_downscale)
-        iters = 0
+        iters, residual, converged = 0, float("nan"), True
         rendered = None  # a render at the tracked pose, at the tracking resolution
         if pos == 0:
             w2c = torch.eye(4, dtype=torch.float64)
@@ -172,12 +172,14 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
                                      cfg.render, frame=int(obs.index))
                 w2c = res.world_to_cam.detach().to("cpu", torch.float64)
                 iters = int(res.iterations)
+                residual, converged = float(res.final_loss), bool(res.converged)
                 if cfg.reuse_tracking_render and res.render is not None:
                     rendered = res.render
             except EngineError as exc:
                 log.warning("tracking failed at frame %d (%s); keeping the initial pose", obs.index, exc)
                 _count(state, "tracking_failures")
                 w2c = init.detach().to("cpu", torch.float64)
+                converged = False
             if not bool(torch.isfinite(w2c).all()):
                 raise EngineError("tracking produced a non-finite pose" + where(frame=obs.index))
         state.world_to_cams.append(w2c)
@@ -191,6 +193,9 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
                 rendered = mapping.render_map(state.gmap, tintr, w2c_dev, cfg.render)
             _count(state, "renders")
         visible = rendered.visible if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
+        _record_quality(state, pos, int(obs.index), residual,
+                        quality.inlier_ratio(rendered, tdepth, cfg.tracking.quality_depth_tol) if pos else float("nan"),
+                        iters, converged, cfg)
         last = state.keyframes.last
         valid = depth[depth > 0]
         median_depth = float(valid.median()) if valid.numel() else 1.0
@@ -215,6 +220,11 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
                                   len(state.keyframes), len(state.gmap), iters, elapsed,
                                   (pos + 1 - start_pos) / max(elapsed, 1e-9)))
     state.timings["total"] = state.timings.get("total", 0.0) + (time.perf_counter() - t_start)
+    degraded = [q for q in state.quality if q.degraded]
+    if degraded:
+        log.warning("tracking degraded on %d of %d frames (first at frame %d); the trajectory may be wrong from "
+                    "there (run.json tracking_quality lists them)", len(degraded), len(state.quality),
+                    degraded[0].index)
     if checkpoint_dir is not None:  # the final map + state (the run folder's checkpoint/)
         ckpt.save(checkpoint_dir, state, cfg, observations)
     kfs = state.keyframes.keyframes
@@ -228,7 +238,23 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         peak_memory_mb=peak_memory_mb(device),
         counts=dict(state.counts),
         num_classes=num_classes,
+        quality=tuple(state.quality),
     )
+
+
+WARN_FRAMES = 5
+"""Degraded frames warned about one by one; the rest are counted in the final warning."""
+
+
+def _record_quality(state: SlamState, pos: int, index: int, residual: float, inliers: float, iterations: int,
+                    converged: bool, cfg: SlamConfig) -> None:
+    q = quality.assess(state.quality, pos, index, residual, inliers, iterations, converged, cfg.tracking)
+    state.quality.append(q)
+    if q.degraded:
+        _count(state, "tracking_degraded")
+        if state.counts["tracking_degraded"] <= WARN_FRAMES:
+            log.warning("tracking degraded at frame %d (%s): depth inlier ratio %.2f, residual %.4g%s", index,
+                        q.degraded, inliers, residual, "" if converged else ", not converged")
 
 
 def _check_priors(priors: PriorSource | None, cfg: SlamConfig) -> int:

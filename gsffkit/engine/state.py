@@ -12,6 +12,7 @@ from gsffkit.engine.config import SlamConfig
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.keyframes import KeyframeSet
 from gsffkit.engine.mapping import View
+from gsffkit.engine.quality import FrameQuality
 
 
 @dataclass
@@ -28,6 +29,7 @@ class SlamState:
     frames_since_keyframe: int = 0
     timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
     counts: dict[str, int] = field(default_factory=dict)
+    quality: list[FrameQuality] = field(default_factory=list)  # one per processed frame
     views: dict[int, View] = field(default_factory=dict)  # keyframe position -> cached view (not saved)
 
 
@@ -42,6 +44,7 @@ class SlamResult:
     peak_memory_mb: float
     counts: dict[str, int]
     num_classes: int  # decoded label channels (0 without a label prior)
+    quality: tuple[FrameQuality, ...] = ()  # tracking quality per processed frame (gsffkit.engine.quality)
 
 
 def new_state(cfg: SlamConfig, device: torch.device | str = "cpu") -> SlamState:

@@ -87,6 +87,7 @@ def render_markdown(m, info, config: dict | None) -> str:
         for c, v in m.semantic.per_class_iou.items():
             nm = names[c] if c < len(names) else ""
             lines.append(f"| {c} | {nm} | {100 * v:.2f} |")
+    lines += _quality_lines((info.extra or {}).get("tracking_quality"))
     if info.timings_s:
         lines += ["", "## Timings", "", "| stage | seconds |", "|---|---|"]
         lines += [f"| {k} | {v:.2f} |" for k, v in info.timings_s.items()]
@@ -114,3 +115,24 @@ def write_report(run_dir: str | Path, metrics) -> Path:
         (tmp / "report.md").write_text(md)
         (tmp / "report.json").write_text(json.dumps(json_safe(doc), indent=2, allow_nan=False, default=str) + "\n")
     return paths.report
+
+
+def _quality_lines(q: dict | None) -> list[str]:
+    """The run's tracking-quality summary (gsffkit.engine.quality), degraded frames listed."""
+    if not q:
+        return []
+    lines = ["", "## Tracking quality (no ground truth needed)", "", q.get("rule", ""), "",
+             "| | |", "|---|---|",
+             f"| frames tracked | {q.get('frames')} |",
+             f"| degraded frames | {q.get('degraded_frames')} |",
+             f"| median depth inlier ratio | {_fmt(q.get('median_inlier_ratio'), 3)} |",
+             f"| lowest depth inlier ratio | {_fmt(q.get('min_inlier_ratio'), 3)} |",
+             f"| not converged | {q.get('not_converged')} |"]
+    bad = [f for f in q.get("per_frame", []) if f.get("degraded")]
+    if bad:
+        lines += ["", "| frame | why | inlier ratio | residual | iterations |", "|---|---|---|---|---|"]
+        lines += [f"| {f['index']} | {f['degraded']} | {_fmt(f['inlier_ratio'], 3)} | {_fmt(f['residual'], 4)} "
+                  f"| {f['iterations']} |" for f in bad[:50]]
+        if len(bad) > 50:
+            lines.append(f"| ... | {len(bad) - 50} more in run.json | | | |")
+    return lines

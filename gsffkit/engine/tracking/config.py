@@ -83,6 +83,16 @@ class TrackingConfig:
     raw back-projected maps and hurt on mapped ones."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
+    quality_depth_tol: float = 0.05
+    """Tracking quality (gsffkit.engine.quality): a pixel is a depth inlier when the map's depth
+    there is within this many metres of the observed (ours: 5 cm, well above Kinect noise at
+    1-3 m; a wrong pose moves most surfaces farther)."""
+    quality_min_inliers: float = 0.5
+    """Tracking quality: a frame whose depth inlier ratio falls below this is flagged (ours;
+    tracked frames of the synthetic room and 7-Scenes stay above 0.8)."""
+    quality_residual_jump: float = 4.0
+    """Tracking quality: a frame whose final residual exceeds this times the median of the
+    frames before it is flagged (ours)."""
     gn_native: bool = True
     """gn: build the normal equations with the compiled kernel on CPU when it is available
     (same math as the torch code, which runs otherwise and is its test reference; ours:
