@@ -45,12 +45,13 @@ FX = FY = 585.0
 CX, CY = 320.0, 240.0
 
 
-def load_frames(folder: Path, n: int):
-    """(rgb uint8 [n,H,W,3], depth uint16 mm [n,H,W] with invalid = 0, gt cam_to_world [n,4,4])."""
+def load_frames(folder: Path, n: int, start: int = 0):
+    """Frames start .. start + n - 1: (rgb uint8 [n,H,W,3], depth uint16 mm [n,H,W] with
+    invalid = 0, gt cam_to_world [n,4,4])."""
     import cv2
 
     rgbs, depths, poses = [], [], []
-    for i in range(n):
+    for i in range(start, start + n):
         stem = folder / f"frame-{i:06d}"
         bgr = cv2.imread(str(stem) + ".color.jpg", cv2.IMREAD_COLOR)
         d = cv2.imread(str(stem) + ".depth.png", cv2.IMREAD_UNCHANGED)
@@ -131,15 +132,11 @@ def run_odometry(rgbs, depths):
                                         "jacobian": "hybrid", "option": str(option).replace("\n", " ")}
 
 
-def run_gsffkit(data: Path, n: int):
-    """Ingest + pipeline.run (cpu preset, downscale 2). Returns (cam_to_world, per-frame s, info)
-    or None when the run stage is not available."""
-    try:
-        from gsffkit import pipeline
-        from gsffkit.runinfo import RunOptions
-    except ImportError as exc:  # the hook stays until the engine exists
-        print(f"gsffkit run stage unavailable: {exc}", file=sys.stderr)
-        return None
+def run_gsffkit(data: Path, n: int, start: int = 0):
+    """Ingest + pipeline.run (cpu preset, downscale 2) on frames start .. start + n - 1.
+    Returns (cam_to_world, per-frame s, info)."""
+    from gsffkit import pipeline
+    from gsffkit.runinfo import RunOptions
     from gsffkit.trajectory import read_tum
     from gsffkit.workspace import Workspace
 
@@ -148,7 +145,7 @@ def run_gsffkit(data: Path, n: int):
         t0 = time.perf_counter()
         ing = pipeline.ingest(str(data), workspace=ws, fmt="auto", name="redkitchen")
         t_ingest = time.perf_counter() - t0
-        opts = RunOptions(priors="none", preset="cpu", downscale=2.0, frames=f"0:{n}", device="cpu",
+        opts = RunOptions(priors="none", preset="cpu", downscale=2.0, frames=f"{start}:{start + n}", device="cpu",
                           run_id="bench")
         t0 = time.perf_counter()
         out = pipeline.run(ing.sequence.key, workspace=ws, options=opts)
@@ -161,7 +158,9 @@ def run_gsffkit(data: Path, n: int):
                 "psnr_db": (metrics.get("render") or {}).get("psnr_db"),
                 "depth_l1_cm": (metrics.get("render") or {}).get("depth_l1_cm"),
                 "ate_rmse_cm_eval": metrics.get("ate_rmse_cm"),
-                "frame_indices": list(out.info.frame_indices)}
+                "frame_indices": list(out.info.frame_indices),
+                "tracking_quality": {k: v for k, v in out.info.extra["tracking_quality"].items()
+                                     if k not in ("per_frame", "rule")}}
         engine_s = float(out.info.timings_s.get("total", wall))
         info["engine_s"] = engine_s
         per_frame = [engine_s / len(traj)] * len(traj)  # the engine reports stage totals, not per-frame times
@@ -178,6 +177,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.redkitchen", description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--start", type=int, default=0, help="first frame (e.g. 300 for the second 300-frame window)")
     ap.add_argument("--skip-gsffkit", action="store_true")
     ap.add_argument("--threads", type=int, default=2, help="torch/open3d threads (2-core machine)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "redkitchen.md")
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     t_all = time.perf_counter()
     load_avg = os.getloadavg()[0]
-    rgbs, depths, gt = load_frames(args.data, args.frames)
+    rgbs, depths, gt = load_frames(args.data, args.frames, args.start)
     t_load = time.perf_counter() - t_all
     rows = {}
     for name, fn in (("Open3D dense RGB-D SLAM (frame-to-model, TSDF)", run_dense_slam),
@@ -202,10 +202,10 @@ def main(argv=None) -> int:
 
         torch.set_num_threads(args.threads)
         t0 = time.perf_counter()
-        g = run_gsffkit(args.data, args.frames)
+        g = run_gsffkit(args.data, args.frames, args.start)
         if g is not None:
             est, times, extra = g
-            idx = extra.pop("frame_indices")
+            idx = np.asarray(extra.pop("frame_indices")) - args.start
             rows["gsffkit (cpu preset)"] = {"ate_cm": ate_cm(est, gt[idx]), "s_per_frame_median": statistics.median(times),
                                             "s_per_frame_mean": float(np.mean(times)),
                                             "wall_s": time.perf_counter() - t0, "frames": len(est), "extra": extra}
@@ -229,7 +229,7 @@ def write_markdown(args, rows, t_load, total, load=(0.0, 0.0)) -> None:
         f"Python {platform.python_version()}, open3d {open3d.__version__}; 1-min load average {load[0]:.1f} at the "
         f"start, {load[1]:.1f} at the end (cpu_s_per_frame, process CPU time over all threads, is less sensitive "
         "to load than wall time).  ",
-        f"Data: {args.frames} frames of 7-Scenes redkitchen (frame-000000..), 640x480 resized to {W}x{H} "
+        f"Data: {args.frames} frames of 7-Scenes redkitchen (frame-{args.start:06d}..), 640x480 resized to {W}x{H} "
         "(colour INTER_AREA, depth INTER_NEAREST), depth mm with 0/65535 invalid, fx=fy=292.5, cx=160, cy=120.  ",
         "ATE: RMSE over all frames after SE(3) Umeyama alignment (gsffkit.eval.ate), camera centres, against the "
         "7-Scenes ground-truth cam_to_world.  ",

@@ -178,33 +178,15 @@ inline typename IntOf<V>::type to_int(const V& a) {
 }
 
 // The halves of a 16-lane group and the reverse (no memory round trip).
-inline f8 lo_half(const f16& a) {
-#if defined(__AVX512F__)
-  return __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7);
-#else
-  return a.lo;
-#endif
+template <class W>
+inline auto lo_half(const W& a) {
+  if constexpr (is_pair<W>::value) return a.lo;
+  else return __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7);
 }
-inline f8 hi_half(const f16& a) {
-#if defined(__AVX512F__)
-  return __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15);
-#else
-  return a.hi;
-#endif
-}
-inline i8 lo_half(const i16& a) {
-#if defined(__AVX512F__)
-  return __builtin_shufflevector(a, a, 0, 1, 2, 3, 4, 5, 6, 7);
-#else
-  return a.lo;
-#endif
-}
-inline i8 hi_half(const i16& a) {
-#if defined(__AVX512F__)
-  return __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15);
-#else
-  return a.hi;
-#endif
+template <class W>
+inline auto hi_half(const W& a) {
+  if constexpr (is_pair<W>::value) return a.hi;
+  else return __builtin_shufflevector(a, a, 8, 9, 10, 11, 12, 13, 14, 15);
 }
 inline f16 join_halves(const f8& a, const f8& b) {
 #if defined(__AVX512F__)
