@@ -88,8 +88,9 @@ class TrackingConfig:
     there is within this many metres of the observed (ours: 5 cm, well above Kinect noise at
     1-3 m; a wrong pose moves most surfaces farther)."""
     quality_min_inliers: float = 0.5
-    """Tracking quality: a frame whose depth inlier ratio falls below this is flagged (ours;
-    tracked frames of the synthetic room and 7-Scenes stay above 0.8)."""
+    """Tracking quality: a frame whose depth inlier ratio falls below this is flagged (ours:
+    well-tracked frames measured 0.95 on the synthetic room and at least 0.77 on both 7-Scenes
+    redkitchen windows; the room's frames shuffled 0.15-0.50)."""
     quality_residual_jump: float = 4.0
     """Tracking quality: a frame whose final residual exceeds this times the median of the
     frames before it is flagged (ours)."""

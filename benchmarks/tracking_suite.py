@@ -1,0 +1,170 @@
+"""Tracking across sequences the engine was not tuned on: gsffkit against Open3D's dense RGB-D
+SLAM and RGB-D odometry, in one script, on the same frames.
+
+    python -m benchmarks.tracking_suite                       # every sequence below
+    python -m benchmarks.tracking_suite --only kitchen-b tum-rpy
+    python -m benchmarks.tracking_suite --out benchmarks/results/tracking_suite.md
+
+Sequences (real data from ../shared/data, synthetic rooms generated here):
+
+    kitchen-a / kitchen-b / kitchen-all   7-Scenes redkitchen frames 0-299 / 300-599 / 0-599
+    tum-rpy                               TUM fr1/rpy (fast rotation), the 100 frames in shared/
+    room-s0                               the built-in room, seed 0 (the demo's scene), 100 frames
+    room-s1-fast                          seed 1, twice the speed, 5 mm depth noise
+    room-s2-faster                        seed 2, three times the speed
+
+Every sequence is ingested with gsffkit's own reader into a temporary workspace, read back
+at 320x240 (colour INTER_AREA, depth INTER_NEAREST) and handed to all three methods: Open3D
+gets uint8 colour and depth in millimetres with the frame's intrinsics; gsffkit runs the cpu
+preset with ``--priors none`` (tracking does not use the labels). ATE: RMSE after SE(3)
+Umeyama over the frames with a valid ground-truth pose (gsffkit.eval.ate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.redkitchen import run_dense_slam, run_odometry
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / "shared" / "data"
+SIZE = (320, 240)
+
+
+@dataclass(frozen=True)
+class Sequence:
+    name: str
+    spec: str  # what gsffkit ingest takes
+    options: dict = field(default_factory=dict)
+    frames: str | None = None  # A:B over the stored frames
+
+
+SEQUENCES = (
+    Sequence("kitchen-a", str(DATA / "7scenes" / "redkitchen"), frames="0:300"),
+    Sequence("kitchen-b", str(DATA / "7scenes" / "redkitchen"), frames="300:600"),
+    Sequence("kitchen-all", str(DATA / "7scenes" / "redkitchen"), frames="0:600"),
+    Sequence("tum-rpy", str(DATA / "tum" / "rgbd_dataset_freiburg1_rpy")),
+    Sequence("room-s0", "synthetic/room", {"seed": 0}),
+    Sequence("room-s1-fast", "synthetic/room", {"seed": 1, "speed": 2.0, "depth_noise_std": 0.005}),
+    Sequence("room-s2-faster", "synthetic/room", {"seed": 2, "speed": 3.0}),
+)
+
+
+def read_frames(store, positions):
+    """uint8 rgb, uint16 depth (mm), gt cam_to_world (nan where invalid), intrinsics, indices."""
+    from gsffkit.frames import ResizedSource, target_size
+
+    view = ResizedSource(store, target_size(store.info.intrinsics, SIZE, None))
+    rgbs, depths, poses, idx = [], [], [], []
+    for p in positions:
+        f = view[p]
+        rgbs.append(np.clip(np.round(f.rgb * 255.0), 0, 255).astype(np.uint8))
+        depths.append(np.clip(np.round(f.depth * 1000.0), 0, 65535).astype(np.uint16))
+        ok = f.cam_to_world is not None and f.pose_valid
+        poses.append(f.cam_to_world if ok else np.full((4, 4), np.nan))
+        idx.append(f.index)
+    return np.stack(rgbs), np.stack(depths), np.stack(poses), view.info.intrinsics, idx
+
+
+def ate_cm(est, gt) -> float:
+    from gsffkit.eval import ate
+
+    ok = np.isfinite(gt).all(axis=(1, 2))
+    return ate(est[ok], gt[ok]).value_cm
+
+
+def run_one(seq: Sequence, ws, stores: dict, threads: int) -> dict:
+    import torch
+
+    from benchmarks import redkitchen
+    from gsffkit import pipeline
+    from gsffkit.frames import parse_frames
+    from gsffkit.io.store import SequenceStore
+    from gsffkit.runinfo import RunOptions
+    from gsffkit.trajectory import read_tum
+
+    key = (seq.spec, json.dumps(seq.options, sort_keys=True))
+    if key not in stores:
+        stores[key] = pipeline.ingest(seq.spec, workspace=ws, options=dict(seq.options), name=seq.name).sequence
+    ref = stores[key]
+    with SequenceStore(ref.path) as store:
+        positions = parse_frames(seq.frames, len(store))
+        rgbs, depths, gt, intr, idx = read_frames(store, positions)
+    redkitchen.H, redkitchen.W = rgbs.shape[1], rgbs.shape[2]
+    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1.0]])
+    redkitchen.intrinsics_matrix = lambda: K  # the Open3D runners read the camera from here
+    row = {"frames": len(positions)}
+    for name, fn in (("open3d_dense", run_dense_slam), ("open3d_odometry", run_odometry)):
+        est, times, _ = fn(rgbs, depths)
+        row[name] = {"ate_cm": ate_cm(est, gt), "s_per_frame": float(np.mean(times))}
+    torch.set_num_threads(threads)
+    opts = RunOptions(priors="none", preset="cpu", resolution=SIZE, frames=seq.frames, evaluate=False,
+                      run_id="suite", overwrite=True)
+    t0 = time.perf_counter()
+    out = pipeline.run(ref.key, workspace=ws, options=opts)
+    wall = time.perf_counter() - t0
+    est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
+    q = out.info.extra["tracking_quality"]
+    row["gsffkit"] = {"ate_cm": ate_cm(est, gt), "s_per_frame": out.info.timings_s["total"] / len(est),
+                      "wall_s": wall, "keyframes": len(out.info.keyframe_indices),
+                      "degraded_frames": q["degraded_frames"], "median_inlier_ratio": q["median_inlier_ratio"]}
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.tracking_suite", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", nargs="*", help="sequence names (default: all)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None, help="write the Markdown table here")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from benchmarks.machine import describe
+    from gsffkit.workspace import Workspace
+
+    chosen = [s for s in SEQUENCES if not args.only or s.name in args.only]
+    machine = describe()
+    rows, stores = {}, {}
+    t_all = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="gsff-suite-") as tmp:
+        ws = Workspace(Path(tmp) / "ws")
+        for seq in chosen:
+            if not seq.spec.startswith("synthetic/") and not Path(seq.spec).exists():
+                print(f"{seq.name}: {seq.spec} not found, skipped", flush=True)
+                continue
+            rows[seq.name] = r = run_one(seq, ws, stores, args.threads)
+            print(f"{seq.name}: gsffkit {r['gsffkit']['ate_cm']:.2f} cm, Open3D dense {r['open3d_dense']['ate_cm']:.2f} "
+                  f"cm, odometry {r['open3d_odometry']['ate_cm']:.2f} cm", flush=True)
+    lines = ["| sequence | frames | gsffkit ATE cm | Open3D dense SLAM ATE cm | Open3D odometry ATE cm "
+             "| gsffkit / dense | gsffkit s/frame | dense s/frame | degraded frames | median inlier ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        g, d, o = r["gsffkit"], r["open3d_dense"], r["open3d_odometry"]
+        lines.append(f"| {name} | {r['frames']} | {g['ate_cm']:.2f} | {d['ate_cm']:.2f} | {o['ate_cm']:.2f} "
+                     f"| {g['ate_cm'] / d['ate_cm']:.2f} | {g['s_per_frame']:.3f} | {d['s_per_frame']:.3f} "
+                     f"| {g['degraded_frames']} | {g['median_inlier_ratio']:.3f} |")
+    ratios = [r["gsffkit"]["ate_cm"] / r["open3d_dense"]["ate_cm"] for r in rows.values()]
+    cmd = " ".join(["python -m benchmarks.tracking_suite", *(sys.argv[1:] if argv is None else argv)])
+    text = "\n".join([f"Command: `{cmd}`",
+                      f"Machine: {machine}; total {time.perf_counter() - t_all:.0f} s", "", *lines, "",
+                      f"gsffkit / Open3D dense SLAM ATE: median {statistics.median(ratios):.2f}, "
+                      f"worst {max(ratios):.2f}" if ratios else ""])
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
