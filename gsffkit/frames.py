@@ -1,7 +1,8 @@
 """Views of a frame source as a run sees it: frame selection and resizing, used alike by the run
 stage (which feeds the engine) and by evaluation (which must compare against the same pixels).
 
-- ``parse_frames("A:B[:stride]", n)``: store positions, Python slice semantics.
+- ``parse_frames("A:B[:stride]", n)``: store positions, Python slice semantics (a bound past the
+  store is an error).
 - ``target_size(intrinsics, resolution, downscale)``: the (width, height) to resize to.
 - ``resize_frame``: rgb with INTER_AREA, depth and labels with INTER_NEAREST (no blending across
   depth edges or label borders), intrinsics with :meth:`Intrinsics.resized` (SplaTAM's rule).
@@ -20,7 +21,9 @@ from gsffkit.structures import Frame, FrameSource, Intrinsics, Observation
 
 
 def parse_frames(spec: str | None, n: int) -> list[int]:
-    """``A:B[:stride]`` (slice semantics, empty parts allowed) -> store positions."""
+    """``A:B[:stride]`` (slice semantics, empty parts allowed) -> store positions. A bound past
+    the store (``0:50`` of 12 frames) is an error, not cut to fit; open ends (``5:``) run to the
+    last frame."""
     if spec is None or spec.strip() in ("", ":"):
         return list(range(n))
     parts = spec.split(":")
@@ -32,6 +35,17 @@ def parse_frames(spec: str | None, n: int) -> list[int]:
         raise ConfigError(f"--frames {spec!r}: parts must be integers (param=frames)") from None
     if len(vals) == 3 and vals[2] is not None and vals[2] <= 0:
         raise ConfigError(f"--frames {spec!r}: stride must be positive (param=frames)")
+    start, stop = vals[0], vals[1]
+    # a slice would cut these silently; an open end ("5:") is how to ask for "to the last"
+    if stop is not None and stop > n:
+        asked = len(range(stop)[slice(*vals)])
+        open_end = ":".join([parts[0].strip(), "", *parts[2:]])
+        raise ConfigError(f"--frames {spec!r} reaches past the store: it asks for {asked} frames up to position "
+                          f"{stop - 1}, but the store has {n} (positions 0..{n - 1}); leave the end open "
+                          f"('{open_end}') for every frame to the last (param=frames)")
+    if start is not None and start < -n:
+        raise ConfigError(f"--frames {spec!r} reaches past the store: it asks for the last {-start} frames, but "
+                          f"the store has {n} (param=frames)")
     out = list(range(n))[slice(*vals)]
     if not out:
         raise ConfigError(f"--frames {spec!r} selects no frame of {n} (param=frames)")
@@ -50,15 +64,15 @@ def parse_resolution(text: str) -> tuple[int, int]:
 def target_size(intr: Intrinsics, resolution: tuple[int, int] | None,
                 downscale: float | None) -> tuple[int, int] | None:
     """(width, height) to resize to, or None to keep the stored size."""
-    if resolution and downscale:
+    if resolution and downscale is not None:
         raise ConfigError("give --resolution or --downscale, not both (param=resolution)")
     if resolution:
         w, h = int(resolution[0]), int(resolution[1])
-        if w < 8 or h < 8:
-            raise ConfigError(f"--resolution {w}x{h} is too small (param=resolution)")
+        if not (8 <= w <= 8192 and 8 <= h <= 8192):
+            raise ConfigError(f"--resolution {w}x{h}: width and height must be in [8, 8192] (param=resolution)")
         return None if (w, h) == (intr.width, intr.height) else (w, h)
-    if downscale:
-        if downscale < 1:
+    if downscale is not None:
+        if not downscale >= 1:  # NaN too
             raise ConfigError(f"--downscale {downscale} must be >= 1 (param=downscale)")
         w, h = int(round(intr.width / downscale)), int(round(intr.height / downscale))
         return None if (w, h) == (intr.width, intr.height) else (w, h)

@@ -151,7 +151,7 @@ def _store_config(overrides: tuple[str, ...] | list[str]):
     try:
         return apply_overrides(StoreConfig(), keys)
     except ConfigError as exc:
-        raise ConfigError(f"{exc} (param=--set store.*)") from None
+        raise (exc if "(param=" in str(exc) else ConfigError(f"{exc} (param=--set store.*)")) from None
 
 
 # ----------------------------------------------------------------------------- run

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from gsffkit.atomic import atomic_dir, atomic_write_text
+from gsffkit.config import bounded, check_fields
 from gsffkit.errors import WorkspaceError, where
 
 OPTIONS_FILE = "options.json"
@@ -41,10 +42,10 @@ class RunOptions:
     """``key=value`` overrides of the SlamConfig (``--set``)."""
     frames: str | None = None
     """``A:B[:stride]`` over store positions (Python slice semantics); None = all."""
-    resolution: tuple[int, int] | None = None
-    """(width, height) to resize frames to."""
-    downscale: float | None = None
-    """Divide width and height by this (exclusive with resolution)."""
+    resolution: tuple[int, int] | None = bounded(None, ge=8, le=8192)
+    """(width, height) to resize frames to, each 8..8192 px (our bounds)."""
+    downscale: float | None = bounded(None, ge=1)
+    """Divide width and height by this, >= 1 (exclusive with resolution)."""
     device: str = "auto"
     """auto | cpu | cuda (resolved once, by the run stage)."""
     run_id: str | None = None
@@ -55,6 +56,9 @@ class RunOptions:
     """Replace an existing run folder of the same id."""
     evaluate: bool = True
     """Evaluate the run afterwards when the sequence has ground truth."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -23,7 +23,7 @@ import logging
 from dataclasses import dataclass, field
 from typing import Sequence
 
-from gsffkit.config import split_override
+from gsffkit.config import bounded, check_fields, split_override
 from gsffkit.engine.features import FeatureConfig
 from gsffkit.engine.keyframes import KeyframeConfig
 from gsffkit.engine.mapping import MappingConfig
@@ -53,9 +53,9 @@ class SlamConfig:
     """Rasterization constants and backend (auto: gsplat on CUDA, compiled cpu, else torch)."""
     seed: int = 0
     """Seed of the run's torch.Generator (every random draw of the engine)."""
-    feature_dim: int = 128
+    feature_dim: int = bounded(128, ge=1)
     """N, the per-Gaussian feature size (paper 128); labels decode from the first num_classes."""
-    tracking_downscale: int = 1
+    tracking_downscale: int = bounded(1, ge=1)
     """Track (and test keyframe visibility) on images downscaled by this integer factor;
     mapping stays at full resolution (ours: the cpu preset's main saving, 1 = off)."""
     reuse_tracking_render: bool = True
@@ -64,6 +64,9 @@ class SlamConfig:
     cache_keyframes: bool = True
     """Keep every keyframe's images in memory for replay (False: only the window's; replay
     views are re-read from the observations)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 def preset(name: str) -> SlamConfig:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from gsffkit.config import bounded, check_fields
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.errors import EngineError, PriorError, where
@@ -39,13 +40,16 @@ class FeatureConfig:
 
     enabled: bool = True
     """Run the feature pass when the prior provides supervision."""
-    iterations: int = 30
+    iterations: int = bounded(30, ge=0)
     """Feature-only iterations after each mapping round (ours)."""
-    lr: float = 0.05
+    lr: float = bounded(0.05, ge=0)
     """Adam lr of the features (ours; the logits start at 0 and need to reach O(1-10))."""
-    views_per_iteration: int = 1
+    views_per_iteration: int = bounded(1, ge=0)
     """Labelled window views rendered per iteration: the current keyframe first, then a
     random one from the window each iteration (0 = all labelled views)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 @dataclass(frozen=True)

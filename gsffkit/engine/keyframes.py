@@ -19,34 +19,39 @@ from dataclasses import dataclass, field
 
 import torch
 
+from gsffkit.config import bounded, check_fields
+
 
 @dataclass(frozen=True)
 class KeyframeConfig:
     """Keyframe rule and window. Values from MonoGS Replica unless noted."""
 
-    overlap_tau: float = 0.95
+    overlap_tau: float = bounded(0.95, ge=0, le=1)
     """IoU threshold tau of eq. 7 (paper 0.95; speedup 0.8; MonoGS Replica kf_overlap 0.95)."""
-    min_translation: float = 0.02
+    min_translation: float = bounded(0.02, ge=0)
     """Minimum camera motion for an IoU keyframe, as a fraction of the median depth
     (MonoGS Replica kf_min_translation 0.02; TUM 0.05)."""
-    min_rotation_deg: float = 5.0
+    min_rotation_deg: float = bounded(5.0, ge=0, le=180)
     """Alternative motion guard: a rotation above this also counts as enough motion (our
     choice, so pure rotations still make keyframes)."""
-    max_translation: float = 0.04
+    max_translation: float = bounded(0.04, ge=0)
     """Motion above this fraction of the median depth forces a keyframe (MonoGS kf_translation
     0.04 Replica / 0.08 TUM)."""
-    min_interval: int = 1
+    min_interval: int = bounded(1, ge=0)
     """Frames that must pass since the last keyframe before a new one (MonoGS kf_interval 4
     Replica / 5 TUM gates the window fill; 1 = no gate)."""
-    max_interval: int = 30
+    max_interval: int = bounded(30, ge=0)
     """A keyframe is forced after this many frames without one (our guard; 0 = off)."""
-    window_size: int = 10
+    window_size: int = bounded(10, ge=1)
     """Keyframes optimised together in mapping (MonoGS window_size 10 Replica / 8 TUM)."""
-    replay: int = 2
+    replay: int = bounded(2, ge=0)
     """Random older keyframes (outside the window) added to each mapping round (MonoGS: 2)."""
-    cutoff: float = 0.4
+    cutoff: float = bounded(0.4, ge=0, le=1)
     """A window keyframe whose overlap coefficient with the newest keyframe is <= cutoff
     leaves the window (MonoGS kf_cutoff 0.4; TUM 0.3)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 def visibility_iou(a: torch.Tensor, b: torch.Tensor) -> float:

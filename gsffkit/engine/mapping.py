@@ -33,6 +33,7 @@ from typing import Literal, Sequence
 
 import torch
 
+from gsffkit.config import bounded, check_fields
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.lie import se3_exp
 from gsffkit.engine.losses import masked_l1
@@ -47,60 +48,63 @@ log = logging.getLogger(__name__)
 class MappingConfig:
     """Map growth, window optimisation and pruning."""
 
-    iterations: int = 150
+    iterations: int = bounded(150, ge=0)
     """Optimisation iterations per keyframe (MonoGS mapping_itr_num 150, single-thread)."""
-    first_iterations: int = 150
+    first_iterations: int = bounded(150, ge=0)
     """Iterations on the first keyframe (MonoGS init_itr_num is 1050; we default to the
     per-keyframe count, raise it for a better start)."""
-    views_per_iteration: int = 0
+    views_per_iteration: int = bounded(0, ge=0)
     """Views rendered per iteration: 0 = the whole window plus replay (MonoGS); k > 0 = the
     current keyframe plus k - 1 drawn at random from the rest (our CPU saving)."""
-    lambda_m: float = 0.95
+    lambda_m: float = bounded(0.95, ge=0, le=1)
     """Colour weight of eq. 8 (MonoGS alpha 0.95; the depth term gets 1 - lambda_m)."""
-    lambda_r: float = 10.0
+    lambda_r: float = bounded(10.0, ge=0)
     """Weight of the global scale regulariser of eq. 8 (paper value unstated; MonoGS uses 10
     for its isotropy term on the same activated scales)."""
-    rho_pc: float = 1.0 / 16.0
+    rho_pc: float = bounded(1.0 / 16.0, gt=0, le=1)
     """Fraction of unexplained pixels kept as new Gaussians (paper 1/16; speedup 1/64)."""
-    first_rho_pc: float | None = None
+    first_rho_pc: float | None = bounded(None, gt=0, le=1)
     """rho_pc for the first keyframe (None = rho_pc; MonoGS uses a denser 1/32 vs 1/64)."""
     downsample: Literal["open3d", "torch"] = "torch"
     """Sampler for rho_pc (see the module docstring; both seeded and deterministic)."""
-    alpha_threshold: float = 0.5
+    alpha_threshold: float = bounded(0.5, ge=0, le=1)
     """Pixels with rendered alpha below this are unexplained (SplaTAM silhouette 0.5)."""
-    depth_error_factor: float = 50.0
+    depth_error_factor: float = bounded(50.0, gt=0)
     """Pixels whose depth is in front of the map by more than this x the median error are
     unexplained (SplaTAM 50)."""
-    init_scale_factor: float = 1.0
+    init_scale_factor: float = bounded(1.0, gt=0)
     """Multiplier on the initial pixel-footprint scale (our knob; 1 = footprint/sqrt(rho))."""
-    init_opacity_logit: float = 0.0
+    init_opacity_logit: float = bounded(0.0)
     """Initial opacity logit (0 = opacity 0.5, MonoGS/SplaTAM)."""
-    lr_means: float = 0.00016 * 6.0
+    lr_means: float = bounded(0.00016 * 6.0, ge=0)
     """Adam lr of the means (MonoGS/3DGS position_lr_init 1.6e-4 x spatial_lr_scale 6)."""
-    lr_colors: float = 0.0025
+    lr_colors: float = bounded(0.0025, ge=0)
     """Adam lr of the RGB colours (SplaTAM rgb 2.5e-3; 3DGS f_dc 2.5e-3)."""
-    lr_opacity: float = 0.05
+    lr_opacity: float = bounded(0.05, ge=0)
     """Adam lr of the opacity logits (3DGS/MonoGS/SplaTAM 0.05)."""
-    lr_scales: float = 0.001
+    lr_scales: float = bounded(0.001, ge=0)
     """Adam lr of the log-scales (3DGS/MonoGS/SplaTAM 0.001)."""
-    rgb_boundary_threshold: float = 0.01
+    rgb_boundary_threshold: float = bounded(0.01, ge=0)
     """Pixels with summed RGB below this are left out of the colour loss (MonoGS 0.01)."""
-    min_opacity: float = 0.005
+    min_opacity: float = bounded(0.005, ge=0, le=1)
     """Prune Gaussians less opaque than this after a round (SplaTAM / MonoGS init 0.005)."""
-    max_scale_fraction: float = 0.1
+    max_scale_fraction: float = bounded(0.1, gt=0)
     """Prune Gaussians larger than this x the scene radius (SplaTAM remove_big 0.1)."""
-    oversize_factor: float = 4.0
+    oversize_factor: float = bounded(4.0, gt=0)
     """...and larger than this x the median scale of the map (our guard, see prune())."""
-    scene_radius_depth_ratio: float = 3.0
+    scene_radius_depth_ratio: float = bounded(3.0, gt=0)
     """Scene radius = max depth of the first frame / this (SplaTAM 3 Replica, 2 TUM)."""
-    pose_window: int = 3
+    pose_window: int = bounded(3, ge=0)
     """Refine the poses of the newest this-many window keyframes jointly with the map, the
     first keyframe of the run excepted (it fixes the world frame) (MonoGS pose_window: 3 TUM,
     5 Replica; 0 = poses fixed)."""
-    lr_pose_rot: float = 0.003 * 0.5
+    lr_pose_rot: float = bounded(0.003 * 0.5, ge=0)
     """Adam lr of a keyframe's rotation delta (MonoGS cam_rot_delta 0.003 x 0.5 in mapping)."""
-    lr_pose_trans: float = 0.001 * 0.5
+    lr_pose_trans: float = bounded(0.001 * 0.5, ge=0)
     """Adam lr of a keyframe's translation delta (MonoGS cam_trans_delta 0.001 x 0.5 in mapping)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 @dataclass(frozen=True)

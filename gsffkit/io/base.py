@@ -27,7 +27,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 import gsffkit.io.images as images
-from gsffkit.config import from_dict, to_dict
+from gsffkit.config import FieldError, from_dict, to_dict
 from gsffkit.errors import ConfigError, DatasetError, where
 from gsffkit.structures import DroppedFrame, Frame, Intrinsics, SequenceInfo
 from gsffkit.trajectory import check_pose
@@ -170,6 +170,8 @@ def parse_options(cls, options: dict[str, Any], path) -> Any:
     """Reader options (keyword arguments / CLI ``--set``) -> the reader's frozen dataclass."""
     try:
         return from_dict(cls, dict(options))
+    except FieldError as exc:  # a value out of range: it names its own key
+        raise exc.within(path=path) from None
     except ConfigError as exc:
         raise ConfigError(f"{exc}{where(path, param='options')}") from None
 

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gsffkit.config import bounded, check_fields
 from gsffkit.errors import DatasetError, where
 from gsffkit.structures import Intrinsics
 
@@ -34,24 +35,27 @@ class PinholeOverrides:
     """Camera-matrix overrides in pixels; None keeps the reader's calibration (its options class
     says where that comes from)."""
 
-    fx: float | None = None
-    """Focal length x in px; default None = the reader's calibration."""
-    fy: float | None = None
-    """Focal length y in px; default None = the reader's calibration."""
-    cx: float | None = None
-    """Principal point x in px; default None = the reader's calibration."""
-    cy: float | None = None
-    """Principal point y in px; default None = the reader's calibration."""
+    fx: float | None = bounded(None, gt=0)
+    """Focal length x in px (> 0); default None = the reader's calibration."""
+    fy: float | None = bounded(None, gt=0)
+    """Focal length y in px (> 0); default None = the reader's calibration."""
+    cx: float | None = bounded(None, ge=0)
+    """Principal point x in px (>= 0); default None = the reader's calibration."""
+    cy: float | None = bounded(None, ge=0)
+    """Principal point y in px (>= 0); default None = the reader's calibration."""
+
+    def __post_init__(self) -> None:  # the readers' options classes inherit it
+        check_fields(self)
 
 
 @dataclass(frozen=True)
 class CameraOverrides(PinholeOverrides):
     """:class:`PinholeOverrides` plus the image size."""
 
-    width: int | None = None
-    """Image width in px; default None = the reader's calibration."""
-    height: int | None = None
-    """Image height in px; default None = the reader's calibration."""
+    width: int | None = bounded(None, ge=1)
+    """Image width in px (>= 1); default None = the reader's calibration."""
+    height: int | None = bounded(None, ge=1)
+    """Image height in px (>= 1); default None = the reader's calibration."""
 
 
 @dataclass(frozen=True)

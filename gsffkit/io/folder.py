@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 import gsffkit.io.images as images
+from gsffkit.config import bounded
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.associate import nearest
 from gsffkit.io.base import (
@@ -73,9 +74,9 @@ class FolderOptions(LensOverrides):
 
     intrinsics: str | None = None
     """Intrinsics file (3x3 txt or JSON); default None = intrinsics.json/.txt in the folder."""
-    depth_scale: float = DEPTH_SCALE
+    depth_scale: float = bounded(DEPTH_SCALE, gt=0)
     """Raw depth units per metre; default 1000 (millimetres; most RGB-D cameras)."""
-    invalid_depth: tuple[int, ...] = ()
+    invalid_depth: tuple[int, ...] = bounded((), ge=0)
     """Extra raw depth values meaning no measurement (0 always is); default none."""
     rgb_dir: str = "rgb"
     """Colour sub-folder; default 'rgb'."""
@@ -87,13 +88,13 @@ class FolderOptions(LensOverrides):
     """TUM file or folder of 4x4 txt; default None = pose/ or groundtruth.txt when present."""
     timestamps: str = "auto"
     """'auto' | 'stem' | 'index'; default 'auto' (numeric increasing stems, else index / fps)."""
-    timestamp_scale: float = 1.0
+    timestamp_scale: float = bounded(1.0, gt=0)
     """Seconds per stem unit; default 1 (1e-9 for nanosecond stems)."""
-    fps: float = FPS
+    fps: float = bounded(FPS, gt=0)
     """Frame rate for index timestamps; default 30."""
-    max_dt: float = 0.08
+    max_dt: float = bounded(0.08, gt=0)
     """TUM pose association window in s; default 0.08 (MonoGS/SplaTAM)."""
-    crop_edge: int = 0
+    crop_edge: int = bounded(0, ge=0)
     """Pixels cropped from each border; default 0."""
     registered: bool = True
     """Colour is registered to depth (pixel (u, v) of both shows the same point; what RealSense

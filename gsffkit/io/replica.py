@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gsffkit.config import bounded
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.base import (
     FrameRecord,
@@ -58,13 +59,13 @@ class ReplicaOptions(CameraOverrides):
     else to :data:`CAMERA` (NICE-SLAM: 1200 x 680, fx = fy = 600, cx 599.5, cy 339.5).
     """
 
-    depth_scale: float | None = None
+    depth_scale: float | None = bounded(None, gt=0)
     """Raw depth units per metre; default None = cam_params.json, else 6553.5 (NICE-SLAM)."""
     cam_params: str | None = None
     """Path of a cam_params.json; default None = <scene>/cam_params.json or <scene>/../."""
-    fps: float = FPS
+    fps: float = bounded(FPS, gt=0)
     """Timestamps are frame number / fps; default 30 (our choice; renders have no clock)."""
-    crop_edge: int = 0
+    crop_edge: int = bounded(0, ge=0)
     """Pixels cropped from each border; default 0 (NICE-SLAM/MonoGS)."""
 
 

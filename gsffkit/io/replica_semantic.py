@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 import gsffkit.io.images as images
+from gsffkit.config import bounded
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.base import (
     FrameRecord,
@@ -97,7 +98,7 @@ class _LayoutAndLabels:
     """'raw' | 'remap_unique' | 'pkl' | 'json'; default 'raw' (ids fit GSFF's 128 logits)."""
     class_map: str | None = None
     """pkl/json map path; default None = semantic_classes.{pkl,json} here or in the parent."""
-    num_classes: int | None = None
+    num_classes: int | None = bounded(None, ge=1)
     """Raw id bound; default None = 101 (Replica) for 'raw', derived for the other mappings."""
 
 
@@ -110,15 +111,15 @@ class ReplicaSemanticOptions(CameraOverrides, _LayoutAndLabels):
     cy = (H - 1) / 2), 1200 x 680 sni/sgs (fx = fy = 600, cx 599.5, cy 339.5).
     """
 
-    hfov: float = 90.0
+    hfov: float = bounded(90.0, gt=0, lt=180)
     """Semantic-NeRF horizontal field of view in degrees; default 90 (Semantic-NeRF)."""
-    depth_scale: float | None = None
+    depth_scale: float | None = bounded(None, gt=0)
     """Raw depth units per metre; default None = the layout row (1000 / 1000 / 6553.5)."""
     opengl_poses: bool = False
     """Convert OpenGL-axis (y up, z back) trajectories to OpenCV; default False (stored as OpenCV)."""
-    fps: float = FPS
+    fps: float = bounded(FPS, gt=0)
     """Timestamps are frame number / fps; default 30."""
-    crop_edge: int = 0
+    crop_edge: int = bounded(0, ge=0)
     """Pixels cropped from each border; default 0."""
 
 

@@ -35,6 +35,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from gsffkit.config import bounded
 from gsffkit.errors import DatasetError, require, where
 from gsffkit.io.associate import associate
 from gsffkit.io.base import drops_from_association, parse_options
@@ -69,14 +70,14 @@ class _Streams:
     """tf world frame; default 'world' (TUM bags; leading '/' ignored)."""
     tf_child: str = "openni_rgb_optical_frame"
     """tf camera frame; default 'openni_rgb_optical_frame' (TUM bags, OpenCV axes) [UNCONFIRMED]."""
-    pose_max_dt: float = 0.02
+    pose_max_dt: float = bounded(0.02, gt=0)
     """Max |pose stamp - colour stamp| in s; default 0.02 (TUM associate.py window)."""
     assoc: str = "tum20ms"
     """Colour/depth association: 'tum20ms' (default: TUM associate.py, one-to-one) or
     'slam80ms' (MonoGS/SplaTAM)."""
-    max_dt: float | None = None
+    max_dt: float | None = bounded(None, gt=0)
     """Association window in s; default None = the method's (0.02 tum20ms, 0.08 slam80ms)."""
-    depth_scale: float = 1000.0
+    depth_scale: float = bounded(1000.0, gt=0)
     """16UC1 depth units per metre; default 1000 (openni millimetres). 32FC1 is metres."""
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gsffkit.config import bounded
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.base import (
     FrameRecord,
@@ -73,25 +74,25 @@ class ScanNetOptions(PinholeOverrides, _IntrinsicsFile):
     resolution and default to intrinsic/*.txt; the image sizes are the fields below.
     """
 
-    color_width: int = COLOR_SIZE[0]
+    color_width: int = bounded(COLOR_SIZE[0], ge=1)
     """Colour image width; default 1296 (SensReader)."""
-    color_height: int = COLOR_SIZE[1]
+    color_height: int = bounded(COLOR_SIZE[1], ge=1)
     """Colour image height; default 968 (SensReader)."""
-    width: int = DEPTH_SIZE[0]
+    width: int = bounded(DEPTH_SIZE[0], ge=1)
     """Depth (= output) width; default 640 (SensReader)."""
-    height: int = DEPTH_SIZE[1]
+    height: int = bounded(DEPTH_SIZE[1], ge=1)
     """Depth (= output) height; default 480 (SensReader)."""
-    depth_scale: float = DEPTH_SCALE
+    depth_scale: float = bounded(DEPTH_SCALE, gt=0)
     """Raw depth units per metre; default 1000 (SplaTAM/SGS-SLAM/Gaussian-SLAM)."""
-    crop_edge: int = 0
+    crop_edge: int = bounded(0, ge=0)
     """Pixels cropped from each border; default 0 (SplaTAM; Gaussian-SLAM uses 12)."""
     labels: str = "auto"
     """'auto' (nyu40 with the tsv, else raw), 'nyu40', 'raw' or 'none'; default 'auto'."""
     label_tsv: str | None = None
     """Path of scannetv2-labels.combined.tsv; default None = scene folder or its parent."""
-    num_classes: int | None = None
+    num_classes: int | None = bounded(None, ge=0)
     """Raw-label id bound; default None = 41 for nyu40, 0 (unchecked) for raw."""
-    fps: float = FPS
+    fps: float = bounded(FPS, gt=0)
     """Timestamps are frame number / fps; default 30."""
 
 

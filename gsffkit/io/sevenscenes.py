@@ -26,6 +26,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from gsffkit.config import bounded
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.base import (
     FrameRecord,
@@ -74,13 +75,13 @@ class SevenScenesOptions(CameraOverrides, _Sequence):
 
     intrinsics: str | None = None
     """A 3x3 intrinsics file; default None = camera-intrinsics.txt when present."""
-    depth_scale: float = DEPTH_SCALE
+    depth_scale: float = bounded(DEPTH_SCALE, gt=0)
     """Raw depth units per metre; default 1000 (millimetres, Microsoft)."""
-    invalid_depth: tuple[int, ...] = INVALID_DEPTH
+    invalid_depth: tuple[int, ...] = bounded(INVALID_DEPTH, ge=0)
     """Raw depth values meaning no measurement; default (0, 65535) (Microsoft)."""
-    fps: float = FPS
+    fps: float = bounded(FPS, gt=0)
     """Timestamps are frame number / fps; default 30 (Kinect v1)."""
-    crop_edge: int = 0
+    crop_edge: int = bounded(0, ge=0)
     """Pixels cropped from each border; default 0."""
 
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gsffkit.config import bounded
 from gsffkit.errors import DatasetError, where
 from gsffkit.io.associate import DEFAULT_FRAME_RATE, associate
 from gsffkit.io.base import (
@@ -82,19 +83,19 @@ class TumOptions(LensOverrides, _TumCamera):
     to 640 x 480 (TUM).
     """
 
-    depth_scale: float = DEPTH_SCALE
+    depth_scale: float = bounded(DEPTH_SCALE, gt=0)
     """Raw depth units per metre; default 5000 (TUM, all anchors)."""
     undistort: str | None = None
     """'color' | 'none'; default None = 'color' when there is distortion (MonoGS), else 'none'."""
     assoc: str = "slam80ms"
     """'slam80ms' (MonoGS/SplaTAM, default) or 'tum20ms' (TUM associate.py)."""
-    max_dt: float | None = None
+    max_dt: float | None = bounded(None, gt=0)
     """Association window in s; default None = 0.08 (slam80ms) / 0.02 (tum20ms)."""
-    frame_rate: float = DEFAULT_FRAME_RATE
+    frame_rate: float = bounded(DEFAULT_FRAME_RATE, gt=0)
     """slam80ms frame-rate filter in Hz; default 32 (MonoGS/SplaTAM)."""
-    offset: float = 0.0
+    offset: float = bounded(0.0)
     """tum20ms time offset added to the depth stamps, s; default 0 (TUM associate.py)."""
-    crop_edge: int = 0
+    crop_edge: int = bounded(0, ge=0)
     """Pixels cropped from each border; default 0 (MonoGS; Gaussian-SLAM uses 50 on fr1)."""
     groundtruth: str | None = None
     """Pose file relative to the folder; default None = groundtruth.txt when present."""

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from gsffkit.engine.render import Camera, RenderOutput, RenderSettings, backends, render
-from gsffkit.errors import RenderError
+from gsffkit.errors import ConfigError, RenderError
 
 
 @pytest.fixture(autouse=True)
@@ -88,10 +88,14 @@ def test_bad_camera_names_the_field(field, value, param):
 
 
 def test_bad_settings_name_the_field():
-    with pytest.raises(RenderError, match=r"param=settings.tile_size\)"):
-        render(camera=_camera(), settings=RenderSettings(backend="torch", tile_size=0), **_inputs())
+    # a value out of its declared range fails where the settings are made (gsffkit.config) ...
+    with pytest.raises(ConfigError, match=r"tile_size=0 must be >= 1 \(param=tile_size\)"):
+        RenderSettings(backend="torch", tile_size=0)
+    with pytest.raises(ConfigError, match=r"near=0.0 must be > 0 \(param=near\)"):
+        RenderSettings(backend="torch", near=0.0)
+    # ... and what needs two fields together fails in render()
     with pytest.raises(RenderError, match=r"param=settings.near\)"):
-        render(camera=_camera(), settings=RenderSettings(backend="torch", near=0.0), **_inputs())
+        render(camera=_camera(), settings=RenderSettings(backend="torch", near=200.0), **_inputs())
 
 
 def test_column_shaped_scales_and_opacities_are_accepted():

@@ -8,6 +8,8 @@ from typing import Literal
 
 import torch
 
+from gsffkit.config import bounded, check_fields
+
 Backend = Literal["auto", "torch", "cpu", "gsplat"]
 
 
@@ -17,24 +19,27 @@ class RenderSettings:
 
     backend: Backend = "auto"
     """auto: gsplat on CUDA, cpu (compiled) on CPU, torch otherwise."""
-    tile_size: int = 16
+    tile_size: int = bounded(16, ge=1)
     """Tile edge in pixels (3DGS/gsplat: 16)."""
-    near: float = 0.01
+    near: float = bounded(0.01, gt=0)
     """Near plane in metres (gsplat near_plane 0.01)."""
-    far: float = 100.0
+    far: float = bounded(100.0, gt=0)
     """Far plane in metres."""
-    eps2d: float = 0.3
+    eps2d: float = bounded(0.3, ge=0)
     """Screen-space dilation added to the 2D covariance (gsplat eps2d 0.3)."""
-    sigma_extent: float = 3.0
+    sigma_extent: float = bounded(3.0, gt=0)
     """Cut-off radius in standard deviations (3DGS: 3 sigma)."""
-    alpha_min: float = 1.0 / 255.0
+    alpha_min: float = bounded(1.0 / 255.0, ge=0, le=1)
     """Contributions below this alpha are skipped (3DGS)."""
-    alpha_max: float = 0.99
+    alpha_max: float = bounded(0.99, gt=0, le=1)
     """Alpha clamp (3DGS)."""
-    t_min: float = 1e-4
+    t_min: float = bounded(1e-4, ge=0, lt=1)
     """Stop compositing a pixel once transmittance would fall below this (3DGS)."""
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    background: tuple[float, float, float] = bounded((0.0, 0.0, 0.0), ge=0, le=1)
     """RGB added with the final transmittance."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 @dataclass(frozen=True)

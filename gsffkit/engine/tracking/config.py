@@ -7,6 +7,7 @@ from typing import Literal
 
 import torch
 
+from gsffkit.config import bounded, check_fields
 from gsffkit.engine.render.api import RenderOutput
 
 Solver = Literal["adam", "gn"]
@@ -15,33 +16,35 @@ PoseInit = Literal["constant_velocity", "previous"]
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    """Tracking settings. Every default names its source."""
+    """Tracking settings. Every default names its source. Ranges (``bounded``): weights and
+    ratios in [0, 1], rates and tolerances >= 0, scales > 0; render, iteration and level counts
+    >= 1 (our bound: the solvers always make one, 0 used to act as 1)."""
 
     solver: Solver = "gn"
     """"gn" (ours, 3-4 renders and no backward; the cpu preset) or "adam" (paper/MonoGS, up to
     ``iters`` renders with backward; more accurate on imperfect maps, see the module docstring).
     Default gn; the engine's presets choose (paper preset: adam)."""
-    iters: int = 100
+    iters: int = bounded(100, ge=1)
     """adam: renders (= Adam steps) per frame at most (MonoGS tracking_itr_num 100)."""
-    lr_rot: float = 0.003
+    lr_rot: float = bounded(0.003, ge=0)
     """adam: learning rate of the rotation part theta (MonoGS cam_rot_delta 0.003)."""
-    lr_trans: float = 0.001
+    lr_trans: float = bounded(0.001, ge=0)
     """adam: learning rate of the translation part rho (MonoGS cam_trans_delta 0.001)."""
-    converge_eps: float = 1e-4
+    converge_eps: float = bounded(1e-4, ge=0)
     """Stop when the norm of the 6-vector update [rho, theta] is below this (MonoGS 1e-4)."""
-    lambda_t: float = 0.9
+    lambda_t: float = bounded(0.9, ge=0, le=1)
     """Colour weight of eq. 6 (paper silent; MonoGS alpha 0.9 TUM, 0.95 Replica; we pick 0.9)."""
-    alpha_mask: float = 0.95
+    alpha_mask: float = bounded(0.95, ge=0, le=1)
     """Visibility mask m_v: rendered alpha above this (MonoGS opacity > 0.95)."""
-    rgb_boundary_threshold: float = 0.01
+    rgb_boundary_threshold: float = bounded(0.01, ge=0)
     """Colour term ignores observed pixels whose rgb sum is <= this (MonoGS 0.01)."""
-    edge_threshold: float = 1.1
+    edge_threshold: float = bounded(1.1, ge=0)
     """Edge mask m_e: gradient > edge_threshold x median (MonoGS 1.1 global on TUM; 4 per block
     on Replica)."""
     edge_mode: Literal["global", "block"] = "global"
     """Median over the whole image ("global", MonoGS's TUM rule, default) or per block
     ("block", MonoGS's Replica rule)."""
-    edge_block_grid: int = 32
+    edge_block_grid: int = bounded(32, ge=1)
     """Blocks per side in "block" mode (MonoGS 32 x 32 blocks)."""
     use_edge_mask: bool = True
     """Apply m_e to the colour term (paper eq. 6, MonoGS). False: all pixels (our ablation)."""
@@ -51,53 +54,56 @@ class TrackingConfig:
     keep_best: bool = False
     """adam: return the rendered pose with the lowest loss instead of the last one (SplaTAM keeps
     the min-loss candidate; MonoGS keeps the last: default False)."""
-    gn_renders: int = 4
+    gn_renders: int = bounded(4, ge=1)
     """gn: renders per frame at most (our measurement: each render cuts the error ~10x; 3-4
     reach the adam solver's accuracy from 2 cm / 1 deg)."""
-    gn_iters: int = 10
+    gn_iters: int = bounded(10, ge=1)
     """gn: Gauss-Newton iterations per pyramid level and render (our measurement)."""
-    gn_levels: int = 3
+    gn_levels: int = bounded(3, ge=1)
     """gn: pyramid levels (2x average pooling; levels coarser than gn_min_width are skipped)."""
-    gn_min_width: int = 40
+    gn_min_width: int = bounded(40, ge=1)
     """gn: a pyramid level narrower than this many pixels is not used (our choice)."""
-    gn_damping: float = 1e-4
+    gn_damping: float = bounded(1e-4, ge=0)
     """gn: Levenberg-Marquardt damping, times diag(H) (our choice; small, GN is well posed on a
     textured, multi-plane view)."""
-    gn_depth_sigma: float = 0.01
+    gn_depth_sigma: float = bounded(0.01, gt=0)
     """gn: scale (m) of the point-to-plane residual (our choice, ~ depth noise at 1-2 m)."""
-    gn_color_sigma: float = 0.05
+    gn_color_sigma: float = bounded(0.05, gt=0)
     """gn: scale of the grey-intensity residual (our choice)."""
-    gn_huber: float = 2.0
+    gn_huber: float = bounded(2.0, gt=0)
     """gn: Huber threshold in units of the residual scale (our choice)."""
-    gn_max_depth_residual: float = 0.1
+    gn_max_depth_residual: float = bounded(0.1, gt=0)
     """gn: point-to-plane correspondences farther than this (m) are rejected (our choice)."""
-    gn_depth_edge: float = 0.05
+    gn_depth_edge: float = bounded(0.05, ge=0)
     """gn: model pixels next to a depth jump larger than this fraction of the depth are not
     used (splats blend across depth edges; our measurement on the synthetic room). 0: off."""
-    gn_edge_dilate: int = 1
+    gn_edge_dilate: int = bounded(1, ge=0)
     """gn: pixels by which the depth-edge band is widened (our measurement)."""
-    gn_blur: int = 0
+    gn_blur: int = bounded(0, ge=0)
     """gn: passes of a [1, 2, 1] / 4 blur applied to both grey images before the photometric
     term (2 passes ~ sigma 1 px), against the pixel-scale splat detail that bilinear resampling
     of a fixed render does not predict. Default 0 (off): in our measurements 2 passes helped on
     raw back-projected maps and hurt on mapped ones."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
-    quality_depth_tol: float = 0.05
+    quality_depth_tol: float = bounded(0.05, gt=0)
     """Tracking quality (gsffkit.engine.quality): a pixel is a depth inlier when the map's depth
     there is within this many metres of the observed (ours: 5 cm, well above Kinect noise at
     1-3 m; a wrong pose moves most surfaces farther)."""
-    quality_min_inliers: float = 0.5
+    quality_min_inliers: float = bounded(0.5, ge=0, le=1)
     """Tracking quality: a frame whose depth inlier ratio falls below this is flagged (ours:
     well-tracked frames measured 0.95 on the synthetic room and at least 0.77 on both 7-Scenes
     redkitchen windows; the room's frames shuffled 0.15-0.50)."""
-    quality_residual_jump: float = 4.0
+    quality_residual_jump: float = bounded(4.0, gt=0)
     """Tracking quality: a frame whose final residual exceeds this times the median of the
     frames before it is flagged (ours)."""
     gn_native: bool = True
     """gn: build the normal equations with the compiled kernel on CPU when it is available
     (same math as the torch code, which runs otherwise and is its test reference; ours:
     tracking ~2x faster on the 7-Scenes benchmark, benchmarks/results/tracking.md)."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 @dataclass

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gsffkit.config import bounded, check_fields
 from gsffkit.errors import StoreError, where
 
 SCHEMA_VERSION = 1
@@ -85,34 +86,30 @@ class StoreConfig:
     # "zstd" (default, our measurement: fast decode, ~1 ms per 640x480 rgb8 chunk), "lz4" or
     # "none": MCAP chunk compression.
     compression: str = "zstd"
-    # 64 KiB (our measurement; the mcap writer's default is 1 MiB): uncompressed chunk size.
+    # 64 KiB (our measurement; the mcap writer's default is 1 MiB): uncompressed chunk size, at
+    # least 1 KiB (our bound).
     # A chunk closes after the message that crosses it, and each frame writes its images
     # last, so at 640x480 every chunk holds one frame's messages only and a random read
     # decompresses exactly one frame (7.1 ms vs 12.0 ms per read with 1 MiB; same file size).
-    chunk_size: int = 64 << 10
+    chunk_size: int = bounded(64 << 10, ge=1024)
     # None (default, our measurement) = 6 when colour is stored compressed (JPEG/PNG: the
     # chunks are then mostly depth) and 3 for raw colour; or a level 1..22. The mcap writer
     # always uses zstd's default 3; other levels go through :func:`zstd_level`. On 7-Scenes
     # depth, 3 gives 87 KB/frame (source PNG ~73 KB) and 6 gives 75 KB for ~20 ms more per frame
     # at ingest, decoding as fast; on raw rgb8, 6 saves <2 % and halves ingest speed.
     # 19 would give ~62 KB of depth but costs ~0.5 s per frame.
-    zstd_level: int | None = None
-    # 3 (default, cv2's own default): zlib level for colour frames stored as PNG.
-    png_level: int = 3
+    zstd_level: int | None = bounded(None, ge=1, le=22)
+    # 3 (default, cv2's own default): zlib level for colour frames stored as PNG, 0..9.
+    png_level: int = bounded(3, ge=0, le=9)
 
     def __post_init__(self) -> None:
+        check_fields(self, prefix="store.")
         if self.color not in _COLOR_MODES:
             raise StoreError(f"unknown colour mode {self.color!r}, expected one of {_COLOR_MODES}"
                              + where(param="store.color"))
         if self.compression not in _COMPRESSIONS:
             raise StoreError(f"unknown compression {self.compression!r}, expected one of "
                              f"{_COMPRESSIONS}" + where(param="store.compression"))
-        if self.zstd_level is not None and not 1 <= self.zstd_level <= 22:
-            raise StoreError(f"zstd_level must be in 1..22, got {self.zstd_level}"
-                             + where(param="store.zstd_level"))
-        if self.chunk_size < 1024:
-            raise StoreError(f"chunk_size must be >= 1024, got {self.chunk_size}"
-                             + where(param="store.chunk_size"))
 
 
 @dataclass(frozen=True)

@@ -1,11 +1,11 @@
-"""Options of the synthetic scene (:class:`SyntheticConfig`) and their validation, the class
-names and the generator-wide constants."""
+"""Options of the synthetic scene (:class:`SyntheticConfig`) with their ranges, the class names
+and the generator-wide constants."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
+from gsffkit.config import FieldError, bounded, check_fields
 from gsffkit.errors import ConfigError, DatasetError, where
 
 SCENE_VERSION = 1
@@ -37,76 +37,61 @@ class SyntheticConfig:
     crc32(name) (stable across runs and machines, unlike Python's hash())."""
     seed: int = 0
     """Extra seed (default 0) mixed with crc32(name): same (name, seed) -> identical frames."""
-    width: int = 320
-    """Image width in pixels (default 320: a quarter of TUM's 640x480 area, fast on CPU)."""
-    height: int = 240
-    """Image height in pixels (default 240)."""
-    num_frames: int = 100
+    width: int = bounded(320, ge=8, le=8192)
+    """Image width in pixels (default 320: a quarter of TUM's 640x480 area, fast on CPU); 8..8192
+    (our bounds)."""
+    height: int = bounded(240, ge=8, le=8192)
+    """Image height in pixels (default 240); 8..8192 (our bounds)."""
+    num_frames: int = bounded(100, ge=1)
     """Number of frames (default 100 = one closed loop of ~1.5 m and ~70 deg at speed 1;
     our measurement: long enough for a loop revisit, short enough for a CPU run in minutes)."""
-    hfov_deg: float = 65.0
+    hfov_deg: float = bounded(65.0, ge=10, le=150)
     """Horizontal field of view in degrees (default 65, between TUM's ~63 and Replica's ~90);
-    used when ``fx`` is None."""
-    fx: float | None = None
+    used when ``fx`` is None; 10..150 (our bounds)."""
+    fx: float | None = bounded(None, gt=0)
     """Focal length in pixels (default None: (width/2) / tan(hfov_deg/2) = 251.2 at 320 px)."""
-    fy: float | None = None
+    fy: float | None = bounded(None, gt=0)
     """Vertical focal length (default None: equal to fx, square pixels)."""
-    cx: float | None = None
+    cx: float | None = bounded(None, ge=0)
     """Principal point x (default None: width/2, the image centre under gsffkit's
     pixel-centre-at-u+0.5 convention)."""
-    cy: float | None = None
+    cy: float | None = bounded(None, ge=0)
     """Principal point y (default None: height/2)."""
-    fps: float = 30.0
+    fps: float = bounded(30.0, gt=0)
     """Frame rate for timestamps index/fps (default 30 Hz, like TUM and Kinect)."""
-    speed: float = 1.0
+    speed: float = bounded(1.0, gt=0, le=10)
     """Trajectory speed multiplier (default 1.0: mean 1.5 cm and 0.7 deg per frame, max 2.1 cm
     and 1.0 deg, our measurement; TUM fr1_desk at 30 Hz: ~1.4 cm and ~0.8 deg); 2.0 halves
-    the frames per loop."""
+    the frames per loop; at most 10 (our bound)."""
     room_size: tuple[float, float, float] = (4.0, 3.0, 2.6)
     """Room length (x, viewing direction), width (y) and height (z) in metres (default
-    4 x 3 x 2.6, a small bedroom/office)."""
-    depth_noise_std: float = 0.0
+    4 x 3 x 2.6, a small bedroom/office); within [3.6..10] x [2.8..10] x [2.3..5] (our bounds)."""
+    depth_noise_std: float = bounded(0.0, ge=0)
     """Std of additive Gaussian depth noise in metres before quantisation (default 0: exact
     depth; ~0.002-0.01 mimics a structured-light sensor at 1-3 m)."""
-    clearance: float = 0.5
+    clearance: float = bounded(0.5, ge=0, le=0.8)
     """Minimum distance from the camera path to any surface in metres (default 0.5; the
-    layout is re-drawn until it holds)."""
+    layout is re-drawn until it holds); at most 0.8 (our bound)."""
     antialias: bool = True
     """Average 2x2 sub-pixel colour samples where a pixel's neighbourhood changes surface
     (default True: ~15% of pixels; camera-like edges that a splatting map can reproduce;
     depth and labels are always the pixel-centre sample)."""
-    cache_frames: int = 16
+    cache_frames: int = bounded(16, ge=0)
     """Rendered frames kept in an LRU cache (default 16, ~1.5 MB each at 320x240)."""
 
-
-def _validate(cfg: SyntheticConfig) -> None:
-    def bad(param, msg):
-        raise ConfigError(f"synthetic scene: {msg}{where(path='synthetic/' + cfg.name, param=param)}")
-
-    if not cfg.name or "/" in cfg.name:
-        bad("name", f"name must be a non-empty word without '/', got {cfg.name!r}")
-    if not (8 <= cfg.width <= 8192) or not (8 <= cfg.height <= 8192):
-        bad("width/height", f"image size must be 8..8192 px, got {cfg.width}x{cfg.height}")
-    if cfg.num_frames < 1:
-        bad("num_frames", f"num_frames must be >= 1, got {cfg.num_frames}")
-    if not (10.0 <= cfg.hfov_deg <= 150.0):
-        bad("hfov_deg", f"hfov_deg must be in [10, 150], got {cfg.hfov_deg}")
-    for key in ("fx", "fy"):
-        v = getattr(cfg, key)
-        if v is not None and not (v > 0 and math.isfinite(v)):
-            bad(key, f"{key} must be a positive number, got {v}")
-    if not (cfg.fps > 0 and math.isfinite(cfg.fps)):
-        bad("fps", f"fps must be positive, got {cfg.fps}")
-    if not (0 < cfg.speed <= 10):
-        bad("speed", f"speed must be in (0, 10], got {cfg.speed}")
-    if len(cfg.room_size) != 3:
-        bad("room_size", f"room_size needs 3 values (L, W, H), got {cfg.room_size!r}")
-    L, W, H = cfg.room_size
-    if not (3.6 <= L <= 10 and 2.8 <= W <= 10 and 2.3 <= H <= 5):
-        bad("room_size", f"room_size must be within [3.6..10] x [2.8..10] x [2.3..5] m, got {cfg.room_size!r}")
-    if not (cfg.depth_noise_std >= 0 and math.isfinite(cfg.depth_noise_std)):
-        bad("depth_noise_std", f"depth_noise_std must be >= 0, got {cfg.depth_noise_std}")
-    if not (0 <= cfg.clearance <= 0.8):
-        bad("clearance", f"clearance must be in [0, 0.8] m, got {cfg.clearance}")
-    if cfg.cache_frames < 0:
-        bad("cache_frames", f"cache_frames must be >= 0, got {cfg.cache_frames}")
+    def __post_init__(self) -> None:
+        where_ = "synthetic/" + self.name
+        if not self.name or "/" in self.name:
+            raise ConfigError(f"synthetic scene: name must be a non-empty word without '/', got {self.name!r}"
+                              + where(path=where_, param="name"))
+        try:
+            check_fields(self)
+        except FieldError as exc:
+            raise exc.within(path=where_) from None
+        if len(self.room_size) != 3:
+            raise ConfigError(f"synthetic scene: room_size needs 3 values (L, W, H), got {self.room_size!r}"
+                              + where(path=where_, param="room_size"))
+        L, W, H = self.room_size
+        if not (3.6 <= L <= 10 and 2.8 <= W <= 10 and 2.3 <= H <= 5):
+            raise ConfigError(f"synthetic scene: room_size must be within [3.6..10] x [2.8..10] x [2.3..5] m, got "
+                              f"{self.room_size!r}" + where(path=where_, param="room_size"))

@@ -26,7 +26,6 @@ from gsffkit.io.synthetic.config import (
     DEPTH_SCALE,
     SyntheticConfig,
     SyntheticFrameIndexError,
-    _validate,
 )
 from gsffkit.io.synthetic.geometry import _CYLINDER, _FLAT, _SPHERE, SceneMesh, SceneObject, _Group, _layout, _room
 from gsffkit.io.synthetic.texture import _PALETTE, _Lattice, _shade, _Texture
@@ -82,8 +81,7 @@ class SyntheticSource:
                 spec = str(config)
                 name = spec[len("synthetic/"):] if spec.startswith("synthetic/") else spec
                 data.setdefault("name", name.strip("/") or "room")
-            cfg = from_dict(SyntheticConfig, data)
-        _validate(cfg)
+            cfg = from_dict(SyntheticConfig, data)  # SyntheticConfig checks its values
         self.config = cfg
         t0 = time.perf_counter()
         L, W, H = (float(v) for v in cfg.room_size)
