@@ -219,14 +219,6 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     device = resolve_device(options.device)
     preset_name = options.preset or default_preset(device)
     cfg = apply_overrides(make_preset(preset_name), list(options.overrides))
-    if not options.resume:
-        run_id = options.run_id or f"{preset_name}-{options.priors}-{time.strftime('%Y%m%d-%H%M%S')}"
-        options = dataclasses.replace(options, run_id=run_id, preset=preset_name)
-        partial = start_partial(runs_dir, options)
-    final = runs_dir / options.run_id
-    if final.exists() and not options.overwrite:
-        raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
-
     cfg = adapt_to_sequence(cfg, source.info, options.overrides)
     size = target_size(source.info.intrinsics, options.resolution, options.downscale)
     view = ResizedSource(source, size)
@@ -234,6 +226,14 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     observations = ObservationSequence(view, positions)
     priors = build_priors(options.priors, view)
     backend = select_backend(cfg.render, device)
+    # everything above can reject the options: only then is a partial folder created
+    if not options.resume:
+        run_id = options.run_id or f"{preset_name}-{options.priors}-{time.strftime('%Y%m%d-%H%M%S')}"
+        options = dataclasses.replace(options, run_id=run_id, preset=preset_name)
+        partial = start_partial(runs_dir, options)
+    final = runs_dir / options.run_id
+    if final.exists() and not options.overwrite:
+        raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
     log.info("run %s: %d frames of %s at %s, preset %s, priors %s, device %s, backend %s", options.run_id,
              len(positions), sequence or "source", size or source.info.intrinsics.size, preset_name, options.priors,
              device, backend)

@@ -109,6 +109,7 @@ def test_set_component_to_a_scalar(ws):
 def test_frames_past_the_store(ws):
     cli_fails(run(ws, "--frames", "0:50", "--run-id", "f50"), "frames", "'0:50'", "50 frames",
               f"has {STORE_FRAMES}")
+    assert not list(ws.rglob("*f50*"))  # a rejected run leaves no partial folder for --resume to pick
     raises("frames", parse_frames, "10:20:2", STORE_FRAMES)
     raises("frames", parse_frames, "-13:", STORE_FRAMES)
     # open ends and exact bounds stay valid
