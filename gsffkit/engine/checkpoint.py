@@ -8,12 +8,16 @@
                             the resolved config and the sequence fingerprint
 
 The folder is replaced as a whole (gsffkit.atomic.atomic_dir), so a kill leaves the previous
-checkpoint or the new one. Resuming checks that the config and the observations match the
-ones the checkpoint was written with; the RNG state makes the continuation bit-identical.
+checkpoint or the new one. state.json, written last, holds the sha256 of both safetensors
+files; every reader (resume, eval, export) verifies them first, so a damaged checkpoint is a
+one-line error naming the file instead of a traceback or silently different numbers. Resuming
+also checks that the config and the observations match the ones the checkpoint was written
+with; the RNG state makes the continuation bit-identical.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Sequence
@@ -29,6 +33,7 @@ from gsffkit.engine.state import SlamState
 from gsffkit.errors import EngineError, where
 
 SCHEMA = 1
+CHECKSUMMED = ("map.safetensors", "state.safetensors")
 
 
 def exists(folder: str | Path) -> bool:
@@ -79,7 +84,59 @@ def save(folder: str | Path, state: SlamState, cfg, observations: Sequence) -> N
     with atomic_dir(folder, overwrite=True, what="checkpoint") as tmp:
         state.gmap.save(tmp / "map.safetensors")
         save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
+        meta["checksums"] = {name: _sha256(tmp / name) for name in CHECKSUMMED}
         (tmp / "state.json").write_text(json.dumps(meta, indent=1))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _damaged(path: Path, why: str) -> EngineError:
+    return EngineError(f"checkpoint file is damaged ({why}); --resume cannot continue from it and the map cannot "
+                       f"be read" + where(path=path))
+
+
+def verify(folder: str | Path) -> dict:
+    """state.json of the checkpoint in ``folder``, after checking both safetensors files against
+    the sha256 it records. A map without state.json (a map written by other tools) and
+    checkpoints written before the checksums existed are not checked: {} / their meta."""
+    folder = Path(folder)
+    state = folder / "state.json"
+    if not state.exists():
+        return {}
+    try:
+        meta = json.loads(state.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise _damaged(state, f"unreadable: {type(exc).__name__}") from None
+    if not isinstance(meta, dict):
+        raise _damaged(state, "not a JSON object")
+    for name, digest in (meta.get("checksums") or {}).items():
+        path = folder / name
+        try:
+            actual = _sha256(path)
+        except OSError as exc:
+            raise _damaged(path, f"unreadable: {type(exc).__name__}") from None
+        if actual != digest:
+            raise _damaged(path, "sha256 differs from the one state.json recorded")
+    return meta
+
+
+def load_map(folder: str | Path, device: torch.device | str = "cpu") -> GaussianMap:
+    """The checkpoint's GaussianMap, verified first (what eval and export read)."""
+    folder = Path(folder)
+    verify(folder)
+    try:
+        return GaussianMap.load(folder / "map.safetensors", device=device)
+    except OSError as exc:
+        raise _damaged(folder / "map.safetensors", f"unreadable: {type(exc).__name__}") from None
+    except Exception as exc:  # safetensors' own error types (truncated header, bad offsets)
+        raise _damaged(folder / "map.safetensors", f"{type(exc).__name__}: {str(exc).splitlines()[0][:80]}") \
+            from None
 
 
 def load(folder: str | Path, cfg, observations: Sequence, device: torch.device | str = "cpu") -> SlamState:
@@ -89,7 +146,7 @@ def load(folder: str | Path, cfg, observations: Sequence, device: torch.device |
     folder = Path(folder)
     if not exists(folder):
         raise EngineError("no checkpoint to resume from" + where(path=folder))
-    meta = json.loads((folder / "state.json").read_text())
+    meta = verify(folder)
     if meta.get("schema") != SCHEMA:
         raise EngineError(f"checkpoint schema {meta.get('schema')} is not {SCHEMA}" + where(path=folder))
     if meta["config"] != to_dict(cfg):
@@ -101,8 +158,11 @@ def load(folder: str | Path, cfg, observations: Sequence, device: torch.device |
         raise EngineError(f"the checkpoint was written for other frames ({meta['observations']} vs {fp}); "
                           f"resume with the same --frames/--resolution" + where(path=folder, param="frames"))
     device = torch.device(device)
-    t = load_file(str(folder / "state.safetensors"))
-    gmap = GaussianMap.load(folder / "map.safetensors", device=device)
+    try:
+        t = load_file(str(folder / "state.safetensors"))
+    except Exception as exc:  # safetensors' own error types
+        raise _damaged(folder / "state.safetensors", type(exc).__name__) from None
+    gmap = load_map(folder, device)
     g = torch.Generator(device="cpu")
     g.set_state(t["rng_state"])
     kfs = []

@@ -32,7 +32,7 @@ import torch
 
 from gsffkit.atomic import atomic_write_text
 from gsffkit.config import from_dict
-from gsffkit.engine.gaussians import GaussianMap
+from gsffkit.engine.checkpoint import load_map
 from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.errors import EvalError, GsffError
 from gsffkit.eval.records import FrameRenderMetrics, RenderEval, RunMetrics
@@ -137,7 +137,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
             settings = dataclasses.replace(settings, backend=backend)
         if device is None:
             device = "cuda" if str(info.device).startswith("cuda") and torch.cuda.is_available() else "cpu"
-        gmap = GaussianMap.load(paths.map, device=device)
+        gmap = load_map(paths.checkpoint, device=device)
         K = int(info.num_classes)
         semantic = K >= 2 and gmap.feature_dim >= K and bool(store.info.has_labels)
         if K >= 2 and not semantic:

@@ -228,13 +228,13 @@ def npy_bytes(arr: np.ndarray) -> bytes:
 # --------------------------------------------------------------------------- registry glue
 
 def _load(run_dir: Path):
-    from gsffkit.engine.gaussians import GaussianMap
+    from gsffkit.engine.checkpoint import load_map
     from gsffkit.runinfo import RunPaths, read_run_info
 
     paths = RunPaths(Path(run_dir))
     if not paths.map.is_file():
         raise ExportError(f"run has no map checkpoint (path={paths.map})")
-    return read_run_info(run_dir), GaussianMap.load(paths.map, device="cpu")
+    return read_run_info(run_dir), load_map(paths.checkpoint, device="cpu")
 
 
 def export_ply(run_dir: Path, name: str) -> bytes:
