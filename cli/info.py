@@ -25,8 +25,14 @@ def info(ctx: CliContext, system: bool):
         return
 
     seqs = report.sequences
+    for folder in report.incomplete:
+        click.echo(f"{folder.parent.name}/{folder.name}: incomplete store (no manifest.json); "
+                   f"remove the folder to ingest it again ({folder})")
+    for r in report.orphan_runs:
+        click.echo(f"{r.sequence.key}: store gone; run {r.run_id} kept ({r.path})")
     if not seqs:
-        click.echo(f"no sequences in {ctx.workspace}; try: gsffkit ingest synthetic/room")
+        if not report.incomplete and not report.orphan_runs:
+            click.echo(f"no sequences in {ctx.workspace}; try: gsffkit ingest synthetic/room")
         return
     for s in seqs:
         m = s.manifest.get("info", s.manifest)

@@ -112,6 +112,9 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
                               f" (param=--name)")
         dest = ws.sequence_dir(dataset, seq_name)
         if dest.exists() and not overwrite:
+            if not (dest / "manifest.json").is_file():  # the writer never deletes what is not a store
+                raise StoreError(f"an incomplete store (no manifest.json) is in the way; remove the folder to "
+                                 f"ingest again (path={dest})")
             raise StoreError(f"sequence store already exists; pass --overwrite to replace it (path={dest})")
         if len(source) == 0:
             raise DatasetError(f"no frames found (path={getattr(source.info, 'source_path', spec)})")
@@ -385,6 +388,8 @@ class WorkspaceInfo:
     root: Path
     sequences: tuple[SequenceSummary, ...]
     system: SystemReport | None = None  # with info(system=True)
+    incomplete: tuple[Path, ...] = ()  # store folders without manifest.json
+    orphan_runs: tuple[RunRef, ...] = ()  # runs whose store is gone
 
 
 def info(workspace: Workspace | None = None, *, system: bool = False) -> WorkspaceInfo:
@@ -396,7 +401,8 @@ def info(workspace: Workspace | None = None, *, system: bool = False) -> Workspa
         from gsffkit.system import system_report
 
         report = system_report()
-    return WorkspaceInfo(ws.root, tuple(list_sequences(ws)), report)
+    return WorkspaceInfo(ws.root, tuple(list_sequences(ws)), report, tuple(ws.incomplete_sequences()),
+                         tuple(ws.orphan_runs()))
 
 
 def list_sequences(workspace: Workspace | None = None) -> list[SequenceSummary]:

@@ -87,6 +87,27 @@ class Workspace:
                         out.append(SequenceRef(ds.name, seq.name, seq))
         return out
 
+    def incomplete_sequences(self) -> list[Path]:
+        """Store folders without manifest.json (not a usable store; they still hold the name)."""
+        base = self.root / "sequences"
+        if not base.is_dir():
+            return []
+        return [seq for ds in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith("."))
+                for seq in sorted(p for p in ds.iterdir() if p.is_dir() and not p.name.startswith("."))
+                if not (seq / "manifest.json").is_file()]
+
+    def orphan_runs(self) -> list[RunRef]:
+        """Runs whose sequence store is gone (deleted or moved): still listed by ``info``."""
+        base = self.root / "runs"
+        known = {(s.dataset, s.name) for s in self.sequences()}
+        out = []
+        if base.is_dir():
+            for ds in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")):
+                for seq in sorted(p for p in ds.iterdir() if p.is_dir() and not p.name.startswith(".")):
+                    if (ds.name, seq.name) not in known:
+                        out += self.runs(SequenceRef(ds.name, seq.name, self.sequence_dir(ds.name, seq.name)))
+        return out
+
     def runs(self, seq: SequenceRef | None = None) -> list[RunRef]:
         seqs = [seq] if seq else self.sequences()
         out = []

@@ -60,7 +60,7 @@ DEPTH_EXT = (".png", ".tif", ".tiff")
 INTRINSICS_FILES = ("intrinsics.json", "intrinsics.txt")
 POSE_FILES = ("groundtruth.txt",)
 POSE_DIRS = ("pose", "poses")
-_HINT = " (pass --set fx=... --set fy=... --set cx=... --set cy=..., or intrinsics=<file>)"
+_HINT = " (pass --fx ... --fy ... --cx ... --cy ..., or -o intrinsics=<file>)"
 
 
 @dataclass(frozen=True)

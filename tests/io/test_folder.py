@@ -45,7 +45,7 @@ def test_count_mismatch(tmp_path):
 
 def test_intrinsics_from_options_txt_and_missing(tmp_path):
     w = write_folder(tmp_path, n=1, intrinsics=None, poses=None)
-    with pytest.raises(DatasetError, match=r"no intrinsics: missing fx, fy, cx, cy \(pass --set fx=.*intrinsics=<file>"):
+    with pytest.raises(DatasetError, match=r"no intrinsics: missing fx, fy, cx, cy \(pass --fx .*-o intrinsics=<file>"):
         FolderReader(w.root)
     r = FolderReader(w.root, fx=30, fy=31, cx=8, cy=6, depth_scale=5000)
     assert r.info.intrinsics.fx == 30.0 and r.info.intrinsics.width == 16  # size from the image
