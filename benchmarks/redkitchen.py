@@ -69,12 +69,15 @@ def intrinsics_matrix() -> np.ndarray:
     return np.array([[FX * s, 0, CX * s], [0, FY * s, CY * s], [0, 0, 1]], dtype=np.float64)
 
 
-def run_dense_slam(rgbs, depths):
+def run_dense_slam(rgbs, depths, K=None):
+    """Open3D dense SLAM on uint8 rgb [n,H,W,3] and uint16 depth mm [n,H,W]; ``K`` 3x3 (default:
+    7-Scenes at this benchmark's size)."""
     import open3d as o3d
     import open3d.core as o3c
 
+    H, W = depths.shape[1:]
     dev = o3c.Device("CPU:0")
-    K = o3c.Tensor(intrinsics_matrix(), o3c.Dtype.Float64)
+    K = o3c.Tensor(intrinsics_matrix() if K is None else K, o3c.Dtype.Float64)
     T = o3c.Tensor(np.identity(4))
     voxel_size, block_res, block_count = 3.0 / 512, 16, 40000
     depth_scale, depth_min, depth_max, dist_thr, trunc = 1000.0, 0.1, 3.0, 0.07, 8.0
@@ -102,10 +105,12 @@ def run_dense_slam(rgbs, depths):
                                     "cpu_s_per_frame_mean": float(np.mean(cpu))}
 
 
-def run_odometry(rgbs, depths):
+def run_odometry(rgbs, depths, K=None):
+    """Open3D frame-to-frame RGB-D odometry on the same inputs as :func:`run_dense_slam`."""
     import open3d as o3d
 
-    K = intrinsics_matrix()
+    H, W = depths.shape[1:]
+    K = intrinsics_matrix() if K is None else K
     intr = o3d.camera.PinholeCameraIntrinsic(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
     option = o3d.pipelines.odometry.OdometryOption()
     jac = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()

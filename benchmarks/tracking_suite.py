@@ -85,7 +85,6 @@ def ate_cm(est, gt) -> float:
 def run_one(seq: Sequence, ws, stores: dict, threads: int) -> dict:
     import torch
 
-    from benchmarks import redkitchen
     from gsffkit import pipeline
     from gsffkit.frames import parse_frames
     from gsffkit.io.store import SequenceStore
@@ -99,12 +98,9 @@ def run_one(seq: Sequence, ws, stores: dict, threads: int) -> dict:
     with SequenceStore(ref.path) as store:
         positions = parse_frames(seq.frames, len(store))
         rgbs, depths, gt, intr, idx = read_frames(store, positions)
-    redkitchen.H, redkitchen.W = rgbs.shape[1], rgbs.shape[2]
-    K = np.array([[intr.fx, 0, intr.cx], [0, intr.fy, intr.cy], [0, 0, 1.0]])
-    redkitchen.intrinsics_matrix = lambda: K  # the Open3D runners read the camera from here
     row = {"frames": len(positions)}
     for name, fn in (("open3d_dense", run_dense_slam), ("open3d_odometry", run_odometry)):
-        est, times, _ = fn(rgbs, depths)
+        est, times, _ = fn(rgbs, depths, intr.K)
         row[name] = {"ate_cm": ate_cm(est, gt), "s_per_frame": float(np.mean(times))}
     torch.set_num_threads(threads)
     opts = RunOptions(priors="none", preset="cpu", resolution=SIZE, frames=seq.frames, evaluate=False,

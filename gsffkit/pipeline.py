@@ -233,10 +233,11 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     if not options.resume:
         run_id = options.run_id or f"{preset_name}-{options.priors}-{time.strftime('%Y%m%d-%H%M%S')}"
         options = dataclasses.replace(options, run_id=run_id, preset=preset_name)
-        partial = start_partial(runs_dir, options)
     final = runs_dir / options.run_id
     if final.exists() and not options.overwrite:
         raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
+    if not options.resume:
+        partial = start_partial(runs_dir, options)
     log.info("run %s: %d frames of %s at %s, preset %s, priors %s, device %s, backend %s", options.run_id,
              len(positions), sequence or "source", size or source.info.intrinsics.size, preset_name, options.priors,
              device, backend)
@@ -248,7 +249,7 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
         log.info("no checkpoint in %s yet; starting from the first frame", partial)
     result = run_slam(observations, priors, cfg, callback=_progress_callback(progress, callback),
                       checkpoint_dir=ckpt_dir, resume=resume, device=device)
-    info = _write_run(partial, final, options, cfg, result, observations, view, source, size,
+    info = _write_run(partial, final, options, cfg, result, observations, view.info,
                       sequence=sequence, store_path=str(store_path), device=device, backend=backend)
     log.info("run written to %s (%.1f s, %d keyframes, %d Gaussians)", final, time.perf_counter() - t_start,
              len(result.keyframe_indices), len(result.gmap))
@@ -272,9 +273,10 @@ def _progress_callback(progress: ProgressFn | None, user_callback=None):
     return cb
 
 
-def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, observations, view, source, size, *,
-               sequence: str, store_path: str, device, backend: str) -> RunInfo:
-    """run.json, config.json, trajectory.txt and checkpoint/ of a finished engine run."""
+def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, observations, seq_info: SequenceInfo,
+               *, sequence: str, store_path: str, device, backend: str) -> RunInfo:
+    """run.json, config.json, trajectory.txt and checkpoint/ of a finished engine run
+    (``seq_info``: the sequence as the run saw it, resized)."""
     import numpy as np
 
     from gsffkit import __version__
@@ -291,12 +293,11 @@ def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, obs
     info = RunInfo(
         sequence=sequence, store_path=store_path, frame_indices=tuple(frame_idx),
         keyframe_indices=tuple(result.keyframe_indices), num_classes=int(result.num_classes),
-        class_names=tuple(source.info.class_names) if result.num_classes else (),
+        class_names=tuple(seq_info.class_names) if result.num_classes else (),
         feature_dim=int(cfg.feature_dim), priors=options.priors, preset=options.preset, device=str(device),
         backend=backend, status="complete", timings_s=dict(result.timings), peak_memory_mb=float(result.peak_memory_mb),
         fps=len(frame_idx) / total_s if total_s > 0 else 0.0, num_gaussians=len(result.gmap), version=__version__,
-        extra={"resolution": list(size) if size else list(source.info.intrinsics.size),
-               "intrinsics": view.info.intrinsics.to_dict(), "run_id": options.run_id, "counts": result.counts,
+        extra={"resolution": list(seq_info.intrinsics.size), "intrinsics": seq_info.intrinsics.to_dict(), "run_id": options.run_id, "counts": result.counts,
                "keyframe_positions": list(result.keyframe_positions), "frames": options.frames,
                "downscale": options.downscale, "resumed": bool(options.resume),
                "tracking_quality": quality_summary(result.quality)},

@@ -177,10 +177,7 @@ def partial_dir(runs_dir: Path, run_id: str) -> Path:
 
 def start_partial(runs_dir: Path, options: RunOptions) -> Path:
     """A fresh partial folder for ``options.run_id`` holding its options (a previous one of
-    the same id is replaced). Fails when the finished run exists and ``overwrite`` is off."""
-    final = Path(runs_dir) / options.run_id
-    if final.exists() and not options.overwrite:
-        raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
+    the same id is replaced; the caller has checked that the finished run may be written)."""
     partial = partial_dir(runs_dir, options.run_id)
     if partial.exists():
         shutil.rmtree(partial)

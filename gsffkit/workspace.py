@@ -78,46 +78,23 @@ class Workspace:
 
     # ------------------------------------------------------------------ listing
     def sequences(self) -> list[SequenceRef]:
-        base = self.root / "sequences"
-        out = []
-        if base.is_dir():
-            for ds in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")):
-                for seq in sorted(p for p in ds.iterdir() if p.is_dir() and not p.name.startswith(".")):
-                    if (seq / "manifest.json").is_file():
-                        out.append(SequenceRef(ds.name, seq.name, seq))
-        return out
+        return [SequenceRef(ds, seq.name, seq) for ds, seq in _entries(self.root / "sequences")
+                if (seq / "manifest.json").is_file()]
 
     def incomplete_sequences(self) -> list[Path]:
         """Store folders without manifest.json (not a usable store; they still hold the name)."""
-        base = self.root / "sequences"
-        if not base.is_dir():
-            return []
-        return [seq for ds in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith("."))
-                for seq in sorted(p for p in ds.iterdir() if p.is_dir() and not p.name.startswith("."))
-                if not (seq / "manifest.json").is_file()]
+        return [seq for _, seq in _entries(self.root / "sequences") if not (seq / "manifest.json").is_file()]
 
     def orphan_runs(self) -> list[RunRef]:
         """Runs whose sequence store is gone (deleted or moved): still listed by ``info``."""
-        base = self.root / "runs"
         known = {(s.dataset, s.name) for s in self.sequences()}
-        out = []
-        if base.is_dir():
-            for ds in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")):
-                for seq in sorted(p for p in ds.iterdir() if p.is_dir() and not p.name.startswith(".")):
-                    if (ds.name, seq.name) not in known:
-                        out += self.runs(SequenceRef(ds.name, seq.name, self.sequence_dir(ds.name, seq.name)))
-        return out
+        return [r for ds, folder in _entries(self.root / "runs") if (ds, folder.name) not in known
+                for r in self.runs(SequenceRef(ds, folder.name, self.sequence_dir(ds, folder.name)))]
 
     def runs(self, seq: SequenceRef | None = None) -> list[RunRef]:
         seqs = [seq] if seq else self.sequences()
-        out = []
-        for s in seqs:
-            base = self.runs_dir(s.dataset, s.name)
-            if base.is_dir():
-                for r in sorted(p for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")):
-                    if (r / "config.json").is_file():
-                        out.append(RunRef(s, r.name, r))
-        return out
+        return [RunRef(s, r.name, r) for s in seqs for r in _visible_dirs(self.runs_dir(s.dataset, s.name))
+                if (r / "config.json").is_file()]
 
     # ------------------------------------------------------------------ resolution
     def resolve_sequence(self, spec: str | None = None) -> SequenceRef:
@@ -162,3 +139,13 @@ class Workspace:
         if not match:
             raise WorkspaceError(f"no run '{spec}' (have: {have})")
         raise WorkspaceError(f"run '{spec}' is ambiguous: {have}")
+
+
+def _visible_dirs(folder: Path) -> list[Path]:
+    """Sub-folders of ``folder`` not starting with '.' (temp and partial folders), sorted."""
+    return sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith(".")) if folder.is_dir() else []
+
+
+def _entries(base: Path) -> list[tuple[str, Path]]:
+    """(dataset, folder) for every base/<dataset>/<name>/ (the layout of sequences/ and runs/)."""
+    return [(ds.name, entry) for ds in _visible_dirs(base) for entry in _visible_dirs(ds)]

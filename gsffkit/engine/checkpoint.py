@@ -126,17 +126,25 @@ def verify(folder: str | Path) -> dict:
     return meta
 
 
+def _read(path: Path, read):
+    """``read(path)``; a failure (OSError, safetensors' own errors for a truncated header or bad
+    offsets) becomes the damaged-file error naming ``path``."""
+    try:
+        return read(path)
+    except Exception as exc:
+        first = str(exc).splitlines()[0][:80] if str(exc) else ""
+        raise _damaged(path, f"{type(exc).__name__}: {first}" if first else type(exc).__name__) from None
+
+
+def _read_map(folder: Path, device) -> GaussianMap:
+    return _read(folder / "map.safetensors", lambda p: GaussianMap.load(p, device=device))
+
+
 def load_map(folder: str | Path, device: torch.device | str = "cpu") -> GaussianMap:
     """The checkpoint's GaussianMap, verified first (what eval and export read)."""
     folder = Path(folder)
     verify(folder)
-    try:
-        return GaussianMap.load(folder / "map.safetensors", device=device)
-    except OSError as exc:
-        raise _damaged(folder / "map.safetensors", f"unreadable: {type(exc).__name__}") from None
-    except Exception as exc:  # safetensors' own error types (truncated header, bad offsets)
-        raise _damaged(folder / "map.safetensors", f"{type(exc).__name__}: {str(exc).splitlines()[0][:80]}") \
-            from None
+    return _read_map(folder, device)
 
 
 def load(folder: str | Path, cfg, observations: Sequence, device: torch.device | str = "cpu") -> SlamState:
@@ -158,11 +166,8 @@ def load(folder: str | Path, cfg, observations: Sequence, device: torch.device |
         raise EngineError(f"the checkpoint was written for other frames ({meta['observations']} vs {fp}); "
                           f"resume with the same --frames/--resolution" + where(path=folder, param="frames"))
     device = torch.device(device)
-    try:
-        t = load_file(str(folder / "state.safetensors"))
-    except Exception as exc:  # safetensors' own error types
-        raise _damaged(folder / "state.safetensors", type(exc).__name__) from None
-    gmap = load_map(folder, device)
+    t = _read(folder / "state.safetensors", lambda p: load_file(str(p)))
+    gmap = _read_map(folder, device)  # verified above
     g = torch.Generator(device="cpu")
     g.set_state(t["rng_state"])
     kfs = []
