@@ -188,12 +188,37 @@ class PriorFrame:
     confidence: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class Vocabulary:
+    """Names and their text embeddings, shared by a prior cache, the engine's label decoding
+    (paper eq. 12) and text queries.
+
+    ``names[i]`` is label index i; ``embeddings`` is float32 (L, M) with L2-normalised rows;
+    ``encoder`` says which text encoder produced them (queries must use the same one).
+    """
+
+    names: tuple[str, ...]
+    embeddings: np.ndarray
+    encoder: str
+
+    def __post_init__(self):
+        if self.embeddings.ndim != 2 or self.embeddings.shape[0] != len(self.names):
+            raise ValueError(f"vocabulary embeddings {self.embeddings.shape} do not match {len(self.names)} names")
+
+    @property
+    def dim(self) -> int:
+        return int(self.embeddings.shape[1])
+
+
 @runtime_checkable
 class PriorSource(Protocol):
     """A provider of per-frame semantic supervision (``--priors gt|none|...``).
 
     ``kind`` is "labels", "features" or "none". ``num_classes`` counts label ids including
-    void (0) for "labels"; ``feature_dim`` is M for "features".
+    void (0) for "labels"; ``feature_dim`` is M for "features". Providers that know names may
+    also carry ``vocabulary`` (a :class:`Vocabulary`, or None): read it with
+    ``getattr(prior, "vocabulary", None)``. For "features" priors it is what eq. 12 decodes
+    labels against; for "labels" priors its names are the class names.
     """
 
     kind: str
