@@ -6,6 +6,9 @@
                             visibility [K, N] uint8 (aligned with the map), RNG state
         state.json          position, frame indices, keyframes, window, counters, timings,
                             the resolved config and the sequence fingerprint
+        decoder.safetensors feature-prior runs only: the eq. 11 decoder (weight [M, N], bias
+                            [M]), its Adam moments and the vocabulary embeddings [L, M] (names
+                            and encoder in state.json "decoder")
 
 The folder is replaced as a whole (gsffkit.atomic.atomic_dir), so a kill leaves the previous
 checkpoint or the new one. state.json, written last, holds the sha256 of both safetensors
@@ -26,6 +29,7 @@ import torch
 
 from gsffkit.atomic import atomic_dir
 from gsffkit.config import to_dict
+from gsffkit.engine.features import FeatureDecoder
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.keyframes import Keyframe, KeyframeSet
 from gsffkit.engine.quality import FrameQuality
@@ -34,6 +38,7 @@ from gsffkit.errors import EngineError, where
 
 SCHEMA = 1
 CHECKSUMMED = ("map.safetensors", "state.safetensors")
+DECODER = "decoder.safetensors"
 
 
 def exists(folder: str | Path) -> bool:
@@ -81,10 +86,19 @@ def save(folder: str | Path, state: SlamState, cfg, observations: Sequence) -> N
         "config": to_dict(cfg),
         "observations": _fingerprint(observations),
     }
+    written = CHECKSUMMED
+    if state.decoder is not None:
+        voc = state.decoder.vocabulary
+        meta["decoder"] = {"in_dim": state.decoder.in_dim, "out_dim": state.decoder.out_dim,
+                           "vocabulary": list(voc.names) if voc is not None else None,
+                           "encoder": voc.encoder if voc is not None else ""}
+        written = CHECKSUMMED + (DECODER,)
     with atomic_dir(folder, overwrite=True, what="checkpoint") as tmp:
         state.gmap.save(tmp / "map.safetensors")
         save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
-        meta["checksums"] = {name: _sha256(tmp / name) for name in CHECKSUMMED}
+        if state.decoder is not None:
+            save_file(state.decoder.tensors(), str(tmp / DECODER))
+        meta["checksums"] = {name: _sha256(tmp / name) for name in written}
         (tmp / "state.json").write_text(json.dumps(meta, indent=1))
 
 
@@ -147,6 +161,23 @@ def load_map(folder: str | Path, device: torch.device | str = "cpu") -> Gaussian
     return _read_map(folder, device)
 
 
+def _read_decoder(folder: Path, meta: dict, device) -> FeatureDecoder | None:
+    info = meta.get("decoder")
+    if not info:
+        return None
+    from safetensors.torch import load_file
+
+    t = _read(folder / DECODER, lambda p: load_file(str(p)))
+    return FeatureDecoder.from_tensors(t, info.get("vocabulary"), str(info.get("encoder", "")), device=device)
+
+
+def load_decoder(folder: str | Path, device: torch.device | str = "cpu") -> FeatureDecoder | None:
+    """The feature-prior decoder (with its vocabulary) of the checkpoint in ``folder``, verified
+    first; None for runs without a feature prior (what eval and queries read)."""
+    folder = Path(folder)
+    return _read_decoder(folder, verify(folder), torch.device(device))
+
+
 def load(folder: str | Path, cfg, observations: Sequence, device: torch.device | str = "cpu") -> SlamState:
     """Read a checkpoint back into a :class:`SlamState`."""
     from safetensors.torch import load_file
@@ -187,6 +218,7 @@ def load(folder: str | Path, cfg, observations: Sequence, device: torch.device |
         timings={k: float(v) for k, v in meta["timings"].items()},
         counts={k: int(v) for k, v in meta["counts"].items()},
         quality=[FrameQuality.from_dict(q) for q in meta.get("quality", [])],
+        decoder=_read_decoder(folder, meta, device),
     )
 
 

@@ -95,6 +95,7 @@ class _Run:
     cfg: SlamConfig
     callback: EventFn | None
     device: torch.device
+    prior_dim: int = 0  # M of a feature prior (0: none; gsffkit.engine.features eq. 11)
 
 
 @dataclass(frozen=True)
@@ -141,7 +142,8 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
     """
     device = torch.device(device)
     num_classes = _check_priors(priors, cfg)
-    run = _Run(observations, priors, num_classes, cfg, callback, device)
+    prior_dim = int(priors.feature_dim) if priors is not None and priors.kind == "features" and cfg.features.enabled else 0
+    run = _Run(observations, priors, num_classes, cfg, callback, device, prior_dim)
     total = len(observations)
     if total == 0:
         raise EngineError("no observations to process" + where(param="frames"))
@@ -239,6 +241,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         counts=dict(state.counts),
         num_classes=num_classes,
         quality=tuple(state.quality),
+        decoder=state.decoder,
     )
 
 
@@ -260,7 +263,7 @@ def _record_quality(state: SlamState, pos: int, index: int, residual: float, inl
 def _check_priors(priors: PriorSource | None, cfg: SlamConfig) -> int:
     if priors is None or priors.kind == "none" or not cfg.features.enabled:
         return 0
-    feat.check_prior(priors.kind, priors.num_classes, cfg.feature_dim)
+    feat.check_prior(priors.kind, priors.num_classes, cfg.feature_dim, int(getattr(priors, "feature_dim", 0) or 0))
     return int(priors.num_classes) if priors.kind == "labels" else 0
 
 
@@ -377,11 +380,49 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         fstats_loss = fstats.final_loss
         _count(state, "feature_renders", fstats.renders)
         _add_time(state, "features", t0)
+    elif run.prior_dim:  # a feature prior (eq. 11)
+        state.gmap, state.decoder, fstats = feat.optimise_feature_priors(
+            state.gmap, _decoder(state, run), _feature_views(state, ids, views, run), cfg.features, cfg.render,
+            state.generator)
+        fstats_loss = fstats.final_loss
+        _count(state, "feature_renders", fstats.renders)
+        _add_time(state, "features", t0)
     if not cfg.cache_keyframes:  # keep only the window's views; replay views are re-read
         keep_pos = {state.keyframes.keyframes[i].position for i in state.keyframes.window}
         state.views = {p: v for p, v in state.views.items() if p in keep_pos}
+    if state.feature_views:  # HxWxM targets are large: only the window's are kept, replay ones re-read
+        window_pos = {state.keyframes.keyframes[i].position for i in state.keyframes.window}
+        state.feature_views = {p: v for p, v in state.feature_views.items() if p in window_pos}
     if callback is not None:
         callback(MapUpdated(pos, int(obs.index), len(state.gmap), pruned, mstats.final_loss, fstats_loss))
+
+
+def _decoder(state: SlamState, run: _Run) -> feat.FeatureDecoder:
+    """The run's eq. 11 decoder, created at the first feature pass (seeded by cfg.seed)."""
+    if state.decoder is None:
+        vocab = getattr(run.priors, "vocabulary", None)
+        if vocab is not None and vocab.dim != run.prior_dim:
+            raise EngineError(f"the prior's vocabulary embeddings are {vocab.dim}-d but its features "
+                              f"{run.prior_dim}-d" + where(param="vocabulary"))
+        state.decoder = feat.FeatureDecoder.new(run.cfg.feature_dim, run.prior_dim, run.cfg.seed, device=run.device,
+                                                dtype=state.gmap.features.dtype, vocabulary=vocab)
+    return state.decoder
+
+
+def _feature_views(state: SlamState, ids: list[int], views: list[mapping.View], run: _Run) -> list[feat.FeatureView]:
+    """The feature-prior views of keyframes ``ids`` (mapping ``views``, same order), at their
+    current poses; keyframes whose frame has no prior (sparse priors) are left out."""
+    out = []
+    for kf_id, v in zip(ids, views, strict=True):
+        kf = state.keyframes.keyframes[kf_id]
+        if kf.position not in state.feature_views:
+            pf = run.priors.get(kf.index)
+            state.feature_views[kf.position] = None if pf is None else feat.feature_view(
+                pf, v.intrinsics, v.world_to_cam, run.prior_dim, run.device)
+        fv = state.feature_views[kf.position]
+        if fv is not None:
+            out.append(dataclasses.replace(fv, world_to_cam=v.world_to_cam))
+    return out
 
 
 def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from gsffkit.engine.config import SlamConfig
+from gsffkit.engine.features import FeatureDecoder, FeatureView
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.keyframes import KeyframeSet
 from gsffkit.engine.mapping import View
@@ -31,6 +32,8 @@ class SlamState:
     counts: dict[str, int] = field(default_factory=dict)
     quality: list[FrameQuality] = field(default_factory=list)  # one per processed frame
     views: dict[int, View] = field(default_factory=dict)  # keyframe position -> cached view (not saved)
+    decoder: FeatureDecoder | None = None  # eq. 11's o(.) with its Adam moments (feature priors only; saved)
+    feature_views: dict[int, FeatureView | None] = field(default_factory=dict)  # keyframe position -> prior (not saved)
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,7 @@ class SlamResult:
     counts: dict[str, int]
     num_classes: int  # decoded label channels (0 without a label prior)
     quality: tuple[FrameQuality, ...] = ()  # tracking quality per processed frame (gsffkit.engine.quality)
+    decoder: FeatureDecoder | None = None  # the feature prior's decoder + vocabulary (None otherwise)
 
 
 def new_state(cfg: SlamConfig, device: torch.device | str = "cpu") -> SlamState:
