@@ -22,6 +22,7 @@ COMMANDS = {
     "run": ("gsffkit.cli.run", "run"),
     "eval": ("gsffkit.cli.evaluate", "evaluate"),
     "export": ("gsffkit.cli.export", "export"),
+    "query": ("gsffkit.cli.query", "query"),
 }
 
 

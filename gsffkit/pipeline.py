@@ -7,6 +7,7 @@ Data flows one way, each stage reading what the one before persisted:
     run       sequence store + priors -> SLAM engine -> run folder             (gsffkit.engine)
     evaluate  run folder + the store's ground truth -> metrics.json, report/   (gsffkit.eval)
     export    run folder -> files other tools open                             (gsffkit.export)
+    query     run folder + text -> matching Gaussians, relevancy images, JSON  (gsffkit.query)
     info      what the workspace holds (and what this installation can run)
     check     re-read a sequence store and verify it
 
@@ -293,14 +294,14 @@ def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, obs
     info = RunInfo(
         sequence=sequence, store_path=store_path, frame_indices=tuple(frame_idx),
         keyframe_indices=tuple(result.keyframe_indices), num_classes=int(result.num_classes),
-        class_names=tuple(seq_info.class_names) if result.num_classes else (),
+        class_names=tuple(seq_info.class_names) if result.num_classes or result.decoder is not None else (),
         feature_dim=int(cfg.feature_dim), priors=options.priors, preset=options.preset, device=str(device),
         backend=backend, status="complete", timings_s=dict(result.timings), peak_memory_mb=float(result.peak_memory_mb),
         fps=len(frame_idx) / total_s if total_s > 0 else 0.0, num_gaussians=len(result.gmap), version=__version__,
         extra={"resolution": list(seq_info.intrinsics.size), "intrinsics": seq_info.intrinsics.to_dict(), "run_id": options.run_id, "counts": result.counts,
                "keyframe_positions": list(result.keyframe_positions), "frames": options.frames,
                "downscale": options.downscale, "resumed": bool(options.resume),
-               "tracking_quality": quality_summary(result.quality)},
+               "tracking_quality": quality_summary(result.quality), **_feature_prior_extra(result)},
     )
     config = {"version": __version__, "engine": to_dict(cfg), "run": options.to_dict(), "sequence": sequence,
               "store_path": store_path, "device": str(device), "backend": backend}
@@ -308,6 +309,16 @@ def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, obs
     finish_run(partial, final, config=config, info=info, write_trajectory=lambda p: write_tum(p, trajectory),
                overwrite=options.overwrite)
     return info
+
+
+def _feature_prior_extra(result) -> dict[str, Any]:
+    """run.json's ``feature_prior`` entry of a feature-prior run (decoder dims, vocabulary, encoder)."""
+    dec = result.decoder
+    if dec is None:
+        return {}
+    voc = dec.vocabulary
+    return {"feature_prior": {"decoder": [dec.in_dim, dec.out_dim], "vocabulary": list(voc.names) if voc else [],
+                              "encoder": voc.encoder if voc else ""}}
 
 
 def _evaluate_after_run(run_dir: Path, store: FrameSource, progress, device) -> RunMetrics | None:
@@ -373,6 +384,20 @@ def export_formats() -> dict[str, str]:
 
     return {name: FORMATS[name].description + (f"  [{hint}]" if hint else "")
             for name, hint in available_formats().items()}
+
+
+# ----------------------------------------------------------------------------- query
+def query(queries: list[str] | tuple[str, ...], run: str | None = None, *, workspace: Workspace | None = None,
+          out: str | Path | None = None, frames: tuple[int, ...] | list[int] = (), threshold: float | None = None,
+          keep_only: bool = False, overwrite: bool = False, encoder=None, device: str = "cpu"):
+    """``gsffkit query``: text queries on a run's map (default: the last run) ->
+    :class:`gsffkit.query.QueryOutcome` (rules and outputs in :mod:`gsffkit.query`)."""
+    from gsffkit.query import QueryConfig, query_run
+
+    cfg = QueryConfig() if threshold is None else QueryConfig(threshold=threshold)
+    ws = workspace or Workspace()
+    return query_run(ws.resolve_run(run).path, queries, encoder=encoder, config=cfg, out=out, frames=frames,
+                     keep_only=keep_only, overwrite=overwrite, device=device)
 
 
 # ----------------------------------------------------------------------------- info / check

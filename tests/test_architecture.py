@@ -25,7 +25,8 @@ LAYERS = ("core", "io", "priors", "engine", "eval", "export", "pipeline", "cli")
 """Lowest first: a module may import its own layer and the ones before it."""
 
 _LAYER_OF_PACKAGE = {"io": "io", "priors": "priors", "engine": "engine", "eval": "eval", "export": "export",
-                     "cli": "cli", "pipeline": "pipeline", "system": "pipeline"}
+                     "cli": "cli", "pipeline": "pipeline", "system": "pipeline",
+                     "query": "pipeline"}
 
 FORBIDDEN = (("engine", "io"),)
 """(importer layer, imported layer) pairs that the order alone would allow."""

@@ -8,7 +8,9 @@
   poses (world_to_cam = inverse of the trajectory's cam_to_world), rendered rgb clamped to
   [0, 1] (as MonoGS does); frame values are averaged over frames;
 - mIoU / pixel accuracy / per-class IoU on the same frames when the run has semantics and the
-  store has labels: labels decoded from the rendered feature map (:func:`decode_labels`);
+  store has labels: labels decoded from the rendered feature map (:func:`decode_labels`); for
+  a feature-prior run through the decoder and eq. 12 over its vocabulary, each entry mapped to
+  the store's class id of the same name (:func:`gsffkit.engine.features.vocabulary_class_ids`);
 - render fps: frames rendered per second of render calls over those frames (features included
   when the run is semantic);
 - LPIPS: recorded as unavailable (no offline backbone weights here).
@@ -32,7 +34,8 @@ import torch
 
 from gsffkit.atomic import atomic_write_text
 from gsffkit.config import from_dict
-from gsffkit.engine.checkpoint import load_map
+from gsffkit.engine.checkpoint import load_decoder, load_map
+from gsffkit.engine.features import decode_vocabulary_labels, vocabulary_class_ids
 from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.errors import EvalError, GsffError
 from gsffkit.eval.records import FrameRenderMetrics, RenderEval, RunMetrics
@@ -58,6 +61,20 @@ def _run_render_settings(paths, cls):
     except (OSError, KeyError, TypeError, ValueError, GsffError) as exc:
         log.debug("render settings not read from %s (%s); using defaults", paths.config, exc)
         return cls()
+
+
+def _vocabulary_classes(names, seq_info, unavailable: list) -> tuple[int, np.ndarray | None]:
+    """(K, class id per vocabulary entry) of a feature-prior run, matched by name against the
+    store's class names (:func:`gsffkit.engine.features.vocabulary_class_ids`); (0, None) and
+    an Unavailable entry when no name matches."""
+    class_names = tuple(seq_info.class_names)
+    K = int(seq_info.num_classes) or len(class_names)
+    ids = vocabulary_class_ids(names, class_names)
+    if not class_names or not bool((ids >= 1).any()):
+        unavailable.append(Unavailable("semantic", "no vocabulary name of the feature prior matches a class name "
+                                                   "of the sequence"))
+        return 0, None
+    return K, ids
 
 
 def evaluate_run(run_dir: str | Path, store: FrameSource, *, every: int = 5, render_settings=None,
@@ -139,7 +156,11 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
             device = "cuda" if str(info.device).startswith("cuda") and torch.cuda.is_available() else "cpu"
         gmap = load_map(paths.checkpoint, device=device)
         K = int(info.num_classes)
-        semantic = K >= 2 and gmap.feature_dim >= K and bool(store.info.has_labels)
+        decoder = load_decoder(paths.checkpoint, device=device)
+        class_ids = None  # feature-prior run: vocabulary index -> dataset class id
+        if decoder is not None and decoder.vocabulary is not None:
+            K, class_ids = _vocabulary_classes(decoder.vocabulary.names, store.info, unavailable)
+        semantic = K >= 2 and (class_ids is not None or gmap.feature_dim >= K) and bool(store.info.has_labels)
         if K >= 2 and not semantic:
             reason = ("the store has no labels" if not store.info.has_labels
                       else f"map features ({gmap.feature_dim}) < num_classes ({K})")
@@ -184,7 +205,11 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
             dl1 = depth_l1_cm(out.depth.float(), gt_depth) if bool(mask.any()) else float("nan")
             rows.append(FrameRenderMetrics(int(frame_idx[k]), p, s, dl1, dt))
             if acc is not None and labels is not None:
-                pred_lab = decode_labels(out.features, K).cpu().numpy()
+                if class_ids is not None:  # eq. 12 over the vocabulary, mapped to class ids
+                    pred_lab = decode_vocabulary_labels(decoder(out.features), decoder.vocabulary.embeddings,
+                                                        class_ids).cpu().numpy()
+                else:
+                    pred_lab = decode_labels(out.features, K).cpu().numpy()
                 acc.update(pred_lab, labels)
             report(progress, "eval", len(frame_idx) + n + 1, total, step="render", psnr=p)
         psnrs = [r.psnr_db for r in rows]
@@ -201,7 +226,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
         )
         if acc is not None:
             try:
-                sem = acc.result(SemanticProtocol(), class_names=info.class_names)
+                sem = acc.result(SemanticProtocol(), class_names=info.class_names or store.info.class_names)
             except EvalError as exc:
                 unavailable.append(Unavailable("semantic", str(exc)))
     unavailable.append(lpips_unavailable())
