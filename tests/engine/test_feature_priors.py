@@ -208,3 +208,36 @@ def test_damaged_decoder_file_is_one_line_error(room8, tmp_path):
     with pytest.raises(Exception, match="decoder.safetensors") as exc:
         ckpt.load_decoder(tmp_path)
     assert "\n" not in str(exc.value)
+
+
+def test_eval_decodes_a_feature_prior_run_through_eq12_by_class_name(tmp_path):
+    """A run whose decoder maps one-hot features onto vocabulary embeddings listed in another order
+    than the store's class ids: eval's mIoU is exact only if entries are mapped by name."""
+    import json
+
+    from safetensors.torch import save_file
+
+    from gsffkit.eval import evaluate_run
+    from tests.helpers.fakerun import gt_poses, make_map, make_run, make_source
+
+    poses = gt_poses(3)
+    store = make_source(make_map(), poses)  # GT labels: 1 left (x < 0), 2 right
+    gmap = make_map()
+    cls = torch.where(gmap.means[:, 0] < 0, 1, 2)
+    gmap.features = torch.nn.functional.one_hot(cls, 4).float()
+    run = make_run(tmp_path, gmap, poses, num_classes=0)
+    names = ("right", "void", "left")  # not the store's id order
+    emb = np.eye(3, 5, dtype=np.float32)
+    weight = torch.zeros(5, 4)
+    weight[:, 1], weight[:, 2] = torch.as_tensor(emb[2]), torch.as_tensor(emb[0])  # left -> "left", right -> "right"
+    dec = FeatureDecoder(weight, torch.zeros(5), {}, Vocabulary(names, emb, "fake"))
+    save_file(dec.tensors(), str(run / "checkpoint" / ckpt.DECODER))
+    (run / "checkpoint" / "state.json").write_text(json.dumps(
+        {"decoder": {"in_dim": 4, "out_dim": 5, "vocabulary": list(names), "encoder": "fake"}}))
+    m = evaluate_run(run, store, every=1, write=False)
+    assert m.semantic is not None and m.semantic.miou == pytest.approx(1.0)
+    assert m.semantic.num_pixels > 0
+    # swapping the two columns swaps every prediction: IoU 0
+    weight[:, 1], weight[:, 2] = torch.as_tensor(emb[0]), torch.as_tensor(emb[2])
+    save_file(FeatureDecoder(weight, torch.zeros(5), {}, dec.vocabulary).tensors(), str(run / "checkpoint" / ckpt.DECODER))
+    assert evaluate_run(run, store, every=1, write=False).semantic.miou == pytest.approx(0.0)
