@@ -1,41 +1,97 @@
 """Prior providers: per-frame semantic supervision for the engine (``--priors NAME``).
 
-A provider turns a :class:`gsffkit.structures.FrameSource` (and options) into a
+A provider turns a :class:`gsffkit.structures.FrameSource` (and ``-o`` options) into a
 :class:`gsffkit.structures.PriorSource`: ``kind`` ("labels" | "features" | "none"),
-``num_classes``, ``feature_dim`` and ``get(index) -> PriorFrame | None`` keyed by the frame's
-index. The engine never sees the source itself, only the PriorSource.
+``num_classes``, ``feature_dim``, ``vocabulary`` and ``get(index) -> PriorFrame | None`` keyed by
+the frame's index. The engine never sees the source itself, only the PriorSource.
 
-Providers here: ``gt`` (the dataset's label images) and ``none``. Later providers (noisy,
-sparse, text features from detector + segmenter + text encoder) register in ``PROVIDERS``
-with the same signature ``build(source, **options) -> PriorSource``; feature priors return
-kind "features" with HxWxM targets (the engine's hook is documented in
-:mod:`gsffkit.engine.features`).
+Every provider except ``none`` computes into the prior cache (:mod:`gsffkit.priors.cache`)
+and is read back from it:
+
+    gt           the dataset's label images                         (labels.py)
+    noisy        GT labels corrupted, Semantic-NeRF's protocol       (labels.py)
+    sparse       GT labels on a fraction of frames / pixels          (labels.py)
+    text         GroundingDINO + SAM + a text encoder                (text.py)
+    oracle-text  GT regions with detector-like errors + text encoder, for measurement (oracle.py)
+    features     the user's own per-frame feature maps               (external.py)
+
+``PROVIDERS`` maps each name to the module and factory of its producer (the object the cache
+builder drives); ``none`` maps to its PriorSource builder.
 """
 
 from __future__ import annotations
 
-from typing import Any, Callable
+import importlib
+import tempfile
+from pathlib import Path
+from typing import Any
 
 from gsffkit.errors import PriorError, where
+from gsffkit.log import ProgressFn
 from gsffkit.structures import FrameSource, PriorSource
 
 PROVIDERS: dict[str, tuple[str, str]] = {
-    # name: (module, builder function)
-    "gt": ("gsffkit.priors.gt", "gt_priors"),
+    # name: (module, factory)
     "none": ("gsffkit.priors.gt", "no_priors"),
+    "gt": ("gsffkit.priors.labels", "gt_producer"),
+    "noisy": ("gsffkit.priors.labels", "noisy_producer"),
+    "sparse": ("gsffkit.priors.labels", "sparse_producer"),
+    "text": ("gsffkit.priors.text", "text_producer"),
+    "oracle-text": ("gsffkit.priors.oracle", "oracle_producer"),
+    "features": ("gsffkit.priors.external", "feature_producer"),
 }
 
 
-def build_priors(name: str, source: FrameSource, **options: Any) -> PriorSource:
-    """The PriorSource of provider ``name`` for ``source``."""
-    import importlib
-
+def _factory(name: str):
     if name not in PROVIDERS:
         raise PriorError(f"unknown prior provider {name!r}; available: {', '.join(sorted(PROVIDERS))}"
                          + where(param="priors"))
     mod, attr = PROVIDERS[name]
-    builder: Callable[..., PriorSource] = getattr(importlib.import_module(mod), attr)
-    return builder(source, **options)
+    return getattr(importlib.import_module(mod), attr)
 
 
-__all__ = ["PROVIDERS", "build_priors"]
+def make_producer(name: str, source: FrameSource, **options: Any):
+    """The cache producer of provider ``name`` (not ``none``); validates ``options``."""
+    if name == "none":
+        raise PriorError("--priors none computes nothing" + where(param="priors"))
+    return _factory(name)(source, **options)
+
+
+def build_priors(name: str, source: FrameSource, **options: Any) -> PriorSource:
+    """The PriorSource of provider ``name`` for ``source`` without a workspace: ``gt`` and
+    ``none`` straight from the source (as runs have always read them), the others built into a
+    temporary cache that lives as long as the returned object."""
+    if name == "none":
+        return _factory("none")(source)
+    if name == "gt" and not options:
+        from gsffkit.priors.gt import gt_priors
+
+        return gt_priors(source)
+    from gsffkit.priors.cache import CachedPriors, build_cache
+
+    producer = make_producer(name, source, **options)
+    tmp = tempfile.TemporaryDirectory(prefix="gsffkit-priors-")
+    result = build_cache(producer, source, tmp.name)
+    prior = CachedPriors(result.path)
+    prior._tmp = tmp  # removed with the PriorSource
+    return prior
+
+
+def cached_priors(name: str, source: FrameSource, priors_root: str | Path, *, size: tuple[int, int] | None = None,
+                  options: dict[str, Any] | None = None, resume: bool = True, overwrite: bool = False,
+                  progress: ProgressFn | None = None):
+    """(PriorSource, BuildResult or None) for a run: ``none``; a cache folder path (checked to be
+    this sequence's); or provider ``name`` built into / found in ``priors_root``. Label images
+    and mask ids are resampled to ``size`` (the run's frame size) as the run resamples labels."""
+    from gsffkit.priors.cache import CachedPriors, build_cache, sequence_identity
+
+    if name == "none":
+        return _factory("none")(source), None
+    if name not in PROVIDERS and Path(name).is_dir():
+        return CachedPriors(name, size, expect_sequence=sequence_identity(source)), None
+    producer = make_producer(name, source, **(options or {}))
+    result = build_cache(producer, source, priors_root, resume=resume, overwrite=overwrite, progress=progress)
+    return CachedPriors(result.path, size), result
+
+
+__all__ = ["PROVIDERS", "build_priors", "cached_priors", "make_producer"]

@@ -96,8 +96,7 @@ class _HFTextEncoder:
         self.family = family
         self.device = resolve_device(device)
         self.digest = weights_digest(folder)
-        label = "all-MiniLM-L6-v2" if folder == default_encoder_folder() else folder.name
-        self.name = f"{family}:{label}:{self.digest[:12]}"
+        self.name = f"{family}:{_label(folder)}:{self.digest[:12]}"
         tr = require("transformers", "priors", "text encoders")
         try:
             self.tokenizer = tr.AutoTokenizer.from_pretrained(str(folder), local_files_only=True)
@@ -140,16 +139,30 @@ def default_encoder_folder() -> Path:
     return Path(pkg.get_model_path())
 
 
-@functools.lru_cache(maxsize=4)
-def _load(folder: str, device: str | None) -> _HFTextEncoder:
-    path = Path(folder)
+def _family(path: Path) -> str:
     mtype = model_type(path, "text_encoder")
     if mtype in ("clip", "clip_text_model"):
-        return _HFTextEncoder(path, "clip", device)
+        return "clip"
     if mtype in ("grounding-dino", "sam", "clip_vision_model", "sam_vision_model"):
         raise PriorError(f"model type {mtype!r} is not a text encoder; pass a CLIP or sentence-embedding folder"
                          + where(path=path, param="text_encoder"))
-    return _HFTextEncoder(path, "sentence", device)
+    return "sentence"
+
+
+def _label(folder: Path) -> str:
+    return "all-MiniLM-L6-v2" if folder == default_encoder_folder() else folder.name
+
+
+def text_encoder_id(spec: str | None = None) -> str:
+    """The ``name`` the encoder ``spec`` will have (family:folder:digest), without loading it."""
+    folder = _resolved(spec)
+    return f"{_family(folder)}:{_label(folder)}:{weights_digest(folder)[:12]}"
+
+
+@functools.lru_cache(maxsize=4)
+def _load(folder: str, device: str | None) -> _HFTextEncoder:
+    path = Path(folder)
+    return _HFTextEncoder(path, _family(path), device)
 
 
 def encoder_folder(spec: str | None) -> Path:
@@ -163,11 +176,15 @@ def encoder_folder(spec: str | None) -> Path:
 
 def load_text_encoder(spec: str | None = None, device: str | None = None) -> TextEncoder:
     """The text encoder ``spec`` names (see the module docstring); loaded once per process."""
+    return _load(str(_resolved(spec)), device)
+
+
+def _resolved(spec: str | None) -> Path:
     folder = encoder_folder(spec)
     if folder == default_encoder_folder():
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    return _load(str(folder.resolve() if folder.exists() else folder), device)
+    return folder.resolve() if folder.exists() else folder
 
 
-__all__ = ["TextEncoder", "load_text_encoder", "encoder_folder", "weights_digest", "model_type",
+__all__ = ["TextEncoder", "load_text_encoder", "text_encoder_id", "encoder_folder", "weights_digest", "model_type",
            "resolve_device", "ENV_VAR"]
