@@ -14,6 +14,18 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
     || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libusb-1.0-0; }
 fi
 
+if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1 \
+   && command -v apt-get >/dev/null 2>&1; then
+  # headless chromium opens the HTML report in tests/eval/test_report_html.py (skipped without it);
+  # only as root or with password-less sudo, and a failure leaves the set-up going
+  SUDO=""; [ "$(id -u)" = 0 ] || SUDO="sudo"
+  if [ -z "$SUDO" ] || sudo -n true 2>/dev/null; then
+    { $SUDO apt-get install -y -qq chromium >/dev/null 2>&1 \
+      || { $SUDO apt-get update -qq >/dev/null 2>&1 && $SUDO apt-get install -y -qq chromium >/dev/null 2>&1; }; } \
+      || echo "setup: could not install chromium; the report's browser test will skip" >&2
+  fi
+fi
+
 [ -x .venv/bin/python ] || python3 -m venv .venv
 if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   # shellcheck disable=SC2086

@@ -53,6 +53,63 @@ class RenderEval:
 
 
 @dataclass(frozen=True)
+class FrameImages:
+    """Ground-truth and rendered images of one evaluated frame, as the evaluation computed them
+    (kept for the HTML report's image grid; not part of metrics.json). Downsized to at most
+    ``max_width`` pixels wide when captured (rgb by area averaging, depth and labels nearest)."""
+
+    index: int  # store frame index
+    gt_rgb: np.ndarray  # [H, W, 3] float32 in [0, 1]
+    rgb: np.ndarray  # rendered, clamped to [0, 1]
+    gt_depth: np.ndarray  # [H, W] float32 metres, 0 = invalid
+    depth: np.ndarray  # rendered
+    gt_labels: np.ndarray | None = None  # [H, W] int32 class ids (None without labels)
+    labels: np.ndarray | None = None  # decoded from the rendered features
+
+    @classmethod
+    def capture(cls, index: int, gt_rgb, rgb, gt_depth, depth, gt_labels=None, labels=None,
+                max_width: int = 320) -> "FrameImages":
+        import cv2
+
+        def arr(x, dtype):
+            if x is None:
+                return None
+            x = x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+            return np.ascontiguousarray(x, dtype=dtype)
+
+        im = [arr(gt_rgb, np.float32), arr(rgb, np.float32), arr(gt_depth, np.float32), arr(depth, np.float32),
+              arr(gt_labels, np.int32), arr(labels, np.int32)]
+        h, w = im[0].shape[:2]
+        if w > max_width:
+            size = (max_width, max(1, round(h * max_width / w)))
+            im = [None if x is None else cv2.resize(x if x.dtype != np.int32 else x.astype(np.float32), size,
+                                                    interpolation=cv2.INTER_AREA if k < 2 else cv2.INTER_NEAREST)
+                  for k, x in enumerate(im)]
+            im = [x if x is None or k < 4 else x.astype(np.int32) for k, x in enumerate(im)]
+        return cls(int(index), *im)
+
+
+@dataclass(frozen=True)
+class TrajectoryDetails:
+    """Per-frame positions and errors behind the ATE (for the report's plots; not in metrics.json)."""
+
+    frame_indices: np.ndarray  # [N] store frame index of each processed frame
+    keyframe: np.ndarray  # [N] bool
+    est: np.ndarray  # [N, 3] estimated camera centres, after the alignment below
+    gt: np.ndarray  # [N, 3] ground-truth camera centres, NaN where the GT pose is invalid
+    error_m: np.ndarray  # [N] |est - gt| per frame in metres, NaN where the GT pose is invalid
+    alignment: str  # how est was aligned (the headline ATE's protocol), or "no ground truth"
+
+
+@dataclass(frozen=True)
+class EvalDetails:
+    """What the report draws beyond metrics.json: per-frame trajectory errors and a few images."""
+
+    trajectory: TrajectoryDetails | None = None
+    images: tuple[FrameImages, ...] = ()
+
+
+@dataclass(frozen=True)
 class RunMetrics:
     """Everything ``evaluate_run`` measured; ``metrics.json`` is ``to_dict()``."""
 
@@ -67,6 +124,7 @@ class RunMetrics:
     unavailable: tuple[Unavailable, ...]
     eval_seconds: float
     extra: dict[str, Any] = field(default_factory=dict)
+    details: EvalDetails | None = field(default=None, repr=False, compare=False)  # for the report only
 
     @property
     def ate_rmse_cm(self) -> float | None:

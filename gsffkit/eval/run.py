@@ -13,7 +13,11 @@
   the store's class id of the same name (:func:`gsffkit.engine.features.vocabulary_class_ids`);
 - render fps: frames rendered per second of render calls over those frames (features included
   when the run is semantic);
-- LPIPS: recorded as unavailable (no offline backbone weights here).
+- LPIPS: recorded as not computed, with the reason (:mod:`gsffkit.eval.lpips`: no weights
+  given, torchvision missing, ...); a bad ``lpips_weights`` file fails before any work.
+
+With ``write`` the run's ``report/`` (report.md, report.json, index.html) is written as well;
+``report_frames`` evaluated frames (evenly spread) keep their GT and rendered images for it.
 
 Frames stored at another resolution than the run used (``--downscale`` / ``--resolution``;
 ``RunInfo.extra["resolution"] = [W, H]``) are resized as the run resized them: rgb with
@@ -38,8 +42,16 @@ from gsffkit.engine.checkpoint import load_decoder, load_map
 from gsffkit.engine.features import decode_vocabulary_labels, vocabulary_class_ids
 from gsffkit.engine.render import Camera, RenderSettings, render
 from gsffkit.errors import EvalError, GsffError
-from gsffkit.eval.records import FrameRenderMetrics, RenderEval, RunMetrics
-from gsffkit.eval.render_metrics import Unavailable, depth_l1_cm, lpips_unavailable, psnr, ssim
+from gsffkit.eval.lpips import lpips_status, resolve_weights
+from gsffkit.eval.records import (
+    EvalDetails,
+    FrameImages,
+    FrameRenderMetrics,
+    RenderEval,
+    RunMetrics,
+    TrajectoryDetails,
+)
+from gsffkit.eval.render_metrics import Unavailable, depth_l1_cm, psnr, ssim
 from gsffkit.eval.report import write_report
 from gsffkit.eval.semantic_metrics import ConfusionAccumulator, SemanticProtocol, decode_labels
 from gsffkit.eval.trajectory_metrics import AteProtocol, AteResult, ate, rpe
@@ -79,7 +91,8 @@ def _vocabulary_classes(names, seq_info, unavailable: list) -> tuple[int, np.nda
 
 def evaluate_run(run_dir: str | Path, store: FrameSource, *, every: int = 5, render_settings=None,
                  device: str | None = None, backend: str | None = None, progress=None,
-                 write: bool = True) -> RunMetrics:
+                 write: bool = True, lpips_weights: str | Path | None = None,
+                 report_frames: int = 4) -> RunMetrics:
     """Evaluate run folder ``run_dir`` against ``store`` (a FrameSource with ground truth:
     the sequence store the run read; :func:`gsffkit.pipeline.evaluate` finds it). Writes
     ``metrics.json`` and ``report/`` (report.md + report.json) atomically unless ``write`` is False.
@@ -94,6 +107,9 @@ def evaluate_run(run_dir: str | Path, store: FrameSource, *, every: int = 5, ren
     info = read_run_info(run_dir)
     if every < 1:
         raise EvalError(f"every must be >= 1, got {every} (param=every)")
+    if report_frames < 0:
+        raise EvalError(f"report_frames must be >= 0, got {report_frames} (param=report_frames)")
+    weights = resolve_weights(lpips_weights)
     traj = read_tum(paths.trajectory)
     frame_idx = list(info.frame_indices)
     if len(traj) != len(frame_idx):
@@ -102,11 +118,11 @@ def evaluate_run(run_dir: str | Path, store: FrameSource, *, every: int = 5, ren
     if not frame_idx:
         raise EvalError(f"run processed no frame (path={paths.info})")
     return _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, backend, progress,
-                     write, t_start)
+                     write, t_start, weights, report_frames)
 
 
 def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device, backend, progress, write,
-              t_start):
+              t_start, weights=None, report_frames=4):
     frame_idx = list(info.frame_indices)
     n_store = len(store)
     bad = [i for i in frame_idx if not 0 <= i < n_store]
@@ -143,6 +159,10 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
             rpe_res = rpe(est, gt, delta=1)
         except EvalError as exc:
             unavailable.append(Unavailable("rpe", str(exc)))
+    traj_details = _trajectory_details(est, gt, frame_idx, kf_pos, ates)
+    keep_images = set(np.unique(np.linspace(0, len(eval_pos) - 1, min(report_frames, len(eval_pos)))
+                                .round().astype(int)).tolist()) if report_frames else set()
+    images: list[FrameImages] = []
 
     # ---------------------------------------------------------------- rendering
     render_eval, sem = None, None
@@ -204,6 +224,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
                     unavailable.append(Unavailable("ssim", str(exc)))
             dl1 = depth_l1_cm(out.depth.float(), gt_depth) if bool(mask.any()) else float("nan")
             rows.append(FrameRenderMetrics(int(frame_idx[k]), p, s, dl1, dt))
+            pred_lab = None
             if acc is not None and labels is not None:
                 if class_ids is not None:  # eq. 12 over the vocabulary, mapped to class ids
                     pred_lab = decode_vocabulary_labels(decoder(out.features), decoder.vocabulary.embeddings,
@@ -211,6 +232,9 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
                 else:
                     pred_lab = decode_labels(out.features, K).cpu().numpy()
                 acc.update(pred_lab, labels)
+            if write and n in keep_images:
+                images.append(FrameImages.capture(frame_idx[k], gt_rgb, pred, gt_depth, out.depth.float(),
+                                                  labels if pred_lab is not None else None, pred_lab))
             report(progress, "eval", len(frame_idx) + n + 1, total, step="render", psnr=p)
         psnrs = [r.psnr_db for r in rows]
         render_eval = RenderEval(
@@ -229,11 +253,11 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
                 sem = acc.result(SemanticProtocol(), class_names=info.class_names or store.info.class_names)
             except EvalError as exc:
                 unavailable.append(Unavailable("semantic", str(exc)))
-    unavailable.append(lpips_unavailable())
+    unavailable.append(lpips_status(weights))
     metrics = RunMetrics(
         run_dir=str(run_dir), sequence=info.sequence, num_frames=len(frame_idx), num_keyframes=len(kf_pos),
         ate=tuple(ates), rpe=rpe_res, render=render_eval, semantic=sem, unavailable=tuple(unavailable),
-        eval_seconds=time.perf_counter() - t_start,
+        eval_seconds=time.perf_counter() - t_start, details=EvalDetails(traj_details, tuple(images)),
     )
     if write:
         atomic_write_text(paths.metrics, json.dumps(metrics.to_dict(), indent=2, allow_nan=False) + "\n")
@@ -241,3 +265,19 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
     log.info("evaluated %s: ATE %.3f cm", run_dir, metrics.ate_rmse_cm if metrics.ate_rmse_cm is not None
              else float("nan"))
     return metrics
+
+
+def _trajectory_details(est, gt, frame_idx, kf_pos, ates) -> TrajectoryDetails:
+    """Camera centres after the headline ATE's alignment and the error of each frame."""
+    head = next((a for a in ates if a.protocol == AteProtocol()), None)
+    pe = est[:, :3, 3]
+    pg = gt[:, :3, 3]
+    kf = np.zeros(len(frame_idx), dtype=bool)
+    kf[kf_pos] = True
+    if head is None:
+        return TrajectoryDetails(np.asarray(frame_idx), kf, pe.copy(), pg.copy(), np.full(len(pe), np.nan),
+                                 "not aligned: no ground truth")
+    aligned = head.alignment.apply_points(pe)
+    valid = np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)
+    err = np.where(valid, np.linalg.norm(aligned - np.where(valid[:, None], pg, 0.0), axis=1), np.nan)
+    return TrajectoryDetails(np.asarray(frame_idx), kf, aligned, pg.copy(), err, head.protocol.describe())
