@@ -51,7 +51,7 @@ from gsffkit.structures import FrameSource, PriorFrame, Vocabulary
 
 log = logging.getLogger(__name__)
 
-FORMAT = "gsffkit.priors"
+FORMAT = "gsffkit-prior-cache"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 VOCAB_FILE = "vocabulary.npz"
