@@ -34,6 +34,7 @@ from gsffkit.workspace import RunRef, SequenceRef, Workspace
 if TYPE_CHECKING:  # the heavy stages load on first use, so `gsffkit --help` stays instant
     from gsffkit.engine.state import SlamResult
     from gsffkit.eval import RunMetrics
+    from gsffkit.eval.table import Comparison
     from gsffkit.io.store import StoreCheck
     from gsffkit.system import SystemReport
 
@@ -333,12 +334,14 @@ def _evaluate_after_run(run_dir: Path, store: FrameSource, progress, device) -> 
 # ----------------------------------------------------------------------------- evaluate
 def evaluate(run: str | None = None, *, workspace: Workspace | None = None, store: str | Path | None = None,
              every: int = 5, backend: str | None = None, device: str | None = None,
-             progress: ProgressFn | None = None) -> RunMetrics:
-    """``gsffkit eval``: metrics + report for a run (default: the last run).
+             progress: ProgressFn | None = None, lpips_weights: str | Path | None = None) -> RunMetrics:
+    """``gsffkit eval``: metrics + report (report.md, report.json, index.html) for a run
+    (default: the last run).
 
     The ground truth comes from ``store`` (a sequence store folder), else the store the run
     read, else the workspace's sequence of the run's name (a store moved or re-ingested).
-    ``device`` None or "auto": the run's device when available, else cpu.
+    ``device`` None or "auto": the run's device when available, else cpu. ``lpips_weights``:
+    a local LPIPS weights file (default $GSFFKIT_LPIPS_WEIGHTS; :mod:`gsffkit.eval.lpips`).
     """
     from gsffkit.eval import evaluate_run
     from gsffkit.io.store import SequenceStore
@@ -349,7 +352,33 @@ def evaluate(run: str | None = None, *, workspace: Workspace | None = None, stor
     info = read_run_info(ref.path)
     with SequenceStore(_ground_truth_store(ws, info, store)) as src:
         return evaluate_run(ref.path, src, every=every, backend=backend,
-                            device=None if device in (None, "auto") else device, progress=progress)
+                            device=None if device in (None, "auto") else device, progress=progress,
+                            lpips_weights=lpips_weights)
+
+
+def compare(runs, *, workspace: Workspace | None = None, out: str | Path | None = None, name: str | None = None,
+            overwrite: bool = False) -> Comparison:
+    """``gsffkit eval A B ...``: the results table of evaluated runs (one row each, from their
+    metrics.json; nothing is re-evaluated) as table.md / table.csv / table.html in ``out``,
+    default ``<workspace>/comparisons/<name>/`` (``name`` default: the run ids joined by
+    ``-vs-``). An existing folder is kept unless ``overwrite``."""
+    from gsffkit.eval.table import compare_runs
+
+    ws = workspace or Workspace()
+    refs = [ws.resolve_run(r) for r in runs]
+    if out is None:
+        name = name or _comparison_name([r.run_id for r in refs])
+        if not name or name.startswith(".") or any(c in name for c in "/\\"):
+            raise ConfigError(f"comparison name '{name}' must be one folder name: no '/', no leading '.'"
+                              " (param=--name)")
+        out = ws.root / "comparisons" / name
+    return compare_runs([r.path for r in refs], out, labels=[f"{r.sequence.key}/{r.run_id}" for r in refs],
+                        overwrite=overwrite)
+
+
+def _comparison_name(run_ids: list[str]) -> str:
+    joined = "-vs-".join(run_ids)
+    return joined if len(joined) <= 100 else f"{run_ids[0]}-and-{len(run_ids) - 1}-more"
 
 
 def _ground_truth_store(ws: Workspace, info: RunInfo, store: str | Path | None) -> Path:

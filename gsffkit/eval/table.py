@@ -218,3 +218,33 @@ def write_table(rows: Sequence[ResultsRow], out_dir: str | Path, *, title: str =
         (tmp / "table.csv").write_text(render_csv(rows), encoding="utf-8")
         (tmp / "table.html").write_text(render_html(rows, title or "gsffkit results"), encoding="utf-8")
     return TablePaths(out_dir, out_dir / "table.md", out_dir / "table.csv", out_dir / "table.html")
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """What ``gsffkit eval A B ...`` wrote: one row per run, in the order given."""
+
+    rows: tuple[ResultsRow, ...]
+    runs: tuple[Path, ...]
+    paths: TablePaths
+
+
+def compare_runs(run_dirs: Sequence[str | Path], out_dir: str | Path, *, labels: Sequence[str] | None = None,
+                 title: str = "", overwrite: bool = False) -> Comparison:
+    """The results table of evaluated runs (their metrics.json; nothing is re-evaluated) in
+    ``out_dir``. A run given twice, or one without metrics.json, is an :class:`EvalError`
+    raised before anything is written."""
+    runs = [Path(r) for r in run_dirs]
+    if not runs:
+        raise EvalError("no run to compare (param=RUN)")
+    if labels is not None and len(labels) != len(runs):
+        raise EvalError(f"{len(labels)} labels for {len(runs)} runs (param=labels)")
+    seen: dict[Path, int] = {}
+    for k, r in enumerate(runs):
+        key = r.resolve()
+        if key in seen:
+            raise EvalError(f"run given twice (arguments {seen[key] + 1} and {k + 1})" + where(path=r, param="RUN"))
+        seen[key] = k
+    rows = tuple(ResultsRow.from_run(r, None if labels is None else labels[k]) for k, r in enumerate(runs))
+    paths = write_table(rows, out_dir, title=title or f"gsffkit: {len(rows)} runs compared", overwrite=overwrite)
+    return Comparison(rows, tuple(runs), paths)
