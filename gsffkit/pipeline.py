@@ -20,12 +20,15 @@ import contextlib
 import dataclasses
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from gsffkit.errors import ConfigError, DatasetError, StoreError, WorkspaceError, where
+from gsffkit.atomic import naming_os_errors
+from gsffkit.errors import ConfigError, DatasetError, GsffError, StoreError, WorkspaceError, where
+from gsffkit.locks import entry_lock
 from gsffkit.log import ProgressFn
 from gsffkit.runinfo import RunInfo, RunOptions
 from gsffkit.structures import FrameSource, SequenceInfo
@@ -113,20 +116,22 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
             raise ConfigError(f"store name '{seq_name}' must be one folder name: no '/', no leading '.'"
                               f" (param=--name)")
         dest = ws.sequence_dir(dataset, seq_name)
-        if dest.exists() and not overwrite:
-            if not (dest / "manifest.json").is_file():  # the writer never deletes what is not a store
-                raise StoreError(f"an incomplete store (no manifest.json) is in the way; remove the folder to "
-                                 f"ingest again (path={dest})")
-            raise StoreError(f"sequence store already exists; pass --overwrite to replace it (path={dest})")
-        if len(source) == 0:
-            raise DatasetError(f"no frames found (path={getattr(source.info, 'source_path', spec)})")
-        fp = fingerprint(source)  # sources without files (synthetic) hash their SequenceInfo
-        # folders this call creates above the store; removed again if the write fails
+        # folders this call creates above the store (the lock's too); removed again if it fails
         created = [d for d in (dest.parent, dest.parent.parent, ws.root) if not d.exists()]
-        t0 = time.perf_counter()
         try:
-            info = write_store(source, dest, overwrite=overwrite, progress=progress, fingerprint=fp,
-                               config=store_config)
+            # one writer per store, from the --overwrite decision to the final rename (gsffkit.locks)
+            with entry_lock(dest, what="sequence store"):
+                if dest.exists() and not overwrite:
+                    if not (dest / "manifest.json").is_file():  # the writer never deletes what is not a store
+                        raise StoreError(f"an incomplete store (no manifest.json) is in the way; remove the "
+                                         f"folder to ingest again (path={dest})")
+                    raise StoreError(f"sequence store already exists; pass --overwrite to replace it (path={dest})")
+                if len(source) == 0:
+                    raise DatasetError(f"no frames found (path={getattr(source.info, 'source_path', spec)})")
+                fp = fingerprint(source)  # sources without files (synthetic) hash their SequenceInfo
+                t0 = time.perf_counter()
+                info = write_store(source, dest, overwrite=overwrite, progress=progress, fingerprint=fp,
+                                   config=store_config)
         except BaseException:
             for d in created:
                 with contextlib.suppress(OSError):
@@ -183,7 +188,8 @@ def run(sequence: str | None = None, *, workspace: Workspace | None = None, opti
     ref = ws.resolve_sequence(sequence)
     with SequenceStore(ref.path) as store:
         out = run_source(store, ws.runs_dir(ref.dataset, ref.name), options, sequence=ref.key,
-                         store_path=str(ref.path), progress=progress, callback=callback)
+                         store_path=str(ref.path), progress=progress, callback=callback,
+                         priors_dir=ws.priors_dir(ref.dataset, ref.name))
     ws.remember_run(RunRef(ref, out.run_dir.name, out.run_dir))
     return out
 
@@ -196,7 +202,7 @@ def _options(options: RunOptions | None, fields: dict[str, Any]) -> RunOptions:
 
 def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = RunOptions(), *,
                sequence: str = "", store_path: str = "", progress: ProgressFn | None = None,
-               callback=None) -> RunOutcome:
+               callback=None, priors_dir: str | Path | None = None) -> RunOutcome:
     """Run the engine on any FrameSource (a SequenceStore, an in-memory scene) into
     ``runs_dir/<run-id>/``, evaluated against ``source`` when it has ground truth.
 
@@ -212,8 +218,8 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     from gsffkit.engine.render import select_backend
     from gsffkit.engine.slam import run_slam
     from gsffkit.frames import ObservationSequence, ResizedSource, parse_frames, target_size
-    from gsffkit.priors import build_priors
-    from gsffkit.runinfo import find_partial, start_partial
+    from gsffkit.priors import run_priors
+    from gsffkit.runinfo import OPTIONS_FILE, find_partial, start_partial
 
     runs_dir = Path(runs_dir)
     t_start = time.perf_counter()
@@ -229,30 +235,45 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     view = ResizedSource(source, size)
     positions = parse_frames(options.frames, len(view))
     observations = ObservationSequence(view, positions)
-    priors = build_priors(options.priors, view)
+    # the prior cache of the workspace (priors_dir; built when missing), auto -> gt | none
+    priors, prior_name = run_priors(options.priors, source, view, size, priors_dir, options=options.prior_options,
+                                    progress=progress)
+    options = dataclasses.replace(options, priors=prior_name)
+    cfg = _fit_feature_dim(cfg, priors, options.overrides)
     backend = select_backend(cfg.render, device)
     # everything above can reject the options: only then is a partial folder created
     if not options.resume:
         run_id = options.run_id or f"{preset_name}-{options.priors}-{time.strftime('%Y%m%d-%H%M%S')}"
         options = dataclasses.replace(options, run_id=run_id, preset=preset_name)
     final = runs_dir / options.run_id
-    if final.exists() and not options.overwrite:
-        raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
-    if not options.resume:
-        partial = start_partial(runs_dir, options)
-    log.info("run %s: %d frames of %s at %s, preset %s, priors %s, device %s, backend %s", options.run_id,
-             len(positions), sequence or "source", size or source.info.intrinsics.size, preset_name, options.priors,
-             device, backend)
-    hint_resolution(size or source.info.intrinsics.size, preset_name, device)
+    # one writer per run id (its partial folder included), from the --overwrite decision to the
+    # final rename; a second run or resume of the same id fails at once (gsffkit.locks)
+    with naming_os_errors(final), entry_lock(final, what="run"):
+        if final.exists() and not options.overwrite:
+            raise WorkspaceError(f"run '{options.run_id}' already exists (pass --overwrite to replace it)" + where(final))
+        if not options.resume:
+            partial = start_partial(runs_dir, options)
+        elif not (partial / OPTIONS_FILE).is_file():  # finished by a writer that held the lock before us
+            raise WorkspaceError(f"interrupted run '{options.run_id}' is gone (another process finished it)"
+                                 + where(partial))
+        log.info("run %s: %d frames of %s at %s, preset %s, priors %s, device %s, backend %s", options.run_id,
+                 len(positions), sequence or "source", size or source.info.intrinsics.size, preset_name, options.priors,
+                 device, backend)
+        hint_resolution(size or source.info.intrinsics.size, preset_name, device)
 
-    ckpt_dir = partial / "checkpoint"
-    resume = options.resume and checkpoint_exists(ckpt_dir)
-    if options.resume and not resume:
-        log.info("no checkpoint in %s yet; starting from the first frame", partial)
-    result = run_slam(observations, priors, cfg, callback=_progress_callback(progress, callback),
-                      checkpoint_dir=ckpt_dir, resume=resume, device=device)
-    info = _write_run(partial, final, options, cfg, result, observations, view.info,
-                      sequence=sequence, store_path=str(store_path), device=device, backend=backend)
+        ckpt_dir = partial / "checkpoint"
+        resume = options.resume and checkpoint_exists(ckpt_dir)
+        if options.resume and not resume:
+            log.info("no checkpoint in %s yet; starting from the first frame", partial)
+        try:
+            result = run_slam(observations, priors, cfg, callback=_progress_callback(progress, callback),
+                              checkpoint_dir=ckpt_dir, resume=resume, device=device)
+        except (GsffError, OSError):  # e.g. a damaged store: a new partial with nothing to resume goes
+            if not options.resume and not checkpoint_exists(ckpt_dir):
+                shutil.rmtree(partial, ignore_errors=True)
+            raise
+        info = _write_run(partial, final, options, cfg, result, observations, view.info,
+                          sequence=sequence, store_path=str(store_path), device=device, backend=backend)
     log.info("run written to %s (%.1f s, %d keyframes, %d Gaussians)", final, time.perf_counter() - t_start,
              len(result.keyframe_indices), len(result.gmap))
     metrics = None
@@ -329,6 +350,52 @@ def _evaluate_after_run(run_dir: Path, store: FrameSource, progress, device) -> 
         log.info("the sequence has no ground truth; skipping metrics")
         return None
     return evaluate_run(run_dir, store, progress=progress, device=str(device))
+
+
+def _fit_feature_dim(cfg, priors, overrides):
+    """A label prior with more classes than the field's channels raises ``feature_dim`` to the
+    class count (logged; the run's config.json records it); an explicit --set feature_dim wins."""
+    from gsffkit.config import split_override
+
+    need = int(priors.num_classes) if priors.kind == "labels" else 0
+    if need > cfg.feature_dim and "feature_dim" not in {split_override(o)[0] for o in overrides}:
+        log.info("the label prior has %d classes: feature_dim %d -> %d", need, cfg.feature_dim, need)
+        cfg = dataclasses.replace(cfg, feature_dim=need)
+    return cfg
+
+
+# ----------------------------------------------------------------------------- priors
+@dataclass(frozen=True)
+class PriorsResult:
+    cache: Path  # the cache folder
+    kind: str  # the provider
+    frames_computed: int  # 0 when cached
+    frames_total: int  # prior frames in the cache
+    cached: bool  # True: found complete, nothing computed
+    seconds: float
+
+
+def priors(sequence: str | None = None, *, kind: str = "gt", options: tuple[str, ...] | list[str] = (),
+           workspace: Workspace | None = None, resume: bool = False, overwrite: bool = False,
+           progress: ProgressFn | None = None) -> PriorsResult:
+    """``gsffkit priors``: build (or find) the prior cache of provider ``kind`` for a stored
+    sequence (default: the last ingested) in ``priors/<dataset>/<name>/<kind>-<hash>/``.
+    ``options`` are ``key=value`` strings (``-o``); ``resume`` continues a half-built cache;
+    ``overwrite`` rebuilds a complete one."""
+    from gsffkit.io.store import SequenceStore
+    from gsffkit.priors import make_producer, parse_prior_options, resolve_auto
+    from gsffkit.priors.cache import build_cache
+
+    ws = workspace or Workspace()
+    ref = ws.resolve_sequence(sequence)
+    with SequenceStore(ref.path) as store:
+        kind = resolve_auto(kind, store)
+        if kind == "none":
+            raise ConfigError("--priors none has nothing to cache (param=--priors)")
+        producer = make_producer(kind, store, **parse_prior_options(options))
+        res = build_cache(producer, store, ws.priors_dir(ref.dataset, ref.name), resume=resume,
+                          overwrite=overwrite, progress=progress)
+    return PriorsResult(res.path, res.kind, res.frames_computed, res.frames_total, res.cached, res.seconds)
 
 
 # ----------------------------------------------------------------------------- evaluate
@@ -436,6 +503,7 @@ class SequenceSummary:
     manifest: dict[str, Any]
     size_bytes: int
     runs: tuple[RunRef, ...] = ()
+    caches: tuple = ()  # gsffkit.priors.cache.CacheSummary of each complete prior cache
 
 
 @dataclass(frozen=True)
@@ -469,7 +537,10 @@ def list_sequences(workspace: Workspace | None = None) -> list[SequenceSummary]:
         except json.JSONDecodeError as exc:
             raise WorkspaceError(f"manifest is not valid JSON (path={ref.path / 'manifest.json'}): {exc}") from None
         size = sum(p.stat().st_size for p in ref.path.iterdir() if p.is_file())
-        out.append(SequenceSummary(ref, manifest, size, tuple(ws.runs(ref))))
+        from gsffkit.priors.cache import list_caches
+
+        out.append(SequenceSummary(ref, manifest, size, tuple(ws.runs(ref)),
+                                   tuple(list_caches(ws.priors_dir(ref.dataset, ref.name)))))
     return out
 
 
@@ -477,6 +548,7 @@ def list_sequences(workspace: Workspace | None = None) -> list[SequenceSummary]:
 class CheckOutcome:
     sequence: SequenceRef
     result: StoreCheck  # ok, frames, problems
+    priors: tuple = ()  # gsffkit.priors.cache.CacheCheck of each prior cache of the sequence
 
 
 def check(spec: str | None = None, *, workspace: Workspace | None = None,
@@ -486,4 +558,13 @@ def check(spec: str | None = None, *, workspace: Workspace | None = None,
 
     ws = workspace or Workspace()
     ref = ws.resolve_sequence(spec)
-    return CheckOutcome(ref, check_store(ref.path, progress=progress))
+    from gsffkit.io.store import SequenceStore
+    from gsffkit.priors.cache import list_caches, sequence_identity, verify_cache
+
+    result = check_store(ref.path, progress=progress)
+    caches = list_caches(ws.priors_dir(ref.dataset, ref.name))
+    expect = None
+    if caches and result.ok:
+        with SequenceStore(ref.path) as store:
+            expect = sequence_identity(store)
+    return CheckOutcome(ref, result, tuple(verify_cache(c.path, expect) for c in caches))

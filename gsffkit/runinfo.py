@@ -26,6 +26,7 @@ from typing import Any
 from gsffkit.atomic import atomic_dir, atomic_write_text
 from gsffkit.config import bounded, check_fields
 from gsffkit.errors import WorkspaceError, where
+from gsffkit.locks import EntryLocked, is_locked
 
 OPTIONS_FILE = "options.json"
 
@@ -34,8 +35,11 @@ OPTIONS_FILE = "options.json"
 class RunOptions:
     """Options of one run (the flags of ``gsffkit run``)."""
 
-    priors: str = "gt"
-    """Prior provider: gt | none (gsffkit.priors.PROVIDERS)."""
+    priors: str = "auto"
+    """Prior provider (gsffkit.priors.PROVIDERS) or a prior cache folder; auto: gt when the
+    sequence has labels, else none (the run records which)."""
+    prior_options: tuple[str, ...] = ()
+    """``key=value`` options of the prior provider (``-o``), e.g. ``ratio=0.3``."""
     preset: str | None = None
     """paper | speedup | cpu; None: cpu on CPU, paper on CUDA."""
     overrides: tuple[str, ...] = ()
@@ -63,6 +67,7 @@ class RunOptions:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["overrides"] = list(self.overrides)
+        d["prior_options"] = list(self.prior_options)
         d["resolution"] = list(self.resolution) if self.resolution else None
         return d
 
@@ -70,6 +75,7 @@ class RunOptions:
     def from_dict(cls, d: dict[str, Any]) -> "RunOptions":
         d = dict(d)
         d["overrides"] = tuple(d.get("overrides", ()))
+        d["prior_options"] = tuple(d.get("prior_options", ()))
         d["resolution"] = tuple(d["resolution"]) if d.get("resolution") else None
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})
@@ -182,24 +188,45 @@ def start_partial(runs_dir: Path, options: RunOptions) -> Path:
     if partial.exists():
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
-    atomic_write_text(partial / OPTIONS_FILE, json.dumps(options.to_dict(), indent=1))
+    try:
+        atomic_write_text(partial / OPTIONS_FILE, json.dumps(options.to_dict(), indent=1))
+    except BaseException:  # (a full disk) no partial without its options
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
     return partial
 
 
 def find_partial(runs_dir: Path, run_id: str | None) -> tuple[Path, RunOptions]:
-    """The interrupted run ``run_id`` (default: the newest) and the options it was started with."""
+    """The interrupted run ``run_id`` (default: the newest) and the options it was started with.
+
+    Interrupted means: its options.json is there, no finished run of its id exists, and no live
+    process holds its lock (:mod:`gsffkit.locks`; a run in progress in another process is
+    not picked, and named with ``run_id`` it is an error)."""
     runs_dir = Path(runs_dir)
     if run_id:
         p = partial_dir(runs_dir, run_id)
         if not (p / OPTIONS_FILE).is_file():
             raise WorkspaceError(f"no interrupted run '{run_id}' to resume" + where(p))
+        if is_locked(runs_dir / run_id):
+            raise EntryLocked(f"run '{run_id}' is still being written by another gsffkit process; "
+                              "it is not interrupted" + where(p))
     else:
-        cands = sorted((p for p in runs_dir.glob(".*.partial") if (p / OPTIONS_FILE).is_file()),
+        cands = sorted((p for p in runs_dir.glob(".*.partial") if _interrupted(p)),
                        key=lambda p: p.stat().st_mtime) if runs_dir.is_dir() else []
         if not cands:
             raise WorkspaceError("no interrupted run to resume" + where(runs_dir))
         p = cands[-1]
-    return p, RunOptions.from_dict(json.loads((p / OPTIONS_FILE).read_text()))
+    try:
+        return p, RunOptions.from_dict(json.loads((p / OPTIONS_FILE).read_text()))
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, AttributeError) as exc:
+        raise WorkspaceError(f"the interrupted run's options are unreadable ({type(exc).__name__}); --resume "
+                             f"cannot continue it" + where(p / OPTIONS_FILE)) from None
+
+
+def _interrupted(partial: Path) -> bool:
+    run_id = partial.name[1:-len(".partial")]
+    final = partial.parent / run_id
+    return (partial / OPTIONS_FILE).is_file() and not final.exists() and not is_locked(final)
 
 
 def finish_run(partial: Path, final: Path, *, config: dict[str, Any], info: RunInfo, write_trajectory,

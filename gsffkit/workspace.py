@@ -16,6 +16,7 @@ from pathlib import Path
 
 from gsffkit.atomic import atomic_write_text
 from gsffkit.errors import WorkspaceError
+from gsffkit.locks import entry_lock
 
 DEFAULT_ROOT = "./gsff-work"
 
@@ -41,6 +42,8 @@ class RunRef:
 class Workspace:
     def __init__(self, root: str | Path | None = None):
         self.root = Path(root or os.environ.get("GSFFKIT_HOME") or DEFAULT_ROOT)
+        if self.root.exists() and not self.root.is_dir():
+            raise WorkspaceError(f"the workspace path is a file, not a folder (path={self.root})")
 
     # ------------------------------------------------------------------ layout
     def sequence_dir(self, dataset: str, name: str) -> Path:
@@ -66,9 +69,11 @@ class Workspace:
         return {}
 
     def _set_state(self, **kv) -> None:
-        s = self._state()
-        s.update(kv)
-        atomic_write_text(self._state_path(), json.dumps(s, indent=2))
+        # read-modify-write under the state file's lock (waiting: it is held for microseconds)
+        with entry_lock(self._state_path(), what="workspace state", wait=True):
+            s = self._state()
+            s.update(kv)
+            atomic_write_text(self._state_path(), json.dumps(s, indent=2))
 
     def remember_sequence(self, ref: SequenceRef) -> None:
         self._set_state(last_sequence=ref.key)

@@ -21,7 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Union
 
+from gsffkit.atomic import naming_os_errors, sweep_stale
 from gsffkit.errors import ExportError, MissingExtraError
+from gsffkit.locks import entry_lock
 
 log = logging.getLogger(__name__)
 
@@ -77,15 +79,22 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *, over
     if not (run_dir / "run.json").is_file():
         raise ExportError(f"not a run folder: run.json missing (path={run_dir})")
     out = Path(out) if out is not None else run_dir / "exports" / spec.default_name
-    if out.is_dir():
+    if spec.folder and out.exists() and not overwrite:
+        raise ExportError(f"output exists (pass --overwrite to replace it) (path={out})")
+    if out.is_dir() and not spec.folder:
         out = out / spec.default_name
-    payload = spec.func(run_dir, out.name)
+    payload = spec.func(run_dir, out.name) if opts is None else spec.func(run_dir, out.name, opts)
     files = {out.name: payload} if isinstance(payload, (bytes, bytearray)) else dict(payload)
     targets = {out.parent / rel: data for rel, data in files.items()}
-    existing = [str(p) for p in targets if p.exists()]
-    if existing and not overwrite:
-        raise ExportError(f"output exists (pass --overwrite to replace it) (path={', '.join(existing)})")
-    _write_all(targets)
+    with contextlib.ExitStack() as locks:  # one writer per output file, check to rename (gsffkit.locks)
+        locks.enter_context(naming_os_errors(out))
+        for p in sorted(targets):
+            locks.enter_context(entry_lock(p, what="export"))
+        sweep_stale(out.parent, names=[p.name for p in targets if p.parent == out.parent])
+        existing = [str(p) for p in targets if p.exists()]
+        if existing and not overwrite:
+            raise ExportError(f"output exists (pass --overwrite to replace it) (path={', '.join(existing)})")
+        _write_all(targets)
     written = sorted(targets, key=lambda p: p.name != out.name)
     log.info("exported %s: %s", fmt, ", ".join(str(p) for p in written))
     return written

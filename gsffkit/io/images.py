@@ -8,11 +8,25 @@ when a file is missing, unreadable, truncated, or has the wrong dtype or channel
 - depth: 16-bit (or float32) single-channel -> float32 metres (``raw / depth_scale`` in float32),
   0 where the raw value is 0, listed as invalid (7-Scenes 65535), negative or non-finite;
 - labels: 8/16-bit single-channel -> int32 ids (0 = void).
+
+Damage that a decoder papers over is an error too: libjpeg reports recoverable damage
+("Corrupt JPEG data: bad Huffman code", "Premature end of JPEG file") only as a warning on
+stderr and OpenCV returns the half-garbage image, so JPEG decoding runs with stderr (fd 2)
+redirected to an in-memory file and any libjpeg message becomes a DatasetError naming the
+file and frame; PNG chunk CRCs are checked here (libpng only warns about bad ancillary
+chunks). Costs: benchmarks/read_verify.py.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import struct
+import sys
+import tempfile
+import threading
+import zlib
 from pathlib import Path
 
 import cv2
@@ -46,13 +60,82 @@ def read_bytes(path: Path, frame: int | None, param: str) -> np.ndarray:
         raise DatasetError(f"PNG is truncated (no IEND chunk at the end){where(path, frame, param)}")
     if head.startswith(_JPEG_MAGIC) and _JPEG_END not in data[-_JPEG_TAIL:].tobytes():
         raise DatasetError(f"JPEG is truncated (no end-of-image marker){where(path, frame, param)}")
+    if head.startswith(_PNG_MAGIC):
+        _check_png_crcs(data, path, frame, param)
     return data
+
+
+def _check_png_crcs(data: np.ndarray, path: Path, frame: int | None, param: str) -> None:
+    """Every PNG chunk's CRC32 (over its type and data), up to IEND."""
+    buf = memoryview(data.data)
+    off, n = 8, len(buf)
+    while off + 12 <= n:
+        length, = struct.unpack_from(">I", buf, off)
+        end = off + 8 + length
+        if end + 4 > n:
+            raise DatasetError(f"PNG chunk at byte {off} runs past the end of the file{where(path, frame, param)}")
+        ctype = bytes(buf[off + 4:off + 8])
+        crc, = struct.unpack_from(">I", buf, end)
+        if zlib.crc32(buf[off + 4:end]) != crc:
+            name = ctype.decode("latin-1") if ctype.isalpha() else repr(ctype)
+            raise DatasetError(f"PNG is damaged: chunk {name} at byte {off} fails its CRC{where(path, frame, param)}")
+        if ctype == b"IEND":
+            return
+        off = end + 4
+
+
+class _StderrCapture:
+    """Redirects fd 2 into an in-memory file around a C call and returns what was written
+    (libjpeg's warnings go there through fprintf). One at a time: a lock serialises users."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._fd: int | None = None
+
+    def _file(self) -> int:
+        if self._fd is None:
+            if hasattr(os, "memfd_create"):
+                self._fd = os.memfd_create("gsffkit-stderr", os.MFD_CLOEXEC)
+            else:  # pragma: no cover - non-Linux
+                fd, name = tempfile.mkstemp(prefix="gsffkit-stderr-")
+                os.unlink(name)
+                self._fd = fd
+        return self._fd
+
+    @contextlib.contextmanager
+    def __call__(self):
+        out: list[str] = []
+        with self._lock:
+            fd = self._file()
+            os.ftruncate(fd, 0)
+            with contextlib.suppress(Exception):
+                sys.stderr.flush()
+            saved = os.dup(2)
+            os.dup2(fd, 2)
+            try:
+                yield out
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+                size = os.fstat(fd).st_size
+                if size:
+                    out.append(os.pread(fd, min(size, 4096), 0).decode("utf-8", "replace"))
+
+
+_capture_stderr = _StderrCapture()
 
 
 def decode(path: Path, frame: int | None, param: str) -> np.ndarray:
     """Decode an image file as stored (cv2 IMREAD_UNCHANGED: BGR order, native dtype)."""
     data = read_bytes(path, frame, param)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if data[:2].tobytes() == _JPEG_MAGIC:
+        with _capture_stderr() as said:
+            img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        if said and img is not None:
+            msg = " ".join(said[0].split())[:160]
+            raise DatasetError(f"JPEG is damaged: the decoder reports '{msg}'{where(path, frame, param)}")
+    else:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise DatasetError(f"cannot decode image (corrupt or unsupported format){where(path, frame, param)}")
     return img

@@ -2,12 +2,20 @@
 
 Random access goes through the MCAP chunk index (``starting_at``/``ending_before`` = the
 frame's log time); ``iter`` reads the file once in order.
+
+Reading is verified (``verify=True``, the default): the summary section's CRC (footer) is
+checked at open, and every chunk's CRC of its uncompressed records when the chunk is read,
+so a flipped bit in the data a run trains on is a one-line StoreError naming the file and
+frame instead of silently different pixels. What the CRCs do not cover (the header record,
+message indexes, the chunk header's time range) is not read to build frames. The cost is one
+CRC32 pass over each decompressed chunk (benchmarks/read_verify.py, BENCHMARKS.md).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import struct
 import zlib
 from pathlib import Path
 from typing import Any, Iterator
@@ -148,8 +156,9 @@ class SequenceStore:
     Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, folder: str | Path):
+    def __init__(self, folder: str | Path, *, verify: bool = True):
         self.folder = Path(folder)
+        self.verify = bool(verify)  # chunk + summary CRCs (module docstring)
         if not self.folder.is_dir():
             raise StoreError("sequence store folder does not exist" + where(self.folder))
         self.manifest = _read_manifest(self.folder)
@@ -171,7 +180,12 @@ class SequenceStore:
                              f"{len(self._rows)} frame rows" + where(self.folder / MANIFEST_NAME))
         self._open_file()
         try:
+            if self.verify:
+                _check_summary_crc(self._f, self.path)
             summary = self._reader.get_summary()
+        except StoreError:
+            self._f.close()
+            raise
         except Exception as exc:  # mcap raises several types for a damaged file
             self._f.close()
             raise StoreError(f"sequence.mcap is corrupt ({type(exc).__name__}: {exc})" + where(self.path)) from exc
@@ -209,10 +223,10 @@ class SequenceStore:
 
     def __getstate__(self) -> dict:
         """Pickles as its folder (spawned workers reopen the store)."""
-        return {"folder": str(self.folder)}
+        return {"folder": str(self.folder), "verify": self.verify}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["folder"])
+        self.__init__(state["folder"], verify=state.get("verify", True))
 
     def __repr__(self) -> str:
         return f"SequenceStore({str(self.folder)!r}, frames={len(self)})"
@@ -221,7 +235,7 @@ class SequenceStore:
         from mcap.reader import SeekingReader
 
         self._f = open(self.path, "rb")
-        self._reader = SeekingReader(self._f)
+        self._reader = SeekingReader(self._f, validate_crcs=self.verify)
         self._pid = os.getpid()
 
     def _check_open(self) -> None:
@@ -246,7 +260,7 @@ class SequenceStore:
         except StoreError:
             raise
         except Exception as exc:
-            raise StoreError(f"cannot read frame ({type(exc).__name__}: {exc})" + where(self.path, i)) from exc
+            raise _read_error(exc, self.path, i) from None
         return self._dec.assemble(i, msgs)
 
     def __iter__(self) -> Iterator[Frame]:
@@ -266,14 +280,49 @@ class SequenceStore:
                 cur[ch.topic] = m.data
         except StoreError:
             raise
-        except Exception as exc:
-            raise StoreError(f"cannot read frames ({type(exc).__name__}: {exc})" + where(self.path, pos)) from exc
+        except Exception as exc:  # the frame being assembled when the chunk failed
+            raise _read_error(exc, self.path, pos if cur else pos + 1) from None
         if cur:
             yield self._dec.assemble(pos, cur)
         if pos + 1 != len(self):
             raise StoreError(f"read {pos + 1} frames, manifest lists {len(self)}" + where(self.path))
 
 
-def open_store(folder: str | Path) -> SequenceStore:
+def open_store(folder: str | Path, *, verify: bool = True) -> SequenceStore:
     """Open a sequence store folder (same as ``SequenceStore(folder)``)."""
-    return SequenceStore(folder)
+    return SequenceStore(folder, verify=verify)
+
+
+def _read_error(exc: Exception, path: Path, frame: int) -> StoreError:
+    from mcap.stream_reader import CRCValidationError
+
+    if isinstance(exc, CRCValidationError):
+        return StoreError("sequence.mcap is damaged: a chunk's CRC does not match its data; re-ingest the "
+                          "sequence (gsffkit check lists the damage)" + where(path, frame))
+    return StoreError(f"sequence.mcap is damaged: cannot read frame ({type(exc).__name__}: {exc}); re-ingest "
+                      "the sequence" + where(path, frame))
+
+
+_FOOTER = struct.Struct("<BQQQI")  # opcode, record length, summary_start, summary_offset_start, summary_crc
+_MAGIC_LEN = 8
+
+
+def _check_summary_crc(f, path: Path) -> None:
+    """The footer's CRC32 over the summary section (MCAP spec: from summary_start through the
+    footer's summary_offset_start field); 0 means the writer computed none."""
+    f.seek(0, os.SEEK_END)
+    end = f.tell()
+    footer_at = end - _MAGIC_LEN - _FOOTER.size
+    if footer_at < _MAGIC_LEN:
+        raise StoreError("sequence.mcap is too short to hold a footer" + where(path))
+    f.seek(footer_at)
+    opcode, _, summary_start, _, crc = _FOOTER.unpack(f.read(_FOOTER.size))
+    if opcode != 0x02 or summary_start > footer_at:
+        raise StoreError("sequence.mcap is damaged: its footer is not readable" + where(path))
+    if crc == 0 or summary_start == 0:
+        return
+    f.seek(summary_start)
+    data = f.read(footer_at + _FOOTER.size - 4 - summary_start)
+    if zlib.crc32(data) != crc:
+        raise StoreError("sequence.mcap is damaged: the summary section's CRC does not match; re-ingest the "
+                         "sequence" + where(path))
