@@ -79,11 +79,9 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *, over
     if not (run_dir / "run.json").is_file():
         raise ExportError(f"not a run folder: run.json missing (path={run_dir})")
     out = Path(out) if out is not None else run_dir / "exports" / spec.default_name
-    if spec.folder and out.exists() and not overwrite:
-        raise ExportError(f"output exists (pass --overwrite to replace it) (path={out})")
-    if out.is_dir() and not spec.folder:
+    if out.is_dir():
         out = out / spec.default_name
-    payload = spec.func(run_dir, out.name) if opts is None else spec.func(run_dir, out.name, opts)
+    payload = spec.func(run_dir, out.name)
     files = {out.name: payload} if isinstance(payload, (bytes, bytearray)) else dict(payload)
     targets = {out.parent / rel: data for rel, data in files.items()}
     with contextlib.ExitStack() as locks:  # one writer per output file, check to rename (gsffkit.locks)
