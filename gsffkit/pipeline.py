@@ -411,15 +411,30 @@ def _ground_truth_store(ws: Workspace, info: RunInfo, store: str | Path | None) 
 
 # ----------------------------------------------------------------------------- export
 def export(fmt: str, run: str | None = None, *, workspace: Workspace | None = None, out: str | Path | None = None,
-           overwrite: bool = False) -> list[Path]:
+           overwrite: bool = False, options=()) -> list[Path]:
     """``gsffkit export``: a run's map/trajectory as files (``export_formats()`` lists them).
-    An unknown format fails before the run is resolved."""
+    ``options``: the format's ``key=value`` settings (``-o``) or its options dataclass. An
+    unknown format or a bad option fails before the run is resolved; an interrupted run
+    (only its partial folder exists) is refused with the hint to finish it."""
     from gsffkit.export import export as export_run
-    from gsffkit.export import get_format
+    from gsffkit.export import format_options, get_format
 
-    get_format(fmt)
+    format_options(get_format(fmt), options)
     ws = workspace or Workspace()
-    return export_run(ws.resolve_run(run).path, fmt, out, overwrite=overwrite)
+    try:
+        ref = ws.resolve_run(run)
+    except WorkspaceError:
+        name = Path(run).name if run else ""
+        if name.startswith(".") and name.endswith(".partial") and Path(run).is_dir():
+            partial, run_id = [Path(run)], name[1:-len(".partial")]
+        else:
+            partial, run_id = (sorted(ws.root.glob(f"runs/*/*/.{run}.partial")) if run and "/" not in run else []), run
+        if partial:
+            raise WorkspaceError(f"run '{run_id}' did not finish (only its partial folder exists); finish it with "
+                                 f"'gsffkit run --resume --run-id {run_id}' before exporting"
+                                 + where(path=partial[0])) from None
+        raise
+    return export_run(ref.path, fmt, out, overwrite=overwrite, options=options)
 
 
 def export_formats() -> dict[str, str]:

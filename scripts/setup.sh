@@ -32,3 +32,11 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   .venv/bin/pip install -q ${GSFFKIT_TORCH:-torch==2.13.0}
 fi
 .venv/bin/pip install -q -e ".[${GSFFKIT_EXTRAS:-dev}]"
+
+# Test-only node tools for the glTF export checks (tests skip without them): the Khronos
+# validator and PlayCanvas splat-transform, into .cache/npm (git-ignored). Best effort only.
+if command -v npm >/dev/null 2>&1 \
+   && { [ ! -d .cache/npm/node_modules/gltf-validator ] || [ ! -d .cache/npm/node_modules/@playcanvas/splat-transform ]; }; then
+  npm install --silent --no-fund --no-audit --prefix .cache/npm gltf-validator @playcanvas/splat-transform >/dev/null 2>&1 \
+    || echo "setup: npm install of gltf-validator / splat-transform failed; their export tests will skip" >&2
+fi

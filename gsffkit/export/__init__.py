@@ -38,6 +38,8 @@ class ExportFormat:
     func: Callable[[Path, str], Payload]
     requires: tuple[str, ...] = ()  # importable modules the format needs
     extra: str = ""  # pip extra providing them
+    options: type | None = None  # a config dataclass: func is then fn(run_dir, name, options)
+    folder: bool = False  # the output is a folder named ``name`` (its files are keyed "name/...")
 
     def missing(self) -> list[str]:
         return [m for m in self.requires if importlib.util.find_spec(m) is None]
@@ -71,17 +73,36 @@ def get_format(name: str) -> ExportFormat:
     return fmt
 
 
-def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *, overwrite: bool = False) -> list[Path]:
+def format_options(spec: ExportFormat, options=()):
+    """The format's options: an instance of ``spec.options`` as given, or built from
+    ``key=value`` strings (``gsffkit export -o``); a format without options takes none."""
+    from gsffkit.config import apply_overrides
+
+    if spec.options is None:
+        if options:
+            raise ExportError(f"format '{spec.name}' takes no options (param=-o)")
+        return None
+    if isinstance(options, spec.options):
+        return options
+    return apply_overrides(spec.options(), list(options or ()))
+
+
+def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *, overwrite: bool = False,
+           options=()) -> list[Path]:
     """Export run ``run_dir`` as ``fmt`` to ``out`` (a file path; default
-    ``<run>/exports/<format's default name>``). Returns the written paths, main file first."""
+    ``<run>/exports/<format's default name>``). ``options``: the format's options dataclass
+    or ``key=value`` strings. Returns the written paths, main file first."""
     run_dir = Path(run_dir)
     spec = get_format(fmt)
+    opts = format_options(spec, options)
     if not (run_dir / "run.json").is_file():
         raise ExportError(f"not a run folder: run.json missing (path={run_dir})")
     out = Path(out) if out is not None else run_dir / "exports" / spec.default_name
-    if out.is_dir():
+    if spec.folder and out.exists() and not overwrite:
+        raise ExportError(f"output exists (pass --overwrite to replace it) (path={out})")
+    if out.is_dir() and not spec.folder:
         out = out / spec.default_name
-    payload = spec.func(run_dir, out.name)
+    payload = spec.func(run_dir, out.name) if opts is None else spec.func(run_dir, out.name, opts)
     files = {out.name: payload} if isinstance(payload, (bytes, bytearray)) else dict(payload)
     targets = {out.parent / rel: data for rel, data in files.items()}
     with contextlib.ExitStack() as locks:  # one writer per output file, check to rename (gsffkit.locks)
@@ -127,8 +148,39 @@ def _register_builtin() -> None:
                           trajectory.export_tum))
     register(ExportFormat("trajectory-kitti", "estimated cam_to_world, KITTI 3x4 rows", "trajectory.kitti.txt",
                           trajectory.export_kitti))
+    _register_extended()
+
+
+def _register_extended() -> None:
+    """The formats of issue 16; each line states the coordinate frame (gsffkit.export.conventions)."""
+    from gsffkit.export import colmap, exr, gltf, mcap, mesh, splat
+
+    exp = ("pygltflib",)
+    register(ExportFormat("glb", "3DGS splats, glTF binary with KHR_gaussian_splatting (+COLOR_0, _LABEL, _FEATURE_*);"
+                          " glTF y-up, right-handed, metres: (x, y, z) -> (x, -y, -z)", "map.glb",
+                          gltf.export_glb, requires=exp, extra="export"))
+    register(ExportFormat("gltf", "as glb, but .gltf JSON + .bin buffer; glTF y-up, right-handed, metres",
+                          "map.gltf", gltf.export_gltf, requires=exp, extra="export"))
+    register(ExportFormat("splat", "antimatter15 .splat, 32 bytes a splat, sorted by size x opacity; OpenCV-axes "
+                          "world as in the PLY", "map.splat", splat.export_splat))
+    tm = ("trimesh", "open3d")
+    register(ExportFormat("mesh", "TSDF mesh of the map's renders at the keyframes, rendered colours (+label); "
+                          ".ply/.obj: OpenCV-axes world, .glb: glTF y-up (-o voxel_size=...)", "mesh.ply",
+                          mesh.export_mesh, requires=tm, extra="export", options=mesh.MeshOptions))
+    register(ExportFormat("mesh-semantic", "the mesh coloured by label palette, per-vertex majority label; "
+                          "frames as mesh", "mesh-semantic.ply", mesh.export_mesh_semantic, requires=tm,
+                          extra="export", options=mesh.MeshOptions))
+    register(ExportFormat("colmap", "COLMAP sparse model (PINHOLE, estimated poses, points3D from the Gaussians) + "
+                          "images; COLMAP's OpenCV camera axes, world = run's", "colmap", colmap.export_colmap,
+                          requires=("pycolmap",), extra="export", options=colmap.ColmapOptions, folder=True))
+    register(ExportFormat("exr", "per keyframe OpenEXR: rgb, depth Z, alpha A, label, feature PCA (or all); "
+                          "OpenCV camera axes, cam_to_world in the header", "exr", exr.export_exr,
+                          requires=("OpenEXR",), extra="export", options=exr.ExrOptions, folder=True))
+    register(ExportFormat("mcap", "Foxglove MCAP: est./GT poses (FrameTransform, PosesInFrame), input and rendered "
+                          "images, map points by rgb and label; OpenCV camera axes, frame 'world'", "run.mcap",
+                          mcap.export_mcap, options=mcap.McapOptions))
 
 
 _register_builtin()
 
-__all__ = ["ExportFormat", "FORMATS", "available_formats", "export", "get_format", "register"]
+__all__ = ["ExportFormat", "FORMATS", "available_formats", "export", "format_options", "get_format", "register"]
