@@ -273,7 +273,8 @@ def test_frame_and_info_records():
     assert (info.dataset, info.name, info.depth_scale, info.label_mapping) == ("synthetic", "room", 5000.0, "raw")
     assert info.has_pose and info.has_labels and info.num_frames == 12
     assert info.class_names[0] == "void" and info.num_classes == len(info.class_names) >= 11
-    assert info.extra == to_dict(src.config)
+    # the options; those added after SCENE_VERSION 1 only when set (test_synthetic_variants.py)
+    assert all(to_dict(src.config)[k] == v for k, v in info.extra.items()) and "width" in info.extra
     K = info.intrinsics
     assert (K.width, K.height, K.cx, K.cy) == (80, 60, 40.0, 30.0) and K.fx == K.fy
     assert math.degrees(2 * math.atan(K.width / 2 / K.fx)) == pytest.approx(65.0)

@@ -4,6 +4,7 @@ and the generator-wide constants."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 from gsffkit.config import FieldError, bounded, check_fields
 from gsffkit.errors import ConfigError, DatasetError, where
@@ -79,6 +80,61 @@ class SyntheticConfig:
     cache_frames: int = bounded(16, ge=0)
     """Rendered frames kept in an LRU cache (default 16, ~1.5 MB each at 320x240)."""
 
+    # -- harder variants (issue 14). Every default reproduces SCENE_VERSION 1's frames bit for bit.
+    motion: Literal["smooth", "handheld"] = "smooth"
+    """Camera motion kind (default "smooth": the sum-of-sinusoids loop above). "handheld" adds,
+    seeded: a speed profile along the loop (0.55x..1.45x of the nominal speed, random
+    accelerations), positional shake (cubic B-spline of random knots, ~4 mm), rotational
+    tremor (~0.3 deg) and occasional fast flicks (look away 6-12 deg and back within ~0.3 s,
+    about one per 2 s): peak angular rates ~50 deg/s at speed 1, like TUM fr1/rpy (Sturm et al.
+    2012 list 50 deg/s mean angular velocity for it) and fr1/desk's 23 deg/s mean; measured
+    per-frame statistics in benchmarks/results/synthetic_variants.md."""
+    rotation_speed: float = bounded(1.0, gt=0, le=10)
+    """Multiplier on the angular velocity only (default 1.0); the rotation of the camera is
+    evaluated at ``rotation_speed`` times the loop phase of the translation, so angular rates
+    scale by ``speed * rotation_speed`` and translational rates by ``speed``. 3.0 gives ~2 deg
+    per frame (~60 deg/s), TUM fr1/rpy's range; at most 10 (our bound)."""
+    exposure: Literal["fixed", "auto"] = "fixed"
+    """Colour exposure (default "fixed": the rendered colour as is). "auto" mimics an auto-
+    exposure camera (TUM's Kinect and 7-Scenes' both run auto exposure): per-frame affine
+    colour c' = clip(a c + b, 0, 1) with a gain a in [0.6, 1.4] drifting (AR(1) on log a) and
+    a bias b in [-0.08, 0.08], plus occasional steps (p = 0.02 per frame); seeded, the same
+    model as MonoGS's per-frame affine exposure (a, b). The ground truth (a, b) of every frame
+    is ``SyntheticSource.exposure`` [N, 2] and ``info.extra["exposure"]`` (the store's
+    manifest); frames themselves have no extras field."""
+    texture: Literal["rich", "low", "mixed"] = "rich"
+    """Surface texture (default "rich": noise at three scales plus class patterns). "low":
+    every surface keeps 12% of that variation and colours are desaturated to 35%: walls
+    nearly uniform, few edges (like painted walls or the white-board parts of real rooms,
+    where photometric tracking has little to hold on to). "mixed": walls, floor and ceiling
+    low, furniture rich (the common case in offices)."""
+    layout: Literal["room", "office", "corridor", "cluttered"] = "room"
+    """Scene kind (default "room": the furnished bedroom/office of the geometry table).
+    "office": a box 1.5 x 1.5 x 1 times ``room_size`` (6 x 4.5 x 2.6 m by default) with two
+    rows of desks (monitors, chairs, lamps), shelves and cabinets along the side walls;
+    "corridor": 2.5 x 0.7 x 1 times ``room_size`` (10 x 2.1 x 2.6 m), cabinets, shelves,
+    bins and pictures along both walls, the camera walking 0.8 m along it and back while
+    looking down its length; "cluttered": the room plus 10-16 extra small objects (balls,
+    bins, boxes, chairs, lamps) on the floor. The same classes and names everywhere."""
+    depth_noise: Literal["gaussian", "kinect"] = "gaussian"
+    """Depth noise model (default "gaussian": additive N(0, depth_noise_std), 0 = exact).
+    "kinect": a structured-light sensor as Khoshelham & Elberink 2012 model it: noise in
+    disparity (std 0.061 px for f b = 580 px x 7.5 cm) so depth std grows as z^2 (1.4 mm at
+    1 m, 2.2 cm at 4 m), then disparity quantised to 1/8 px (depth steps 2.9 mm at 1 m, 4.6 cm
+    at 4 m); requires depth_noise_std = 0."""
+    depth_holes: float = bounded(0.0, ge=0, lt=0.9)
+    """Fraction of valid depth pixels dropped (set to 0) in blobs (default 0). The blobs are
+    anchored on surfaces (value noise at 0.25 m on the hit point, with a little per-frame
+    jitter), like the dark or shiny patches a Kinect cannot see; 0.05-0.15 is typical of
+    Kinect v1 indoors (our estimate on TUM fr1 frames); below 0.9 (our bound)."""
+    edge_dropout: bool = False
+    """Invalidate depth at depth discontinuities (default False): pixels whose 4-neighbour
+    depth differs by more than 4% (or borders a miss), dilated by one pixel, like the
+    invalid bands a Kinect shows along object silhouettes (projector-camera occlusion)."""
+    max_depth: float | None = bounded(None, gt=0)
+    """Depth cut-off in metres (default None: no cut-off); larger measured depths become 0,
+    like a sensor's range limit (Kinect v1: ~4-4.5 m, Microsoft's specification)."""
+
     def __post_init__(self) -> None:
         where_ = "synthetic/" + self.name
         if not self.name or "/" in self.name:
@@ -91,6 +147,16 @@ class SyntheticConfig:
         if len(self.room_size) != 3:
             raise ConfigError(f"synthetic scene: room_size needs 3 values (L, W, H), got {self.room_size!r}"
                               + where(path=where_, param="room_size"))
+        for key, kinds in (("motion", ("smooth", "handheld")), ("exposure", ("fixed", "auto")),
+                           ("texture", ("rich", "low", "mixed")),
+                           ("layout", ("room", "office", "corridor", "cluttered")),
+                           ("depth_noise", ("gaussian", "kinect"))):
+            if getattr(self, key) not in kinds:
+                raise ConfigError(f"synthetic scene: {key} must be one of {', '.join(kinds)}, got "
+                                  f"{getattr(self, key)!r}" + where(path=where_, param=key))
+        if self.depth_noise == "kinect" and self.depth_noise_std > 0:
+            raise ConfigError("synthetic scene: depth_noise=kinect has its own noise model; leave depth_noise_std at 0"
+                              + where(path=where_, param="depth_noise_std"))
         L, W, H = self.room_size
         if not (3.6 <= L <= 10 and 2.8 <= W <= 10 and 2.3 <= H <= 5):
             raise ConfigError(f"synthetic scene: room_size must be within [3.6..10] x [2.8..10] x [2.3..5] m, got "

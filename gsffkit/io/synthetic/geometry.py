@@ -229,3 +229,164 @@ def _layout(L: float, W: float, H: float, rng: np.random.Generator) -> list[_Gro
             d = (rng.uniform(-grp.jitter[0], grp.jitter[0]), rng.uniform(-grp.jitter[1], grp.jitter[1]), 0.0)
             grp.parts = [_shift(p, d) for p in grp.parts]
     return g
+
+
+# --------------------------------------------------------------------------------------------
+# Other scene kinds (SyntheticConfig.layout): the same classes, other arrangements.
+
+LAYOUT_BOX = {"room": (1.0, 1.0, 1.0), "office": (1.5, 1.5, 1.0), "corridor": (2.5, 0.7, 1.0),
+              "cluttered": (1.0, 1.0, 1.0)}
+"""Room box of each layout as a factor on ``room_size`` (office 6 x 4.5 x 2.6 m, corridor
+10 x 2.1 x 2.6 m at the default room_size)."""
+
+
+def _desk(x0: float, y0: float, y1: float, lamp: bool) -> list[_Group]:
+    """An office desk facing -x (towards the camera) with its monitor, chair and maybe a lamp."""
+    x1 = x0 + 0.70
+    tz = (0.72, 0.75)
+    legs = [_box((x, y, 0.0), (x + 0.05, y + 0.05, tz[0])) for x in (x0 + 0.03, x1 - 0.08) for y in (y0 + 0.03, y1 - 0.08)]
+    my = 0.5 * (y0 + y1)
+    out = [_Group("desk", _C["table"], [_box((x0, y0, tz[0]), (x1, y1, tz[1]))] + legs, False),
+           _Group("monitor", _C["monitor"], [_box((x1 - 0.22, my - 0.26, tz[1] + 0.12), (x1 - 0.18, my + 0.26, tz[1] + 0.44)),
+                                            _box((x1 - 0.16, my - 0.03, tz[1]), (x1 - 0.14, my + 0.03, tz[1] + 0.14)),
+                                            _box((x1 - 0.25, my - 0.10, tz[1]), (x1 - 0.07, my + 0.10, tz[1] + 0.015))],
+                  False, check_overlap=False)]
+    if lamp:
+        lx, ly = x1 - 0.15, y1 - 0.15
+        out.append(_Group("desk_lamp", _C["lamp"], [_cylinder(lx, ly, tz[1], tz[1] + 0.02, 0.07),
+                                                  _cylinder(lx, ly, tz[1] + 0.02, tz[1] + 0.36, 0.012, segments=16),
+                                                  _cylinder(lx, ly, tz[1] + 0.32, tz[1] + 0.46, 0.11, 0.07)],
+                          False, check_overlap=False))
+    cx0, cy0, s = x0 - 0.50, my - 0.22, 0.44
+    chair = [_box((cx0, cy0, 0.43), (cx0 + s, cy0 + s, 0.48)), _box((cx0 - 0.01, cy0, 0.48), (cx0 + 0.04, cy0 + s, 0.95))]
+    chair += [_box((x, y, 0.0), (x + 0.04, y + 0.04, 0.43)) for x in (cx0, cx0 + s - 0.04) for y in (cy0, cy0 + s - 0.04)]
+    out.append(_Group("chair", _C["chair"], chair, True, (0.05, 0.08)))
+    return out
+
+
+def _bookcase(x0: float, x1: float, y0: float, y1: float, top: float, boards: int) -> list[_Part]:
+    parts = [_box((x0, y0, 0.0), (x0 + 0.02, y1, top)), _box((x1 - 0.02, y0, 0.0), (x1, y1, top))]
+    parts += [_box((x0, y0, z), (x1, y1, z + 0.025)) for z in np.linspace(0.05, top - 0.025, boards)]
+    return parts
+
+
+def _layout_office(L: float, W: float, H: float, rng: np.random.Generator) -> list[_Group]:
+    """Two rows of desks (2 per row) in the far two thirds, a bookcase on the right wall, a
+    shelf on the left wall, cabinets along the far wall, bins, pictures, a ball."""
+    g: list[_Group] = []
+    rows = (0.42 * L, 0.69 * L)
+    cols = ((W / 2 - 1.50, W / 2 - 0.25), (W / 2 + 0.25, W / 2 + 1.50))
+    for r, x0 in enumerate(rows):
+        for c, (y0, y1) in enumerate(cols):
+            d = (rng.uniform(-0.06, 0.06), rng.uniform(-0.08, 0.08), 0.0)
+            for grp in _desk(x0, y0, y1, lamp=bool(rng.random() < 0.6)):
+                grp.parts = [_shift(p, d) for p in grp.parts]
+                grp.name = f"{grp.name}_{r}{c}"
+                g.append(grp)
+            if rng.random() < 0.7:  # a bin beside the desk, on the aisle side
+                by = y0 - 0.18 if c == 0 else y1 + 0.18
+                g.append(_Group(f"trash_bin_{r}{c}", _C["trash_bin"],
+                                [_cylinder(x0 + 0.35 + d[0], by + d[1], 0.0, 0.32, 0.11, 0.13)], True, (0.04, 0.03)))
+    bx = rng.uniform(0.30, 0.36) * L
+    g.append(_Group("bookcase", _C["shelf"], _bookcase(bx, bx + 0.9, 0.04, 0.36, 1.80, 5), False))
+    sx = 0.55 * L
+    g.append(_Group("shelf", _C["shelf"], [_box((sx, W - 0.28, z), (sx + 1.0, W - 0.005, z + 0.025)) for z in (1.20, 1.50, 1.80)],
+                    True, (0.15, 0.0), check_overlap=False))  # wall-mounted boards
+    for k, yc in enumerate((W / 2 - 1.0, W / 2 + 0.6)):
+        w = rng.uniform(0.6, 0.9)
+        g.append(_Group(f"cabinet_{k}", _C["cabinet"], [_box((L - 0.50, yc - w / 2, 0.0), (L - 0.04, yc + w / 2, 1.05)),
+                                                        _box((L - 0.52, yc - w / 2 - 0.01, 1.05), (L - 0.03, yc + w / 2 + 0.01, 1.09))],
+                        True, (0.0, 0.10)))
+    g.append(_Group("picture_far", _C["picture"], [_box((L - 0.02, W / 2 - 0.6, 1.40), (L - 0.004, W / 2 + 0.4, 2.00))],
+                    True, (0.0, 0.15), check_overlap=False))
+    g.append(_Group("picture_left", _C["picture"], [_box((0.40 * L, W - 0.02, 1.35), (0.40 * L + 0.8, W - 0.004, 1.85))],
+                    True, (0.20, 0.0), check_overlap=False))
+    g.append(_Group("ball", _C["ball"], [_sphere((0.56 * L, W / 2, 0.12), 0.12)], True, (0.15, 0.15)))
+    for grp in g:
+        if grp.movable and grp.jitter != (0.0, 0.0):
+            d = (rng.uniform(-grp.jitter[0], grp.jitter[0]), rng.uniform(-grp.jitter[1], grp.jitter[1]), 0.0)
+            grp.parts = [_shift(p, d) for p in grp.parts]
+    return g
+
+
+def _layout_corridor(L: float, W: float, H: float, rng: np.random.Generator) -> list[_Group]:
+    """Cabinets, bookcases and bins along both walls beyond x = 2.3 m, pictures between them,
+    a runner rug down the middle and a picture (a door, say) on the far wall."""
+    g: list[_Group] = []
+    for side in (0, 1):
+        x = 2.3 + rng.uniform(0.0, 0.6)
+        k = 0
+        while x < L - 0.4:
+            kind = rng.choice(["cabinet", "shelf", "trash_bin", "gap"], p=[0.35, 0.30, 0.15, 0.20])
+            length = float(rng.uniform(0.5, 1.1)) if kind in ("cabinet", "shelf") else 0.35
+            length = min(length, L - 0.1 - x)
+            depth = 0.42 if kind == "cabinet" else 0.30
+            y0, y1 = (0.04, 0.04 + depth) if side == 0 else (W - 0.04 - depth, W - 0.04)
+            name = f"{kind}_{side}_{k}"
+            if kind == "cabinet":
+                top = float(rng.uniform(0.75, 1.1))
+                g.append(_Group(name, _C["cabinet"], [_box((x, y0, 0.0), (x + length, y1, top))], False))
+            elif kind == "shelf":
+                g.append(_Group(name, _C["shelf"], _bookcase(x, x + length, y0, y1, float(rng.uniform(1.4, 1.9)), 4), False))
+            elif kind == "trash_bin":
+                g.append(_Group(name, _C["trash_bin"], [_cylinder(x + 0.17, 0.5 * (y0 + y1), 0.0, 0.34, 0.12, 0.14)], False))
+            if kind != "gap" and rng.random() < 0.5:  # a picture on the wall above or beside it
+                px = x + rng.uniform(0.0, 0.3)
+                pz = float(rng.uniform(1.95, 2.15)) if kind == "shelf" else float(rng.uniform(1.3, 1.6))
+                wy = (0.004, 0.02) if side == 0 else (W - 0.02, W - 0.004)
+                g.append(_Group(f"picture_{side}_{k}", _C["picture"], [_box((px, wy[0], pz), (px + 0.6, wy[1], pz + 0.4))],
+                                False, check_overlap=False))
+            x += length + float(rng.uniform(0.15, 0.9))
+            k += 1
+    g.append(_Group("picture_far", _C["picture"], [_box((L - 0.02, W / 2 - 0.45, 0.0), (L - 0.004, W / 2 + 0.45, 2.05))],
+                    False, check_overlap=False))
+    g.append(_Group("rug", _C["rug"], [_box((1.9, W / 2 - 0.4, 0.0), (L - 0.6, W / 2 + 0.4, 0.008))], False,
+                    check_overlap=False))
+    return g
+
+
+def _clutter(groups: list[_Group], samples: np.ndarray, L: float, W: float, H: float, clearance: float,
+             rng: np.random.Generator) -> list[_Group]:
+    """10-16 extra small objects on the free floor of the far part of the room (each tried at
+    up to 40 random places, kept where it overlaps nothing and keeps ``clearance`` from the
+    camera path)."""
+    boxes = []
+    for g in groups:
+        if g.check_overlap:
+            v = np.concatenate([p.vertices for p in g.parts])
+            boxes.append((v.min(0), v.max(0)))
+    out: list[_Group] = []
+    for k in range(int(rng.integers(10, 17))):
+        kind = rng.choice(["ball", "trash_bin", "box", "chair", "lamp"], p=[0.3, 0.2, 0.3, 0.1, 0.1])
+        for _ in range(40):
+            x, y = rng.uniform(1.4, L - 0.15), rng.uniform(0.15, W - 0.15)
+            if kind == "ball":
+                r = float(rng.uniform(0.06, 0.16))
+                parts, cls = [_sphere((x, y, r), r)], _C["ball"]
+            elif kind == "trash_bin":
+                parts, cls = [_cylinder(x, y, 0.0, float(rng.uniform(0.25, 0.45)), 0.11, 0.13)], _C["trash_bin"]
+            elif kind == "box":
+                sx, sy, sz = rng.uniform(0.2, 0.5, size=3)
+                parts, cls = [_box((x - sx / 2, y - sy / 2, 0.0), (x + sx / 2, y + sy / 2, sz))], _C["cabinet"]
+            elif kind == "chair":
+                s = 0.40
+                parts = [_box((x, y, 0.40), (x + s, y + s, 0.44)), _box((x + s - 0.04, y, 0.44), (x + s, y + s, 0.85))]
+                parts += [_box((a, b, 0.0), (a + 0.04, b + 0.04, 0.40)) for a in (x, x + s - 0.04) for b in (y, y + s - 0.04)]
+                cls = _C["chair"]
+            else:
+                parts = [_cylinder(x, y, 0.0, 0.03, 0.14), _cylinder(x, y, 0.03, 1.40, 0.015, segments=16),
+                         _cylinder(x, y, 1.30, 1.55, 0.20, 0.12)]
+                cls = _C["lamp"]
+            v = np.concatenate([p.vertices for p in parts])
+            lo, hi = v.min(0), v.max(0)
+            if (lo[:2] < 0.02).any() or (hi[:2] > np.array([L, W]) - 0.02).any():
+                continue
+            if any((lo < bh + 0.02).all() and (bl < hi + 0.02).all() for bl, bh in boxes):
+                continue
+            d = np.linalg.norm(np.maximum(np.maximum(lo - samples, samples - hi), 0.0), axis=1)
+            if d.min() < clearance:
+                continue
+            boxes.append((lo, hi))
+            out.append(_Group(f"clutter_{kind}_{k}", cls, parts, False))
+            break
+    return out

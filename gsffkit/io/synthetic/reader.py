@@ -27,9 +27,30 @@ from gsffkit.io.synthetic.config import (
     SyntheticConfig,
     SyntheticFrameIndexError,
 )
-from gsffkit.io.synthetic.geometry import _CYLINDER, _FLAT, _SPHERE, SceneMesh, SceneObject, _Group, _layout, _room
-from gsffkit.io.synthetic.texture import _PALETTE, _Lattice, _shade, _Texture
-from gsffkit.io.synthetic.trajectory import LOOP_FRAMES, _pose, _TrajParams
+from gsffkit.io.synthetic.geometry import (
+    _CYLINDER,
+    _FLAT,
+    _SPHERE,
+    LAYOUT_BOX,
+    SceneMesh,
+    SceneObject,
+    _clutter,
+    _Group,
+    _layout,
+    _layout_corridor,
+    _layout_office,
+    _room,
+)
+from gsffkit.io.synthetic.texture import (
+    _PALETTE,
+    _Lattice,
+    _shade,
+    _Texture,
+    _texture_strength,
+    _value_noise,
+    _weaken_palette,
+)
+from gsffkit.io.synthetic.trajectory import LOOP_FRAMES, _Handheld, _Path, _pose, _pose_variant, _TrajParams
 from gsffkit.structures import Frame, Intrinsics, SequenceInfo
 
 log = logging.getLogger(__name__)
@@ -47,6 +68,50 @@ class SyntheticView:
 
 # --------------------------------------------------------------------------------------------
 # The source.
+
+
+_LAYOUTS = {"room": _layout, "office": _layout_office, "corridor": _layout_corridor, "cluttered": _layout}
+_PATHS = {"room": _Path(), "office": _Path(), "cluttered": _Path(),
+          "corridor": _Path(x0=0.85, walk=0.8, lateral=0.45, ahead=4.0, focus_z=1.25)}
+
+# Options added after SCENE_VERSION 1 appear in SequenceInfo.extra only when they differ from
+# their default, so a default scene's manifest and source fingerprint stay as they were.
+_V1_FIELDS = frozenset((
+    "name", "seed", "width", "height", "num_frames", "hfov_deg", "fx", "fy", "cx", "cy", "fps", "speed",
+    "room_size", "depth_noise_std", "clearance", "antialias", "cache_frames"))
+
+# Kinect v1 depth model (Khoshelham & Elberink 2012, Sensors 12(2):1437): depth from disparity
+# d = f b / z with f = 580 px, b = 7.5 cm; disparity noise 0.061 px (std 1.4 mm at 1 m),
+# disparity quantised to 1/8 px.
+KINECT_FB = 580.0 * 0.075
+KINECT_DISPARITY_STD = 1.4e-3 * KINECT_FB
+KINECT_DISPARITY_STEP = 1.0 / 8.0
+EDGE_JUMP = 0.04  # SyntheticConfig.edge_dropout: relative inverse-depth jump that counts as an edge
+
+# Auto exposure (SyntheticConfig.exposure = "auto"): AR(1) drift of log gain and bias, steps.
+EXPOSURE_GAIN = (0.6, 1.4)
+EXPOSURE_BIAS = 0.08
+_EXPOSURE_RHO, _EXPOSURE_LOG_STD, _EXPOSURE_BIAS_STD, _EXPOSURE_STEP_P = 0.97, 0.03, 0.006, 0.02
+
+
+def _exposure_sequence(entropy: list[int], n: int) -> np.ndarray:
+    """Per-frame (gain, bias) [n, 2] of the auto-exposure model; frame i does not depend on n."""
+    rng = np.random.default_rng(entropy + [8])
+    lo, hi = math.log(EXPOSURE_GAIN[0]), math.log(EXPOSURE_GAIN[1])
+    la, b = float(rng.uniform(math.log(0.8), math.log(1.25))), float(rng.uniform(-0.03, 0.03))
+    centre = 0.5 * (lo + hi)
+    out = np.empty((n, 2))
+    for i in range(n):
+        if i:
+            draw = rng.normal(size=2)
+            step = rng.random() < _EXPOSURE_STEP_P
+            jump = rng.uniform(0.15, 0.35) * rng.choice([-1.0, 1.0])
+            la = centre + _EXPOSURE_RHO * (la - centre) + _EXPOSURE_LOG_STD * draw[0] + (jump if step else 0.0)
+            b = _EXPOSURE_RHO * b + _EXPOSURE_BIAS_STD * draw[1] + (0.5 * jump * EXPOSURE_BIAS / 0.35 if step else 0.0)
+            la = min(max(la, lo), hi)
+            b = min(max(b, -EXPOSURE_BIAS), EXPOSURE_BIAS)
+        out[i] = (math.exp(la), b)
+    return out
 
 
 # Layouts are drawn until one passes the overlap and clearance tests. About 1 draw in 90
@@ -97,7 +162,20 @@ class SyntheticSource:
         lattices = tuple(_Lattice.make(rng) for _ in range(3))
         salt = int(rng.integers(0, 2**62))
         light = np.array([-0.45, 0.30, 0.84])
-        self._tex = _Texture(palette, lattices, salt, (light / np.linalg.norm(light)).astype(np.float32))
+        strength = _texture_strength(cfg.texture)
+        self._tex = _Texture(_weaken_palette(palette, strength), lattices, salt,
+                             (light / np.linalg.norm(light)).astype(np.float32), strength)
+        entropy = scene_seed(cfg.name, cfg.seed)
+        if cfg.layout != "room":
+            L, W, H = (v * f for v, f in zip((L, W, H), LAYOUT_BOX[cfg.layout]))
+        self.room_box = (L, W, H)  # metres: room_size times the layout's factor
+        self._path = _PATHS[cfg.layout]
+        n_loop = int(math.ceil(LOOP_FRAMES / cfg.speed))
+        horizon = 1.5 * cfg.speed * max(cfg.rotation_speed, 1.0) * max(cfg.num_frames, n_loop) + 10.0
+        self._handheld = _Handheld.make(entropy, horizon) if cfg.motion == "handheld" else None
+        self._exposure = _exposure_sequence(entropy, cfg.num_frames) if cfg.exposure == "auto" else None
+        self._hole_lattices = tuple(_Lattice.make(np.random.default_rng(entropy + [9, k])) for k in range(2)) \
+            if cfg.depth_holes > 0 else None
         self._traj = _TrajParams(
             phases=tuple(float(v) for v in rng.uniform(0.0, 2.0 * np.pi, size=6)),
             # x (m), y (m), z (m), yaw sweep, pitch sweep, roll (rad)
@@ -106,11 +184,15 @@ class SyntheticSource:
         )
         self._poses = np.stack([self._pose_at(i) for i in range(cfg.num_frames)])
         self._build_scene(L, W, H, rng)
+        extra = {k: v for k, v in to_dict(cfg).items()
+                 if k in _V1_FIELDS or v != to_dict(getattr(SyntheticConfig, "__dataclass_fields__")[k].default)}
+        if self._exposure is not None:
+            extra["exposure"] = self._exposure.tolist()
         self._cache: OrderedDict[int, SyntheticView] = OrderedDict()
         self.info = SequenceInfo(
             dataset="synthetic", name=cfg.name, num_frames=cfg.num_frames, intrinsics=self.intrinsics,
             has_pose=True, has_labels=True, depth_scale=DEPTH_SCALE, source_path=f"synthetic/{cfg.name}",
-            num_classes=len(CLASS_NAMES), class_names=CLASS_NAMES, label_mapping="raw", extra=to_dict(cfg),
+            num_classes=len(CLASS_NAMES), class_names=CLASS_NAMES, label_mapping="raw", extra=extra,
         )
         log.debug("synthetic/%s: %d triangles, %d objects, %d frames, built in %.2f s", cfg.name,
                   len(self._tri_class), len(self.objects), cfg.num_frames, time.perf_counter() - t0)
@@ -118,9 +200,20 @@ class SyntheticSource:
     # -- construction -----------------------------------------------------------------------
 
     def _pose_at(self, index: float) -> np.ndarray:
-        t = 2.0 * math.pi * self.config.speed * index / LOOP_FRAMES
-        L, W, H = (float(v) for v in self.config.room_size)
-        return _pose(t, L, W, H, self._traj)
+        cfg = self.config
+        t = 2.0 * math.pi * cfg.speed * index / LOOP_FRAMES
+        L, W, H = self.room_box
+        if cfg.motion == "smooth" and cfg.rotation_speed == 1.0 and cfg.layout != "corridor":
+            return _pose(t, L, W, H, self._traj)  # SCENE_VERSION 1's path, bit for bit
+        tau = cfg.speed * index  # frame time at speed 1
+        tau_rot = tau * cfg.rotation_speed
+        d_pos = d_rot = (0.0, 0.0, 0.0)
+        hh = self._handheld
+        if hh is not None:
+            d_pos, d_rot = hh.position(tau), hh.rotation(tau_rot)
+            tau, tau_rot = hh.time(tau), hh.time(tau_rot)
+        scale = 2.0 * math.pi / LOOP_FRAMES
+        return _pose_variant(scale * tau, scale * tau_rot, L, W, H, self._traj, self._path, d_pos, d_rot)
 
     def _build_scene(self, L, W, H, rng) -> None:
         import open3d as o3d
@@ -133,9 +226,12 @@ class SyntheticSource:
         room = ([_Group(f"wall_{i}", _C["wall"], [w], False, check_overlap=False) for i, w in enumerate(walls)]
                 + [_Group("floor", _C["floor"], [floor], False, check_overlap=False),
                    _Group("ceiling", _C["ceiling"], [ceiling], False, check_overlap=False)])
+        make = _LAYOUTS[cfg.layout]
         for attempt in range(_LAYOUT_DRAWS):
-            groups = room + _layout(L, W, H, rng)
+            groups = room + make(L, W, H, rng)
             problem = self._layout_problem(groups, samples, L, W, H)
+            if problem is None and cfg.layout == "cluttered":
+                groups += _clutter(groups, samples, L, W, H, cfg.clearance, rng)
             if problem is None:
                 break
             log.debug("synthetic/%s: layout attempt %d rejected: %s", cfg.name, attempt, problem)
@@ -274,11 +370,71 @@ class SyntheticSource:
 
     # -- rendering --------------------------------------------------------------------------
 
+    @property
+    def exposure(self) -> np.ndarray:
+        """Ground-truth exposure (gain a, bias b) of every frame [N, 2] float64: frame colour =
+        clip(a c + b, 0, 1) of the fixed-exposure colour c, before quantisation (all (1, 0)
+        unless ``exposure="auto"``)."""
+        if self._exposure is None:
+            return np.tile([1.0, 0.0], (len(self), 1))
+        return self._exposure.copy()
+
     def _render_frame(self, i: int) -> SyntheticView:
         rng = None
         if self.config.depth_noise_std > 0:
             rng = np.random.default_rng(scene_seed(self.config.name, self.config.seed) + [i, 1])
-        return self._render(self._poses[i], self.intrinsics, rng)
+        return self._render(self._poses[i], self.intrinsics, rng, frame=i)
+
+    def _sensor_depth(self, i: int, t: np.ndarray) -> np.ndarray:
+        """Kinect model (SyntheticConfig.depth_noise "kinect"): noise and 1/8-px quantisation in disparity."""
+        rng = np.random.default_rng(scene_seed(self.config.name, self.config.seed) + [i, 3])
+        disp = KINECT_FB / t + rng.normal(0.0, KINECT_DISPARITY_STD, size=len(t))
+        disp = np.maximum(np.round(disp / KINECT_DISPARITY_STEP), 1.0) * KINECT_DISPARITY_STEP
+        return KINECT_FB / disp
+
+    def _invalid(self, i: int, o: np.ndarray, dirs: np.ndarray, idx: np.ndarray, t: np.ndarray,
+                 shape: tuple[int, int]) -> np.ndarray | None:
+        """Pixels whose depth the sensor model drops (holes, edge dropout) [H*W] bool, or None."""
+        cfg = self.config
+        npx = shape[0] * shape[1]
+        bad = np.zeros(npx, dtype=bool)
+        if cfg.depth_holes > 0 and len(idx):
+            # blobs anchored on the surfaces (0.25 m value noise) with per-frame jitter (0.08 m)
+            rng = np.random.default_rng(scene_seed(cfg.name, cfg.seed) + [i, 4])
+            p = (o + t[:, None] * dirs[idx]).astype(np.float32)
+            lat0, lat1 = self._hole_lattices
+            jitter = p + rng.uniform(-50.0, 50.0, size=3).astype(np.float32)
+            score = _value_noise(p, 0.25, lat0) + np.float32(0.3) * _value_noise(jitter, 0.08, lat1)
+            k = int(round(cfg.depth_holes * len(idx)))
+            if k:
+                bad[idx[np.argsort(score, kind="stable")[len(idx) - k:]]] = True
+        if cfg.edge_dropout:
+            # a jump: the step in inverse depth between two neighbours departs from the steps
+            # beside it by more than EDGE_JUMP of the inverse depth (on a plane inverse depth is
+            # affine in the pixel coordinates, so slanted floors and walls never trigger it)
+            w = np.zeros(npx)
+            w[idx] = 1.0 / t
+            w = w.reshape(shape)
+            edge = np.zeros(shape, dtype=bool)
+            for wt, et in ((w, edge), (w.T, edge.T)):
+                d = wt[:, 1:] - wt[:, :-1]
+                prev = np.concatenate([d[:, 1:2], d[:, :-1]], 1)  # at the borders: the one step beside
+                nxt = np.concatenate([d[:, 1:], d[:, -2:-1]], 1)
+                wa, wb = wt[:, :-1], wt[:, 1:]
+                miss = (wa == 0) != (wb == 0)
+                dev = np.minimum(np.abs(d - prev), np.abs(d - nxt))
+                jump = (dev > EDGE_JUMP * np.maximum(wa, wb)) | miss
+                far_a = (wa <= wb) & (wa > 0) | (wa == 0)
+                et[:, :-1] |= jump & far_a  # the farther pixel of each jump (or the miss)
+                et[:, 1:] |= jump & ~far_a
+            grown = edge.copy()  # dilate by one pixel (3 x 3)
+            grown[1:, :] |= edge[:-1, :]
+            grown[:-1, :] |= edge[1:, :]
+            grown2 = grown.copy()
+            grown2[:, 1:] |= grown[:, :-1]
+            grown2[:, :-1] |= grown[:, 1:]
+            bad |= grown2.reshape(-1)
+        return bad if bad.any() else None
 
     def _trace(self, o: np.ndarray, d: np.ndarray):
         """Cast rays from ``o`` along ``d`` [N, 3] (camera z of d = 1). Returns (idx of rays
@@ -324,7 +480,9 @@ class SyntheticSource:
         col = _shade(p.astype(np.float32), ns.astype(np.float32), cls, c.astype(np.float32), self._tex)
         return idx, t, col, cls, obj, n
 
-    def _render(self, T: np.ndarray, K: Intrinsics, noise_rng) -> SyntheticView:
+    def _render(self, T: np.ndarray, K: Intrinsics, noise_rng, frame: int | None = None) -> SyntheticView:
+        """Raycast one view; ``frame`` (a frame index) applies the sensor model of that frame
+        (exposure, Kinect noise, holes, edge dropout, max_depth), None renders ground truth."""
         W_img, H_img = K.width, K.height
         R, o = T[:3, :3], T[:3, 3]
 
@@ -340,7 +498,8 @@ class SyntheticSource:
             return R[:, 0] * u[:, None] + R[:, 1] * v[:, None] + R[:, 2]
 
         npx = W_img * H_img
-        idx, t, col, cls, obj, n = self._trace(o, directions(0.5, 0.5))
+        dirs = directions(0.5, 0.5)
+        idx, t, col, cls, obj, n = self._trace(o, dirs)
         colour = np.zeros((npx, 3), dtype=np.float32)
         colour[idx] = col
         if self.config.antialias and len(idx):
@@ -367,13 +526,25 @@ class SyntheticSource:
                     sidx, _, scol, *_ = self._trace(o, directions(du, dv, rows.astype(np.float64), cols.astype(np.float64)))
                     acc[sidx] += scol  # a sub-ray that misses adds black (void)
                 colour[flat] = acc * np.float32(0.25)
+        cfg = self.config
+        if frame is not None and self._exposure is not None:
+            gain, bias = self._exposure[frame]
+            colour = np.clip(colour * np.float32(gain) + np.float32(bias), 0.0, 1.0)
         rgb = np.round(colour * 255.0) / np.float32(255.0)
         z = t
         if noise_rng is not None:
             z = z + noise_rng.normal(0.0, self.config.depth_noise_std, size=len(z))
+        if frame is not None and cfg.depth_noise == "kinect" and len(z):
+            z = self._sensor_depth(frame, z)
         q = np.clip(np.round(z * DEPTH_SCALE), 0, 65535)
         depth = np.zeros(npx, dtype=np.float32)
         depth[idx] = (q / DEPTH_SCALE).astype(np.float32)
+        if frame is not None:
+            bad = self._invalid(frame, o, dirs, idx, t, (H_img, W_img))
+            if bad is not None:
+                depth[bad] = 0.0
+            if cfg.max_depth is not None:
+                depth[depth > cfg.max_depth] = 0.0
         labels = np.zeros(npx, dtype=np.int32)
         labels[idx] = cls
         return SyntheticView(rgb.astype(np.float32).reshape(H_img, W_img, 3), depth.reshape(H_img, W_img),

@@ -115,6 +115,36 @@ class _Texture:
     lattices: tuple[_Lattice, ...]  # big, mid, fine
     salt: int  # floor-plank hash
     light: np.ndarray  # [3] unit vector towards the light
+    strength: np.ndarray | None = None  # [K] share of the brightness / tint variation kept per class (None: all)
+
+
+LOW_TEXTURE = 0.12
+"""Share of the texture variation kept by SyntheticConfig.texture "low" (and "mixed" on walls,
+floor and ceiling)."""
+LOW_SATURATION = 0.35
+"""Share of the base colours' saturation kept where the texture is low."""
+
+
+def _texture_strength(kind: str) -> np.ndarray | None:
+    """Per-class texture strength [K] for a SyntheticConfig.texture kind (None for "rich")."""
+    if kind == "rich":
+        return None
+    s = np.full(len(_PALETTE), LOW_TEXTURE, dtype=np.float32)
+    if kind == "mixed":
+        s[:] = 1.0
+        s[[_C["wall"], _C["floor"], _C["ceiling"]]] = LOW_TEXTURE
+    return s
+
+
+def _weaken_palette(palette: np.ndarray, strength: np.ndarray | None) -> np.ndarray:
+    """Desaturate the base colours of the low-texture classes towards their grey."""
+    if strength is None:
+        return palette
+    out = palette.copy()
+    low = strength < 1.0
+    grey = out[low].mean(1, keepdims=True)
+    out[low] = grey + LOW_SATURATION * (out[low] - grey)
+    return out.astype(palette.dtype)
 
 
 def _albedo_pattern(p: np.ndarray, n: np.ndarray, cls: np.ndarray, centre: np.ndarray, tex: _Texture):
@@ -188,6 +218,10 @@ def _albedo_pattern(p: np.ndarray, n: np.ndarray, cls: np.ndarray, centre: np.nd
 
 def _shade(p, n_shade, cls, centre, tex: _Texture) -> np.ndarray:
     b, tint = _albedo_pattern(p, n_shade, cls, centre, tex)
+    if tex.strength is not None:
+        s = tex.strength[cls]
+        b = 1.0 + s * (b - 1.0)
+        tint = tint * s[:, None]
     base = tex.palette[cls]
     L = tex.light
     lam = 0.60 + 0.40 * np.maximum(n_shade[:, 0] * L[0] + n_shade[:, 1] * L[1] + n_shade[:, 2] * L[2], 0.0)
