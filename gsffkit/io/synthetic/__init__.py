@@ -18,12 +18,22 @@ runs. Across machines only the triangle hit at an exact edge could differ (Embre
 are ISA-dependent); poses use ``math.sin``/``math.cos`` (libm, last-ulp differences possible).
 Bump ``SCENE_VERSION`` whenever the generated images change.
 
+Harder variants (issue 14; every default leaves the frames above unchanged, pinned by
+tests/io/test_synthetic_variants.py): ``motion="handheld"`` and ``rotation_speed`` (jerky,
+fast-rotating camera), ``exposure="auto"`` (per-frame affine colour gain and bias, ground truth
+in ``SyntheticSource.exposure`` and ``info.extra["exposure"]``), ``depth_noise="kinect"``,
+``depth_holes``, ``edge_dropout`` and ``max_depth`` (a Kinect-like depth sensor),
+``texture="low"|"mixed"`` and ``layout="office"|"corridor"|"cluttered"``. The sensor model
+applies to frames only; ``render`` gives ground truth. :mod:`.stats` measures per-frame motion
+and holds the option sets proposed for the tracking suite (SUITE_PRESETS).
+
 Modules: :mod:`.config` (SyntheticConfig, its validation, class names, DEPTH_SCALE,
 SCENE_VERSION), :mod:`.geometry` (primitives, the furniture layout, SceneObject / SceneMesh),
 :mod:`.texture` (view-consistent value noise and class patterns, shading), :mod:`.trajectory`
 (the hand-held camera loop), :mod:`.reader` (SyntheticSource, open_synthetic, the raycast,
-detect_synthetic, which the format table of :mod:`gsffkit.io.sources` names). Dependencies
-run one way: config <- geometry, texture, trajectory <- reader.
+detect_synthetic, which the format table of :mod:`gsffkit.io.sources` names), :mod:`.stats`
+(motion statistics, SUITE_PRESETS). Dependencies run one way: config <- geometry, texture,
+trajectory <- reader <- stats.
 """
 
 from gsffkit.io.synthetic.config import (

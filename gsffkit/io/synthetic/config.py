@@ -83,25 +83,33 @@ class SyntheticConfig:
     # -- harder variants (issue 14). Every default reproduces SCENE_VERSION 1's frames bit for bit.
     motion: Literal["smooth", "handheld"] = "smooth"
     """Camera motion kind (default "smooth": the sum-of-sinusoids loop above). "handheld" adds,
-    seeded: a speed profile along the loop (0.55x..1.45x of the nominal speed, random
-    accelerations), positional shake (cubic B-spline of random knots, ~4 mm), rotational
-    tremor (~0.3 deg) and occasional fast flicks (look away 6-12 deg and back within ~0.3 s,
-    about one per 2 s): peak angular rates ~50 deg/s at speed 1, like TUM fr1/rpy (Sturm et al.
-    2012 list 50 deg/s mean angular velocity for it) and fr1/desk's 23 deg/s mean; measured
-    per-frame statistics in benchmarks/results/synthetic_variants.md."""
+    seeded: a speed profile along the loop (0.55x..1.45x of the nominal speed: random
+    accelerations), positional shake (cubic B-spline through random knots, std 4 mm every 5
+    frames), rotational tremor (std 0.4 deg every 2 frames) and fast flicks (look 6-12 deg
+    away and back within ~0.3 s, one per ~2 s). Measured at speed 1 (seeds 0-3, 300 frames,
+    our measurement): 0.8-1.0 deg per frame mean, 1.3-1.9 p95, peaks 51-79 deg/s; 1.4-1.6 cm
+    per frame mean, max 2.9 cm. Real hand-held Kinect motion for comparison: TUM fr1/desk
+    23 deg/s mean (the TUM benchmark's table); fr1/rpy 2.9 deg per frame mean, 75 deg/s (the
+    73 frames gsffkit's TUM reader associates from the 100 in ../shared/data, 25.7 Hz; our
+    measurement); ``rotation_speed`` reaches rpy's range. Per-preset figures:
+    benchmarks/results/synthetic_variants.md."""
     rotation_speed: float = bounded(1.0, gt=0, le=10)
     """Multiplier on the angular velocity only (default 1.0); the rotation of the camera is
     evaluated at ``rotation_speed`` times the loop phase of the translation, so angular rates
-    scale by ``speed * rotation_speed`` and translational rates by ``speed``. 3.0 gives ~2 deg
-    per frame (~60 deg/s), TUM fr1/rpy's range; at most 10 (our bound)."""
+    scale by ``speed * rotation_speed`` and translational rates by ``speed``. speed 0.4 with
+    rotation_speed 9 and motion "handheld" gives 0.6 cm and 2.6 deg per frame mean (p95 4.7,
+    max 6.4 deg), close to TUM fr1/rpy through gsffkit's reader: 0.4 cm and 2.9 deg (p95 5.5,
+    max 7.4; our measurement); at most 10 (our bound)."""
     exposure: Literal["fixed", "auto"] = "fixed"
     """Colour exposure (default "fixed": the rendered colour as is). "auto" mimics an auto-
     exposure camera (TUM's Kinect and 7-Scenes' both run auto exposure): per-frame affine
     colour c' = clip(a c + b, 0, 1) with a gain a in [0.6, 1.4] drifting (AR(1) on log a) and
-    a bias b in [-0.08, 0.08], plus occasional steps (p = 0.02 per frame); seeded, the same
+    a bias b in [-0.08, 0.08], plus occasional steps (p = 0.02 per frame, 0.15-0.35 in log a);
+    seeded, the same
     model as MonoGS's per-frame affine exposure (a, b). The ground truth (a, b) of every frame
     is ``SyntheticSource.exposure`` [N, 2] and ``info.extra["exposure"]`` (the store's
-    manifest); frames themselves have no extras field."""
+    manifest); frames themselves have no extras field. Novel views (``render``) stay at
+    (1, 0)."""
     texture: Literal["rich", "low", "mixed"] = "rich"
     """Surface texture (default "rich": noise at three scales plus class patterns). "low":
     every surface keeps 12% of that variation and colours are desaturated to 35%: walls
@@ -115,22 +123,28 @@ class SyntheticConfig:
     "corridor": 2.5 x 0.7 x 1 times ``room_size`` (10 x 2.1 x 2.6 m), cabinets, shelves,
     bins and pictures along both walls, the camera walking 0.8 m along it and back while
     looking down its length; "cluttered": the room plus 10-16 extra small objects (balls,
-    bins, boxes, chairs, lamps) on the floor. The same classes and names everywhere."""
+    bins, boxes, chairs, lamps; each placed where it fits, 9-13 in practice) on the free floor.
+    The same classes and names everywhere; the box is ``SyntheticSource.room_box``."""
     depth_noise: Literal["gaussian", "kinect"] = "gaussian"
     """Depth noise model (default "gaussian": additive N(0, depth_noise_std), 0 = exact).
     "kinect": a structured-light sensor as Khoshelham & Elberink 2012 model it: noise in
     disparity (std 0.061 px for f b = 580 px x 7.5 cm) so depth std grows as z^2 (1.4 mm at
-    1 m, 2.2 cm at 4 m), then disparity quantised to 1/8 px (depth steps 2.9 mm at 1 m, 4.6 cm
-    at 4 m); requires depth_noise_std = 0."""
+    1 m), then disparity quantised to 1/8 px (depth steps 2.9 mm at 1 m, 4.6 cm at 4 m; their
+    paper: ~7 cm at 5 m); total std z^2 / (f b) * sqrt(0.061^2 + 0.125^2 / 12) = 1.6 mm at 1 m,
+    2.6 cm at 4 m. Requires depth_noise_std = 0."""
     depth_holes: float = bounded(0.0, ge=0, lt=0.9)
     """Fraction of valid depth pixels dropped (set to 0) in blobs (default 0). The blobs are
     anchored on surfaces (value noise at 0.25 m on the hit point, with a little per-frame
-    jitter), like the dark or shiny patches a Kinect cannot see; 0.05-0.15 is typical of
-    Kinect v1 indoors (our estimate on TUM fr1 frames); below 0.9 (our bound)."""
+    jitter), like the dark or shiny patches a Kinect cannot see. TUM fr1/rpy's depth has 20-30%
+    invalid pixels (24% mean: holes, edges and range together; our count over the 100 frames
+    in ../shared/data), so 0.05-0.15 with edge_dropout and max_depth is in that range; below 0.9 (our
+    bound)."""
     edge_dropout: bool = False
-    """Invalidate depth at depth discontinuities (default False): pixels whose 4-neighbour
-    depth differs by more than 4% (or borders a miss), dilated by one pixel, like the
-    invalid bands a Kinect shows along object silhouettes (projector-camera occlusion)."""
+    """Invalidate depth at depth discontinuities (default False): where the inverse-depth step
+    between 4-neighbours departs by more than 4% of the inverse depth from the steps beside it
+    (so slanted planes never count), the farther pixel, dilated by one pixel: ~3-pixel invalid
+    bands along object silhouettes like a Kinect's (projector-camera occlusion); ~5% of the
+    pixels at 320x240 (our measurement)."""
     max_depth: float | None = bounded(None, gt=0)
     """Depth cut-off in metres (default None: no cut-off); larger measured depths become 0,
     like a sensor's range limit (Kinect v1: ~4-4.5 m, Microsoft's specification)."""

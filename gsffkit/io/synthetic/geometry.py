@@ -22,6 +22,14 @@ Scene (nominal placement; each object group slides by a seeded offset, see ``_la
  14    picture     2 thin boxes on walls                            far wall, right wall
  15    rug         thin box (8 mm)                                  floor, centre
 =====  ==========  ===============================================  ===================
+
+Other layouts (SyntheticConfig.layout) use the same classes: "office" (box 1.5 x 1.5 x 1
+times room_size) has two rows of two desks (top + legs, monitor, chair, a lamp on ~60%, a bin
+beside ~70%), a bookcase on the right wall, a wall shelf on the left, two cabinets and a
+picture on the far wall, a picture on the left wall and a ball; "corridor" (2.5 x 0.7 x 1)
+lines both walls beyond x = 2.3 m with cabinets, bookcases, bins and gaps (pictures above
+half of them), a runner rug and a door-sized picture on the far wall; "cluttered" is the
+room plus small objects on the free floor (:func:`_clutter`).
 """
 
 from __future__ import annotations

@@ -51,27 +51,36 @@ def motion_stats(poses: np.ndarray, fps: float = 30.0) -> MotionStats:
 SUITE_PRESETS: dict[str, dict[str, Any]] = {
     "room-s0": {"seed": 0},
     "handheld-fast": {"seed": 3, "motion": "handheld", "speed": 2.0, "depth_noise": "kinect"},
-    "rpy-rotation": {"seed": 4, "motion": "handheld", "rotation_speed": 3.0},
-    "lowtex-exposure": {"seed": 5, "layout": "office", "texture": "low", "exposure": "auto", "motion": "handheld"},
-    "corridor-holes": {"seed": 6, "layout": "corridor", "texture": "mixed", "depth_noise": "kinect",
-                       "depth_holes": 0.1, "edge_dropout": True, "max_depth": 4.5},
-    "cluttered-exposure": {"seed": 7, "layout": "cluttered", "exposure": "auto", "motion": "handheld",
-                           "speed": 1.5, "depth_holes": 0.05},
+    "rpy-rotation": {"seed": 4, "motion": "handheld", "speed": 0.4, "rotation_speed": 9.0, "depth_noise": "kinect"},
+    "office-lowtex-exposure": {"seed": 5, "layout": "office", "texture": "low", "exposure": "auto",
+                               "motion": "handheld"},
+    "corridor-kinect-holes": {"seed": 6, "layout": "corridor", "texture": "mixed", "depth_noise": "kinect",
+                              "depth_holes": 0.1, "edge_dropout": True, "max_depth": 4.5},
+    "cluttered-mixed": {"seed": 7, "layout": "cluttered", "exposure": "auto", "motion": "handheld",
+                        "speed": 1.5, "depth_holes": 0.05, "edge_dropout": True},
 }
-"""Option sets proposed for benchmarks/tracking_suite.py (synthetic/room with these options)."""
+"""Option sets proposed for benchmarks/tracking_suite.py (``synthetic/room`` with these
+options; room-s0 is today's default scene, the baseline)."""
 
 
-def variants_table(presets: dict[str, dict[str, Any]] | None = None, num_frames: int = 150) -> str:
-    """Markdown table of the motion statistics of ``presets`` (default :data:`SUITE_PRESETS`)
-    over ``num_frames`` frames each (poses only: nothing is rendered)."""
+def variants_table(presets: dict[str, dict[str, Any]] | None = None, num_frames: int = 150,
+                   depth_frames: int = 3) -> str:
+    """Markdown table of ``presets`` (default :data:`SUITE_PRESETS`): motion statistics over
+    ``num_frames`` frames (poses only) and the invalid-depth share over ``depth_frames``
+    frames rendered at the default 320x240."""
     from gsffkit.io.synthetic.reader import open_synthetic
 
-    rows = ["| preset | options | cm/frame mean / p95 / max | deg/frame mean / p95 / max | peak deg/s |",
-            "|---|---|---|---|---|"]
+    rows = ["| preset | options | cm/frame mean / p95 / max | deg/frame mean / p95 / max | peak deg/s "
+            "| invalid depth | exposure gain range |",
+            "|---|---|---|---|---|---|---|"]
     for name, opts in (presets or SUITE_PRESETS).items():
-        src = open_synthetic("room", **{"width": 64, "height": 48, "num_frames": num_frames, **opts})
+        src = open_synthetic("room", **{"num_frames": num_frames, "cache_frames": 0, **opts})
         s = motion_stats(src.poses, src.config.fps)
+        picks = np.linspace(0, num_frames - 1, depth_frames).round().astype(int)
+        invalid = float(np.mean([(src[int(i)].depth == 0).mean() for i in picks]))
+        gain = src.exposure[:, 0]
         shown = " ".join(f"{k}={v}" for k, v in opts.items())
         rows.append(f"| {name} | `{shown}` | {s.trans_mean_cm:.2f} / {s.trans_p95_cm:.2f} / {s.trans_max_cm:.2f} | "
-                    f"{s.rot_mean_deg:.2f} / {s.rot_p95_deg:.2f} / {s.rot_max_deg:.2f} | {s.rot_max_deg_s:.0f} |")
+                    f"{s.rot_mean_deg:.2f} / {s.rot_p95_deg:.2f} / {s.rot_max_deg:.2f} | {s.rot_max_deg_s:.0f} | "
+                    f"{100 * invalid:.1f}% | {gain.min():.2f}-{gain.max():.2f} |")
     return "\n".join(rows) + "\n"
