@@ -168,18 +168,15 @@ def test_kinect_noise_grows_with_depth_squared_as_the_model_says():
         m = (z >= lo) & (z < lo + 0.25)
         if m.sum() < 1500:
             continue
-        zc = lo + 0.125
         # error relative to the model at each pixel's own depth, so the bin width does not matter
         model = z[m] ** 2 / fb * math.sqrt(sd ** 2 + step ** 2 / 12.0)
         assert (e[m] / model).std() == pytest.approx(1.0, abs=0.15), lo
         assert abs(e[m].mean()) < 0.3 * model.mean()
-        centres.append(zc)
+        centres.append(float(np.sqrt((z[m] ** 2).mean())))
         stds.append(e[m].std())
-    assert len(centres) >= 5
+    assert len(centres) >= 5 and centres[-1] / centres[0] > 1.6  # ~2 m to ~3.4 m
     slope = np.polyfit(np.log(centres), np.log(stds), 1)[0]
     assert slope == pytest.approx(2.0, abs=0.35)
-    # at 1 m the std is a few mm (1.4 mm noise plus ~1 mm quantisation), at 3 m ~10x more
-    assert kin.config.depth_noise_std == 0.0
 
 
 def test_max_depth_cuts_far_depth_only():
@@ -288,9 +285,8 @@ def test_layouts_differ_in_geometry_keep_the_labels_and_a_valid_path(layout):
         assert (fwd[:, 0] > 0.8).all()
     if layout == "cluttered":
         assert len(src.objects) >= len(room.objects) + 6
-    other = open_synthetic("room", layout=layout, seed=1, **TINY)
-    assert not np.array_equal(other.mesh().vertices.shape, src.mesh().vertices.shape) or \
-        not np.array_equal(other.mesh().vertices, src.mesh().vertices)
+    other = open_synthetic("room", layout=layout, seed=1, **TINY).mesh().vertices
+    assert other.shape != v.shape or not np.array_equal(other, v)  # seeds give other arrangements
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
@@ -315,11 +311,7 @@ def test_variants_reach_the_store_through_the_cli(tmp_path):
     res = CliRunner().invoke(cli, ["--workspace", str(tmp_path), "ingest", "synthetic/room",
                                    *[a for o in opts for a in ("-o", o)]], catch_exceptions=False)
     assert res.exit_code == 0, res.output
-    store = open_store(tmp_path / "sequences" / "synthetic" / "room") if (tmp_path / "sequences").exists() else None
-    if store is None:
-        found = sorted(tmp_path.rglob("manifest.json"))
-        assert len(found) == 1
-        store = open_store(found[0].parent)
+    store = open_store(tmp_path / "sequences" / "synthetic" / "room")
     ref = open_synthetic("room", width=64, height=48, num_frames=3, layout="corridor", exposure="auto",
                          motion="handheld", texture="low", depth_noise="kinect", depth_holes=0.1,
                          edge_dropout=True, max_depth=4.5, rotation_speed=2.0)

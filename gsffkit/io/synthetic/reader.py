@@ -107,7 +107,8 @@ def _exposure_sequence(entropy: list[int], n: int) -> np.ndarray:
             step = rng.random() < _EXPOSURE_STEP_P
             jump = rng.uniform(0.15, 0.35) * rng.choice([-1.0, 1.0])
             la = centre + _EXPOSURE_RHO * (la - centre) + _EXPOSURE_LOG_STD * draw[0] + (jump if step else 0.0)
-            b = _EXPOSURE_RHO * b + _EXPOSURE_BIAS_STD * draw[1] + (0.5 * jump * EXPOSURE_BIAS / 0.35 if step else 0.0)
+            # a step moves the bias too, by up to half its range, in the gain's direction
+            b = _EXPOSURE_RHO * b + _EXPOSURE_BIAS_STD * draw[1] + (0.5 * EXPOSURE_BIAS * jump / 0.35 if step else 0.0)
             la = min(max(la, lo), hi)
             b = min(max(b, -EXPOSURE_BIAS), EXPOSURE_BIAS)
         out[i] = (math.exp(la), b)
@@ -184,8 +185,8 @@ class SyntheticSource:
         )
         self._poses = np.stack([self._pose_at(i) for i in range(cfg.num_frames)])
         self._build_scene(L, W, H, rng)
-        extra = {k: v for k, v in to_dict(cfg).items()
-                 if k in _V1_FIELDS or v != to_dict(getattr(SyntheticConfig, "__dataclass_fields__")[k].default)}
+        defaults = to_dict(SyntheticConfig())
+        extra = {k: v for k, v in to_dict(cfg).items() if k in _V1_FIELDS or v != defaults[k]}
         if self._exposure is not None:
             extra["exposure"] = self._exposure.tolist()
         self._cache: OrderedDict[int, SyntheticView] = OrderedDict()
