@@ -45,6 +45,8 @@ def info(ctx: CliContext, system: bool):
                    f"[{'+'.join(['rgbd', *flags])}{extra}{bad}{dropped}] {s.size_bytes / 1e6:.1f} MB")
         for r in s.runs:
             click.echo(f"    run {r.run_id}")
+        for c in s.caches:
+            click.echo(f"    priors {c.path.name}: {c.frames} prior frames, {c.output}, {c.size_bytes / 1e6:.1f} MB")
 
 
 @click.command()
@@ -57,7 +59,13 @@ def check(ctx: CliContext, sequence: str | None):
     with progress("check", ctx.quiet) as cb:
         outcome = pipeline.check(sequence, workspace=ctx.ws(), progress=cb)
     ref, result = outcome.sequence, outcome.result
-    if result.ok:
+    bad_caches = [c for c in outcome.priors if not c.ok]
+    for c in outcome.priors:
+        if c.ok:
+            click.echo(f"{ref.key}: priors {c.path.name} ok, {c.frames} prior frames")
+        for problem in c.problems:
+            click.echo(f"{ref.key}: priors {c.path.name}: {problem}", err=True)
+    if result.ok and not bad_caches:
         click.echo(f"{ref.key}: ok, {result.frames} frames")
         return
     for problem in result.problems:

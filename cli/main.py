@@ -22,6 +22,7 @@ COMMANDS = {
     "ingest": ("gsffkit.cli.ingest", "ingest"),
     "info": ("gsffkit.cli.info", "info"),
     "check": ("gsffkit.cli.info", "check"),
+    "priors": ("gsffkit.cli.priors", "priors"),
     "run": ("gsffkit.cli.run", "run"),
     "eval": ("gsffkit.cli.evaluate", "evaluate"),
     "export": ("gsffkit.cli.export", "export"),

@@ -9,8 +9,12 @@ from gsffkit.cli._common import echo, pass_ctx, progress
 
 @click.command("run")
 @click.argument("sequence", required=False)
-@click.option("--priors", type=click.Choice(["gt", "none"]), default="gt", show_default=True,
-              help="Semantic supervision: ground-truth labels or none (no feature pass).")
+@click.option("--priors", default="auto", show_default=True, metavar="KIND|CACHE",
+              help="Semantic supervision: auto (gt when the sequence has labels, else none), gt, noisy, sparse, "
+                   "text, oracle-text, features, none, or a prior cache folder; read from the prior cache, "
+                   "built first when missing.")
+@click.option("-o", "--prior-option", "prior_options", multiple=True, metavar="KEY=VALUE",
+              help="Prior provider option, as for gsffkit priors (repeatable).")
 @click.option("--preset", type=click.Choice(["paper", "speedup", "cpu"]), default=None,
               help="Engine preset [default: cpu on CPU, paper on CUDA].")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -24,14 +28,14 @@ from gsffkit.cli._common import echo, pass_ctx, progress
 @click.option("--overwrite", is_flag=True, help="Replace an existing run with the same id.")
 @click.option("--no-eval", is_flag=True, help="Skip the evaluation after the run.")
 @pass_ctx
-def run(ctx, sequence, priors, preset, overrides, frames, resolution, downscale, device, run_id, resume,
+def run(ctx, sequence, priors, prior_options, preset, overrides, frames, resolution, downscale, device, run_id, resume,
         overwrite, no_eval):
     """Run the SLAM engine on SEQUENCE (default: the last ingested sequence)."""
     from gsffkit import pipeline
     from gsffkit.frames import parse_resolution
     from gsffkit.runinfo import RunOptions
 
-    opts = RunOptions(priors=priors, preset=preset, overrides=tuple(overrides), frames=frames,
+    opts = RunOptions(priors=priors, prior_options=tuple(prior_options), preset=preset, overrides=tuple(overrides), frames=frames,
                       resolution=parse_resolution(resolution) if resolution else None, downscale=downscale,
                       device=device, run_id=run_id, resume=resume, overwrite=overwrite, evaluate=not no_eval)
     with progress("run", quiet=ctx.quiet) as cb:
@@ -40,6 +44,8 @@ def run(ctx, sequence, priors, preset, overrides, frames, resolution, downscale,
     echo(f"run {out.run_dir.name}: {len(info.frame_indices)} frames, {len(info.keyframe_indices)} keyframes, "
          f"{info.num_gaussians} Gaussians, {info.timings_s.get('total', 0.0):.1f} s ({info.fps:.2f} fps), "
          f"peak memory {info.peak_memory_mb:.0f} MB")
+    echo(f"priors: {info.priors}" + (" (auto: the sequence " + ("has labels)" if info.priors == "gt" else
+                                                               "has no labels)") if priors == "auto" else ""))
     q = info.extra.get("tracking_quality") or {}
     if q.get("degraded_frames"):
         echo(f"tracking: {q['degraded_frames']} of {q['frames']} frames degraded (first at frame "

@@ -188,7 +188,8 @@ def run(sequence: str | None = None, *, workspace: Workspace | None = None, opti
     ref = ws.resolve_sequence(sequence)
     with SequenceStore(ref.path) as store:
         out = run_source(store, ws.runs_dir(ref.dataset, ref.name), options, sequence=ref.key,
-                         store_path=str(ref.path), progress=progress, callback=callback)
+                         store_path=str(ref.path), progress=progress, callback=callback,
+                         priors_dir=ws.priors_dir(ref.dataset, ref.name))
     ws.remember_run(RunRef(ref, out.run_dir.name, out.run_dir))
     return out
 
@@ -201,7 +202,7 @@ def _options(options: RunOptions | None, fields: dict[str, Any]) -> RunOptions:
 
 def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = RunOptions(), *,
                sequence: str = "", store_path: str = "", progress: ProgressFn | None = None,
-               callback=None) -> RunOutcome:
+               callback=None, priors_dir: str | Path | None = None) -> RunOutcome:
     """Run the engine on any FrameSource (a SequenceStore, an in-memory scene) into
     ``runs_dir/<run-id>/``, evaluated against ``source`` when it has ground truth.
 
@@ -217,7 +218,7 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     from gsffkit.engine.render import select_backend
     from gsffkit.engine.slam import run_slam
     from gsffkit.frames import ObservationSequence, ResizedSource, parse_frames, target_size
-    from gsffkit.priors import build_priors
+    from gsffkit.priors import run_priors
     from gsffkit.runinfo import OPTIONS_FILE, find_partial, start_partial
 
     runs_dir = Path(runs_dir)
@@ -234,7 +235,11 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     view = ResizedSource(source, size)
     positions = parse_frames(options.frames, len(view))
     observations = ObservationSequence(view, positions)
-    priors = build_priors(options.priors, view)
+    # the prior cache of the workspace (priors_dir; built when missing), auto -> gt | none
+    priors, prior_name = run_priors(options.priors, source, view, size, priors_dir, options=options.prior_options,
+                                    progress=progress)
+    options = dataclasses.replace(options, priors=prior_name)
+    cfg = _fit_feature_dim(cfg, priors, options.overrides)
     backend = select_backend(cfg.render, device)
     # everything above can reject the options: only then is a partial folder created
     if not options.resume:
@@ -345,6 +350,52 @@ def _evaluate_after_run(run_dir: Path, store: FrameSource, progress, device) -> 
         log.info("the sequence has no ground truth; skipping metrics")
         return None
     return evaluate_run(run_dir, store, progress=progress, device=str(device))
+
+
+def _fit_feature_dim(cfg, priors, overrides):
+    """A label prior with more classes than the field's channels raises ``feature_dim`` to the
+    class count (logged; the run's config.json records it); an explicit --set feature_dim wins."""
+    from gsffkit.config import split_override
+
+    need = int(priors.num_classes) if priors.kind == "labels" else 0
+    if need > cfg.feature_dim and "feature_dim" not in {split_override(o)[0] for o in overrides}:
+        log.info("the label prior has %d classes: feature_dim %d -> %d", need, cfg.feature_dim, need)
+        cfg = dataclasses.replace(cfg, feature_dim=need)
+    return cfg
+
+
+# ----------------------------------------------------------------------------- priors
+@dataclass(frozen=True)
+class PriorsResult:
+    cache: Path  # the cache folder
+    kind: str  # the provider
+    frames_computed: int  # 0 when cached
+    frames_total: int  # prior frames in the cache
+    cached: bool  # True: found complete, nothing computed
+    seconds: float
+
+
+def priors(sequence: str | None = None, *, kind: str = "gt", options: tuple[str, ...] | list[str] = (),
+           workspace: Workspace | None = None, resume: bool = False, overwrite: bool = False,
+           progress: ProgressFn | None = None) -> PriorsResult:
+    """``gsffkit priors``: build (or find) the prior cache of provider ``kind`` for a stored
+    sequence (default: the last ingested) in ``priors/<dataset>/<name>/<kind>-<hash>/``.
+    ``options`` are ``key=value`` strings (``-o``); ``resume`` continues a half-built cache;
+    ``overwrite`` rebuilds a complete one."""
+    from gsffkit.io.store import SequenceStore
+    from gsffkit.priors import make_producer, parse_prior_options, resolve_auto
+    from gsffkit.priors.cache import build_cache
+
+    ws = workspace or Workspace()
+    ref = ws.resolve_sequence(sequence)
+    with SequenceStore(ref.path) as store:
+        kind = resolve_auto(kind, store)
+        if kind == "none":
+            raise ConfigError("--priors none has nothing to cache (param=--priors)")
+        producer = make_producer(kind, store, **parse_prior_options(options))
+        res = build_cache(producer, store, ws.priors_dir(ref.dataset, ref.name), resume=resume,
+                          overwrite=overwrite, progress=progress)
+    return PriorsResult(res.path, res.kind, res.frames_computed, res.frames_total, res.cached, res.seconds)
 
 
 # ----------------------------------------------------------------------------- evaluate
@@ -467,6 +518,7 @@ class SequenceSummary:
     manifest: dict[str, Any]
     size_bytes: int
     runs: tuple[RunRef, ...] = ()
+    caches: tuple = ()  # gsffkit.priors.cache.CacheSummary of each complete prior cache
 
 
 @dataclass(frozen=True)
@@ -500,7 +552,10 @@ def list_sequences(workspace: Workspace | None = None) -> list[SequenceSummary]:
         except json.JSONDecodeError as exc:
             raise WorkspaceError(f"manifest is not valid JSON (path={ref.path / 'manifest.json'}): {exc}") from None
         size = sum(p.stat().st_size for p in ref.path.iterdir() if p.is_file())
-        out.append(SequenceSummary(ref, manifest, size, tuple(ws.runs(ref))))
+        from gsffkit.priors.cache import list_caches
+
+        out.append(SequenceSummary(ref, manifest, size, tuple(ws.runs(ref)),
+                                   tuple(list_caches(ws.priors_dir(ref.dataset, ref.name)))))
     return out
 
 
@@ -508,6 +563,7 @@ def list_sequences(workspace: Workspace | None = None) -> list[SequenceSummary]:
 class CheckOutcome:
     sequence: SequenceRef
     result: StoreCheck  # ok, frames, problems
+    priors: tuple = ()  # gsffkit.priors.cache.CacheCheck of each prior cache of the sequence
 
 
 def check(spec: str | None = None, *, workspace: Workspace | None = None,
@@ -517,4 +573,13 @@ def check(spec: str | None = None, *, workspace: Workspace | None = None,
 
     ws = workspace or Workspace()
     ref = ws.resolve_sequence(spec)
-    return CheckOutcome(ref, check_store(ref.path, progress=progress))
+    from gsffkit.io.store import SequenceStore
+    from gsffkit.priors.cache import list_caches, sequence_identity, verify_cache
+
+    result = check_store(ref.path, progress=progress)
+    caches = list_caches(ws.priors_dir(ref.dataset, ref.name))
+    expect = None
+    if caches and result.ok:
+        with SequenceStore(ref.path) as store:
+            expect = sequence_identity(store)
+    return CheckOutcome(ref, result, tuple(verify_cache(c.path, expect) for c in caches))

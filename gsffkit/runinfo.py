@@ -35,8 +35,11 @@ OPTIONS_FILE = "options.json"
 class RunOptions:
     """Options of one run (the flags of ``gsffkit run``)."""
 
-    priors: str = "gt"
-    """Prior provider: gt | none (gsffkit.priors.PROVIDERS)."""
+    priors: str = "auto"
+    """Prior provider (gsffkit.priors.PROVIDERS) or a prior cache folder; auto: gt when the
+    sequence has labels, else none (the run records which)."""
+    prior_options: tuple[str, ...] = ()
+    """``key=value`` options of the prior provider (``-o``), e.g. ``ratio=0.3``."""
     preset: str | None = None
     """paper | speedup | cpu; None: cpu on CPU, paper on CUDA."""
     overrides: tuple[str, ...] = ()
@@ -64,6 +67,7 @@ class RunOptions:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["overrides"] = list(self.overrides)
+        d["prior_options"] = list(self.prior_options)
         d["resolution"] = list(self.resolution) if self.resolution else None
         return d
 
@@ -71,6 +75,7 @@ class RunOptions:
     def from_dict(cls, d: dict[str, Any]) -> "RunOptions":
         d = dict(d)
         d["overrides"] = tuple(d.get("overrides", ()))
+        d["prior_options"] = tuple(d.get("prior_options", ()))
         d["resolution"] = tuple(d["resolution"]) if d.get("resolution") else None
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in d.items() if k in names})

@@ -22,6 +22,7 @@ builder drives); ``none`` maps to its PriorSource builder.
 from __future__ import annotations
 
 import importlib
+import logging
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,8 @@ from typing import Any
 from gsffkit.errors import PriorError, where
 from gsffkit.log import ProgressFn
 from gsffkit.structures import FrameSource, PriorSource
+
+log = logging.getLogger(__name__)
 
 PROVIDERS: dict[str, tuple[str, str]] = {
     # name: (module, factory)
@@ -67,22 +70,36 @@ def build_priors(name: str, source: FrameSource, **options: Any) -> PriorSource:
         from gsffkit.priors.gt import gt_priors
 
         return gt_priors(source)
-    from gsffkit.priors.cache import CachedPriors, build_cache
-
-    producer = make_producer(name, source, **options)
-    tmp = tempfile.TemporaryDirectory(prefix="gsffkit-priors-")
-    result = build_cache(producer, source, tmp.name)
-    prior = CachedPriors(result.path)
-    prior._tmp = tmp  # removed with the PriorSource
+    prior, _ = cached_priors(name, source, None, options=options)
     return prior
 
 
-def cached_priors(name: str, source: FrameSource, priors_root: str | Path, *, size: tuple[int, int] | None = None,
-                  options: dict[str, Any] | None = None, resume: bool = True, overwrite: bool = False,
-                  progress: ProgressFn | None = None):
+def parse_prior_options(items: tuple[str, ...] | list[str]) -> dict[str, str]:
+    """``("ratio=0.3", "vocab=nyu40")`` -> {"ratio": "0.3", "vocab": "nyu40"} (the provider's
+    options dataclass converts and range-checks the values)."""
+    out: dict[str, str] = {}
+    for item in items:
+        if "=" not in item:
+            raise PriorError(f"prior option {item!r} must look like key=value" + where(param="-o"))
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def resolve_auto(name: str, source: FrameSource) -> str:
+    """``auto``: gt when the sequence has labels, else none; any other name as given."""
+    if name != "auto":
+        return name
+    return "gt" if source.info.has_labels else "none"
+
+
+def cached_priors(name: str, source: FrameSource, priors_root: str | Path | None, *,
+                  size: tuple[int, int] | None = None, options: dict[str, Any] | None = None, resume: bool = True,
+                  overwrite: bool = False, progress: ProgressFn | None = None):
     """(PriorSource, BuildResult or None) for a run: ``none``; a cache folder path (checked to be
-    this sequence's); or provider ``name`` built into / found in ``priors_root``. Label images
-    and mask ids are resampled to ``size`` (the run's frame size) as the run resamples labels."""
+    this sequence's); or provider ``name`` built into / found in ``priors_root`` (None: a
+    temporary folder that lives as long as the PriorSource). Label images and mask ids are
+    resampled to ``size`` (the run's frame size) the way the run resamples labels."""
     from gsffkit.priors.cache import CachedPriors, build_cache, sequence_identity
 
     if name == "none":
@@ -90,8 +107,32 @@ def cached_priors(name: str, source: FrameSource, priors_root: str | Path, *, si
     if name not in PROVIDERS and Path(name).is_dir():
         return CachedPriors(name, size, expect_sequence=sequence_identity(source)), None
     producer = make_producer(name, source, **(options or {}))
+    tmp = None
+    if priors_root is None:
+        tmp = tempfile.TemporaryDirectory(prefix="gsffkit-priors-")
+        priors_root = tmp.name
     result = build_cache(producer, source, priors_root, resume=resume, overwrite=overwrite, progress=progress)
-    return CachedPriors(result.path, size), result
+    prior = CachedPriors(result.path, size)
+    prior._tmp = tmp
+    return prior, result
 
 
-__all__ = ["PROVIDERS", "build_priors", "cached_priors", "make_producer"]
+def run_priors(name: str, source: FrameSource, view: FrameSource, size: tuple[int, int] | None,
+               priors_root: str | Path | None, *, options: tuple[str, ...] | list[str] = (),
+               progress: ProgressFn | None = None):
+    """The PriorSource of a run and the provider it resolved to: ``auto`` -> gt / none, then the
+    workspace cache (built when missing, continued when half-built). Without a workspace
+    (``priors_root`` None) ``gt`` and ``none`` read ``view`` directly, the others go through a
+    temporary cache."""
+    resolved = resolve_auto(name, source)
+    if resolved != name:
+        log.info("priors auto -> %s (the sequence %s labels)", resolved, "has" if resolved == "gt" else "has no")
+    opts = parse_prior_options(options)
+    if priors_root is None and resolved in ("gt", "none") and not opts:
+        return build_priors(resolved, view), resolved
+    prior, _ = cached_priors(resolved, source, priors_root, size=size, options=opts, progress=progress)
+    return prior, resolved
+
+
+__all__ = ["PROVIDERS", "build_priors", "cached_priors", "make_producer", "parse_prior_options", "resolve_auto",
+           "run_priors"]
