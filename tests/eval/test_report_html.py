@@ -7,6 +7,7 @@ decoded, no console error) through a small DevTools-protocol client over --remot
 from __future__ import annotations
 
 import base64
+import dataclasses
 import fcntl
 import html.parser
 import io
@@ -27,6 +28,7 @@ from gsffkit.eval import evaluate_run
 from gsffkit.eval.html import SECTIONS
 from gsffkit.eval.plots import figures_for
 from gsffkit.eval.report import metrics_table
+from gsffkit.runinfo import read_run_info
 from tests.helpers import fakerun
 
 PIL = pytest.importorskip("PIL.Image", reason="Pillow (a matplotlib dependency) reads the PNGs back")
@@ -153,8 +155,10 @@ def test_figures_use_the_evaluations_numbers_and_images(report):
         np.testing.assert_array_equal(f.gt_rgb, src[f.index].rgb)
         np.testing.assert_array_equal(f.gt_labels, src[f.index].labels)
         assert f.rgb.shape == f.gt_rgb.shape and f.labels.shape == f.gt_labels.shape
-    assert figures_for(m, type("I", (), {"extra": {"tracking_quality": _quality()}, "timings_s": {"a": 1}})()) \
-        == ALL_FIGURES
+    info = read_run_info(report["run"])
+    assert figures_for(m, info) == ALL_FIGURES
+    no_extras = dataclasses.replace(info, extra={}, timings_s={})
+    assert figures_for(m, no_extras) == [k for k in ALL_FIGURES if k not in ("quality", "timings")]
 
 
 def test_image_capture_is_capped_in_size():
