@@ -107,8 +107,18 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
     from gsffkit.io.store import write_store
     store_config = _store_config(store_overrides)
     ws = workspace or Workspace()
+    options = dict(options or {})
+    names_file = options.pop("class_names", None)  # -o class_names=PATH: one name per class id
     opened = open_dataset(spec, data_root=data_root, fmt=fmt, options=options)
     dataset, seq_name, source = opened.dataset, opened.name, opened.source
+    if names_file is not None:
+        from gsffkit.priors.vocab import with_class_names
+
+        try:
+            source = with_class_names(source, names_file)
+        except BaseException:
+            getattr(source, "close", lambda: None)()
+            raise
     try:
         seq_name = name or seq_name
         if not seq_name or seq_name.startswith(".") or any(c in seq_name for c in "/\\"):

@@ -103,5 +103,41 @@ def is_void(name: str) -> bool:
     return name.strip().lower() in VOID_NAMES
 
 
-__all__ = ["BUILTIN", "NYU40", "REPLICA", "SCANNET20", "VOID_NAMES", "check_names", "is_void",
-           "read_names_file", "resolve_vocabulary"]
+
+
+class NamedSource:
+    """A FrameSource whose SequenceInfo carries the class names of a names file (ingest's
+    ``-o class_names=PATH``); everything else is the wrapped source's."""
+
+    def __init__(self, source, names: tuple[str, ...]):
+        import dataclasses
+
+        self._source = source
+        self.info = dataclasses.replace(source.info, class_names=tuple(names))
+
+    def __len__(self) -> int:
+        return len(self._source)
+
+    def __getitem__(self, index: int):
+        return self._source[index]
+
+    def __iter__(self):
+        return iter(self._source)
+
+    def __getattr__(self, name: str):  # fingerprint(), files(), close() of the reader
+        return getattr(self._source, name)
+
+
+def with_class_names(source, path: str | Path) -> NamedSource:
+    """``source`` with the names of ``path`` (one per line, in id order, index 0 = void); fewer
+    names than the sequence's classes is an error."""
+    names = read_names_file(path, param="class_names")
+    k = int(source.info.num_classes)
+    if k and len(names) < k:
+        raise PriorError(f"{len(names)} class names for {k} class ids; give one name per id, 0 (void) first"
+                         + where(path=path, param="class_names"))
+    return NamedSource(source, names)
+
+
+__all__ = ["BUILTIN", "NYU40", "REPLICA", "SCANNET20", "VOID_NAMES", "NamedSource", "check_names", "is_void",
+           "read_names_file", "resolve_vocabulary", "with_class_names"]

@@ -117,3 +117,19 @@ def test_a_cache_of_another_sequence_is_refused(ws, tmp_path):
     assert not (Workspace(ws).runs_dir("synthetic", "room") / "foreign").exists()
     labels = np.asarray(SequenceStore(Workspace(ws).resolve_sequence(None).path)[0].labels)
     assert labels.size
+
+
+def test_ingest_class_names_file(tmp_path):
+    names = ["void"] + [f"thing {i}" for i in range(1, 16)]
+    f = tmp_path / "names.txt"
+    f.write_text("\n".join(names) + "\n")
+    ws = tmp_path / "ws"
+    small = ("-o", "width=32", "-o", "height=24", "-o", "num_frames=2")
+    ok(invoke(ws, ws, "ingest", "synthetic/room", *small, "-o", f"class_names={f}"))
+    with SequenceStore(Workspace(ws).resolve_sequence(None).path) as store:
+        assert store.info.class_names == tuple(names)
+    short = tmp_path / "short.txt"
+    short.write_text("void\nwall\n")
+    r = invoke(ws, ws, "ingest", "synthetic/room", *small, "-o", f"class_names={short}", "--name", "b")
+    assert r.exit_code == 2 and "2 class names for 16 class ids" in r.stderr
+    assert not Workspace(ws).sequence_dir("synthetic", "b").exists()
