@@ -26,6 +26,7 @@ COMMANDS = {
     "run": ("gsffkit.cli.run", "run"),
     "eval": ("gsffkit.cli.evaluate", "evaluate"),
     "export": ("gsffkit.cli.export", "export"),
+    "batch": ("gsffkit.cli.batch", "batch"),
     "query": ("gsffkit.cli.query", "query"),
 }
 

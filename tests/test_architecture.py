@@ -2,7 +2,7 @@
 functions included) has no cycle, no module imports a layer above its own, and the engine never
 imports io.
 
-    core -> io -> priors -> engine -> eval -> export -> pipeline -> cli
+    core -> io -> priors -> engine -> eval -> export -> pipeline -> batch -> cli
 
 core is the shared leaf modules (errors, structures, geometry, config, workspace, run layout,
 frame views, ...). An edge is what an import statement names: ``from a.b import c`` is an edge
@@ -21,12 +21,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-LAYERS = ("core", "io", "priors", "engine", "eval", "export", "pipeline", "cli")
+LAYERS = ("core", "io", "priors", "engine", "eval", "export", "pipeline", "batch", "cli")
 """Lowest first: a module may import its own layer and the ones before it."""
 
 _LAYER_OF_PACKAGE = {"io": "io", "priors": "priors", "engine": "engine", "eval": "eval", "export": "export",
                      "cli": "cli", "pipeline": "pipeline", "system": "pipeline",
-                     "query": "pipeline"}
+                     "query": "pipeline", "batch": "batch"}
 
 FORBIDDEN = (("engine", "io"),)
 """(importer layer, imported layer) pairs that the order alone would allow."""
