@@ -69,7 +69,7 @@ class ReportPage:
     quality_more: int = 0  # degraded frames not listed
     timings: Sequence[tuple[str, str]] = ()  # (stage, seconds)
     config: Sequence[tuple[str, str]] = ()  # (key, value)
-    notes: dict[str, str] = field(default_factory=dict)  # section id -> why it has no figure
+    notes: dict[str, str] = field(default_factory=dict)  # section id -> which figure is missing and why
     figures_missing: str = ""  # why no figure was drawn at all (shown in every section)
 
 
@@ -103,10 +103,9 @@ def render_page(page: ReportPage) -> str:
         by_section.setdefault(f.section, []).append(f)
 
     def figs(section: str) -> str:
-        if by_section.get(section):
-            return "".join(figure_html(f) for f in by_section[section])
+        out = "".join(figure_html(f) for f in by_section.get(section, ()))
         note = page.figures_missing or page.notes.get(section, "")
-        return f'<p class="note">{_e(note)}</p>' if note else ""
+        return out + (f'<p class="note">{_e(note)}</p>' if note else "")
 
     body: dict[str, str] = {
         "summary": _table(None, page.summary),

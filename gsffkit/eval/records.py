@@ -77,16 +77,21 @@ class FrameImages:
             x = x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
             return np.ascontiguousarray(x, dtype=dtype)
 
-        im = [arr(gt_rgb, np.float32), arr(rgb, np.float32), arr(gt_depth, np.float32), arr(depth, np.float32),
-              arr(gt_labels, np.int32), arr(labels, np.int32)]
-        h, w = im[0].shape[:2]
+        gt_rgb, rgb, gt_depth, depth = (arr(x, np.float32) for x in (gt_rgb, rgb, gt_depth, depth))
+        gt_labels, labels = arr(gt_labels, np.int32), arr(labels, np.int32)
+        h, w = gt_rgb.shape[:2]
         if w > max_width:
             size = (max_width, max(1, round(h * max_width / w)))
-            im = [None if x is None else cv2.resize(x if x.dtype != np.int32 else x.astype(np.float32), size,
-                                                    interpolation=cv2.INTER_AREA if k < 2 else cv2.INTER_NEAREST)
-                  for k, x in enumerate(im)]
-            im = [x if x is None or k < 4 else x.astype(np.int32) for k, x in enumerate(im)]
-        return cls(int(index), *im)
+
+            def area(x):
+                return cv2.resize(x, size, interpolation=cv2.INTER_AREA)
+
+            def nearest(x):
+                return None if x is None else cv2.resize(x, size, interpolation=cv2.INTER_NEAREST)
+
+            gt_rgb, rgb, gt_depth, depth = area(gt_rgb), area(rgb), nearest(gt_depth), nearest(depth)
+            gt_labels, labels = nearest(gt_labels), nearest(labels)
+        return cls(int(index), gt_rgb, rgb, gt_depth, depth, gt_labels, labels)
 
 
 @dataclass(frozen=True)

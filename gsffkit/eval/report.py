@@ -192,9 +192,15 @@ def html_page(m, info, config: dict | None, figures, figures_missing: str = "") 
     timings = [(k, f"{float(v):.2f}") for k, v in (info.timings_s or {}).items()]
     if timings:
         timings.append(("evaluation", f"{m.eval_seconds:.2f}"))
-    notes = {"trajectory": "No trajectory figure: " + reason("ate", "no ground-truth pose") + ".",
-             "rendering": "No rendering figure: " + reason("render", "no render metrics") + ".",
-             "semantics": "No semantic figure: " + reason("semantic", "the run has no semantic classes") + "."}
+    keys = {f.key for f in figures}
+    notes = {}
+    if "ate" not in keys:
+        notes["trajectory"] = "No ATE per frame: " + reason("ate", "no ground-truth pose") + "."
+    if "render" not in keys:
+        notes["rendering"] = "No rendering figure: " + reason("render", "no render metrics") + "."
+    if "iou" not in keys:
+        why = reason("render", "no rendering") if m.render is None else "the run has no semantic classes"
+        notes["semantics"] = "No semantic figure: " + reason("semantic", why) + "."
     return ReportPage(
         title=f"gsffkit run report: {info.sequence}", summary=summary_rows(m, info), metrics=metrics_table(m),
         figures=tuple(figures), per_class_iou=per_class, quality_rule=q.get("rule", "") if q else None,

@@ -186,6 +186,25 @@ def test_report_without_semantics_says_why(tmp_path):
     assert m.semantic is None
 
 
+def test_report_without_ground_truth_or_map_says_why(tmp_path):
+    gmap = fakerun.make_map(n_side=8)
+    poses = fakerun.gt_poses(4)
+    src = fakerun.make_source(gmap, poses, invalid=(0, 1, 2, 3))
+    run = fakerun.make_run(tmp_path, gmap, poses)
+    m = evaluate_run(run, src, every=2, render_settings=fakerun.settings())
+    page = _parse((run / "report" / "index.html").read_text())
+    assert "img-ate" not in [a["id"] for a in page.find("img")] and "img-trajectory" in [
+        a["id"] for a in page.find("img")]
+    assert "No ATE per frame: the sequence has no valid ground-truth pose." in " ".join(page.text)
+    assert "not aligned: no ground truth" in " ".join(page.text) and np.isnan(m.details.trajectory.error_m).all()
+    shutil.rmtree(run / "checkpoint")
+    evaluate_run(run, src, every=2, render_settings=fakerun.settings())
+    page = _parse((run / "report" / "index.html").read_text())
+    text = " ".join(page.text)
+    assert [a["id"] for a in page.find("img")] == ["img-trajectory", "img-timings"]
+    assert "No rendering figure: no map checkpoint at" in text and "No semantic figure: no map checkpoint" in text
+
+
 def test_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch):
     import gsffkit.eval.report as report_mod
 
