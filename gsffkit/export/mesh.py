@@ -48,6 +48,9 @@ class MeshOptions:
     """Rendered depth beyond this (metres) is not fused (ours: indoor rooms; Open3D's default is 3)."""
     alpha_min: float = bounded(0.5, gt=0, le=1)
     """Pixels whose rendered alpha is below this carry no depth (ours, the eval's valid-depth rule)."""
+    edge_jump: float = bounded(0.05, ge=0)
+    """Pixels whose depth differs from a 4-neighbour's by more than this fraction of their own
+    are not fused: there the render blends two surfaces (ours; 0 turns the filter off)."""
     weight_threshold: float = bounded(0.5, ge=0)
     """Marching cubes keeps voxels whose fused weight exceeds this (ours: 0.5 keeps voxels seen
     once; Open3D's default 3.0 empties meshes of fewer than 4 views)."""
@@ -102,6 +105,8 @@ def fuse_mesh(scene, opts: MeshOptions = MeshOptions(), *, with_labels: bool = T
         out = scene.render(poses[p], intr, features=with_labels)
         depth = expected_depth(out, opts.alpha_min)
         depth = np.where((depth >= opts.depth_min) & (depth <= opts.depth_max), depth, 0.0).astype(np.float32)
+        if opts.edge_jump > 0:
+            depth = drop_depth_edges(depth, opts.edge_jump)
         rgb = np.clip(out.rgb.numpy(), 0, 1).astype(np.float32)
         w2c = invert_se3(poses[p])
         ext = o3c.Tensor(w2c, o3c.float64)
@@ -131,6 +136,17 @@ def fuse_mesh(scene, opts: MeshOptions = MeshOptions(), *, with_labels: bool = T
                              opts.trunc_voxels * opts.voxel_size)
     log.info("mesh: %d vertices, %d faces from %d renders", len(verts), len(faces), len(positions))
     return LabelledMesh(verts, faces, np.clip(colors, 0, 1), labels, len(positions))
+
+
+def drop_depth_edges(depth: np.ndarray, jump: float) -> np.ndarray:
+    """``depth`` with 0 where a 4-neighbour (valid or not) differs by more than ``jump * depth``."""
+    d = depth.astype(np.float64)
+    pad = np.pad(d, 1, mode="edge")
+    bad = np.zeros(d.shape, bool)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        nb = pad[dy:dy + d.shape[0], dx:dx + d.shape[1]]
+        bad |= np.abs(nb - d) > jump * d
+    return np.where(bad, 0.0, depth).astype(np.float32)
 
 
 def _canonical_order(verts: np.ndarray, faces: np.ndarray, colors: np.ndarray):
