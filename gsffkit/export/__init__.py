@@ -6,8 +6,16 @@ file plus sidecars) to contents. :func:`export` writes every file atomically (te
 the target, renamed into place only after all files were produced), refuses to overwrite
 existing files unless ``overwrite``, and defaults to the run's ``exports/`` folder.
 
-Other stages add formats with :func:`register` (glTF, mesh, COLMAP, MCAP...); a format whose
-optional modules are missing is listed with the extra to install.
+A format with settings declares an options dataclass (``ExportFormat.options``, fields with
+``bounded()`` ranges); its function is then ``fn(run_dir, name, options)`` and
+``gsffkit export -o key=value`` fills it. A ``folder`` format writes ``name/...`` files (COLMAP,
+EXR) and is refused as a whole when the folder exists, unless ``overwrite``.
+
+Built in: ply, ply-semantic, trajectory-tum/-kitti, and glb/gltf, splat, mesh/mesh-semantic,
+colmap, exr, mcap; each description names its coordinate frame (gsffkit.export.conventions
+holds the one conversion, OpenCV-axes world -> glTF y-up). Other stages add formats with
+:func:`register`; a format whose optional modules are missing is listed with the extra to
+install.
 """
 
 from __future__ import annotations
