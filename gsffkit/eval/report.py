@@ -179,8 +179,8 @@ def _quality_lines(q: dict | None) -> list[str]:
 
 def html_page(m, info, config: dict | None, figures, figures_missing: str = "") -> ReportPage:
     """The content of index.html: report.md's tables and ``figures``."""
-    def reason(name: str, default: str) -> str:
-        return next((u.reason for u in m.unavailable if u.name == name), default)
+    def reason(name: str, default: str) -> str:  # "ate" also finds "ate[all]"
+        return next((u.reason for u in m.unavailable if u.name == name or u.name.startswith(name + "[")), default)
 
     per_class = []
     if m.semantic and m.semantic.per_class_iou:

@@ -205,6 +205,16 @@ def test_report_without_ground_truth_or_map_says_why(tmp_path):
     assert "No rendering figure: no map checkpoint at" in text and "No semantic figure: no map checkpoint" in text
 
 
+def test_report_of_a_two_frame_run_says_why_there_is_no_ate(tmp_path):
+    gmap = fakerun.make_map(n_side=6)
+    poses = fakerun.gt_poses(2)
+    run = fakerun.make_run(tmp_path, gmap, poses, keyframes=(0,))
+    evaluate_run(run, fakerun.make_source(gmap, poses), every=1, render_settings=fakerun.settings())
+    page = _parse((run / "report" / "index.html").read_text())
+    assert "No ATE per frame: alignment needs at least 3 positions, got 2 (param=frames)." in " ".join(page.text)
+    assert "img-trajectory" in [a["id"] for a in page.find("img")]
+
+
 def test_report_without_matplotlib_keeps_the_tables(tmp_path, monkeypatch):
     import gsffkit.eval.report as report_mod
 
