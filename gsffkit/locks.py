@@ -29,6 +29,7 @@ warning once.
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
 import threading
@@ -154,17 +155,20 @@ def entry_lock(entry: str | Path, *, what: str = "entry", wait: bool = False) ->
             _warned = True
         yield path
         return
+    if path.parent.exists() and not path.parent.is_dir():  # (mkdir would say "exists")
+        raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR), str(path.parent))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, holder = _acquire(path, wait)
     if fd is None:
         raise EntryLocked(f"another gsffkit process{holder} is writing this {what}; wait for it to finish "
                           f"(or write another name){where(entry)}")
     try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         with _held_guard:
             _held[key] = 1
         try:
+            with contextlib.suppress(OSError):  # the holder's pid is for messages only (a full disk)
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             yield path
         finally:
             with _held_guard:

@@ -30,6 +30,8 @@ def ws(base_ws, tmp_path) -> Path:
     """A fresh copy of the base workspace."""
     root = tmp_path / "w"
     shutil.copytree(base_ws, root)
+    for f in [*root.glob("runs/*/*/*/run.json"), *root.glob("runs/*/*/*/config.json")]:
+        f.write_text(f.read_text().replace(str(base_ws), str(root)))  # the run read the copy's store
     return root
 
 
