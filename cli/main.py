@@ -54,18 +54,17 @@ class GsffGroup(click.Group):
             logging.getLogger("gsffkit").debug("error", exc_info=True)
             click.echo(f"error: {exc}", err=True)
             ctx.exit(exc.exit_code)
-        except KeyboardInterrupt:
         except OSError as exc:
             if exc.errno is None:  # not from the OS: a bug
                 raise
             logging.getLogger("gsffkit").debug("error", exc_info=True)
             click.echo(f"error: {os_error_message(exc)}", err=True)
             ctx.exit(2)
+        except KeyboardInterrupt:
             click.echo("interrupted; nothing half-written was kept", err=True)
             ctx.exit(130)
 
 
-@click.group(cls=GsffGroup, context_settings={"help_option_names": ["-h", "--help"]})
 _OS_REASONS = {
     "EACCES": "permission denied", "EPERM": "operation not permitted", "EROFS": "read-only file system",
     "ENOSPC": "no space left on device", "EDQUOT": "disk quota exceeded",
@@ -88,6 +87,7 @@ def os_error_message(exc: OSError) -> str:
     return f"cannot access the file system: {reason} [{code or exc.errno}]{where}"
 
 
+@click.group(cls=GsffGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("-v", "--verbose", count=True, help="More log output (-vv for debug).")
 @click.option("-q", "--quiet", is_flag=True, help="Only errors and final results.")
 @click.option("--workspace", type=click.Path(path_type=Path), envvar="GSFFKIT_HOME", default="./gsff-work",
