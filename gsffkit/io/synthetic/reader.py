@@ -362,7 +362,8 @@ class SyntheticSource:
                          self._tri_class.copy(), self._tri_object.copy())
 
     def render(self, cam_to_world: np.ndarray, intrinsics: Intrinsics | None = None) -> SyntheticView:
-        """Render any view (novel-view ground truth); same texture and quantisation as frames."""
+        """Render any view (novel-view ground truth); same texture and quantisation as frames,
+        without the sensor model (exposure, depth noise, holes, edge dropout, max_depth)."""
         T = np.asarray(cam_to_world, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise DatasetError(f"render needs a finite 4x4 cam_to_world, got shape {T.shape}"

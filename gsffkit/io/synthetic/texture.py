@@ -5,7 +5,9 @@ normal only): class base colour (seeded jitter) x brightness from 3-octave value
 0.6 m / 0.15 m / 0.04 m plus class-specific sharp features (wallpaper stripes and a dado
 rail, floor planks with gaps, ceiling tiles, wood grain, quilt checker, drawer gaps, beach-
 ball octants, rug diamonds, ...), edges ramped over ~6 mm, times Lambertian shading from a
-fixed light direction, clipped to [0.05, 0.95]. RGB is quantised to 1/255, depth (z along the
+fixed light direction, clipped to [0.05, 0.95]. SyntheticConfig.texture "low" keeps
+LOW_TEXTURE of the brightness and tint variation on every class and desaturates the base
+colours to LOW_SATURATION; "mixed" does so on walls, floor and ceiling only.
 """
 
 from __future__ import annotations
