@@ -221,23 +221,32 @@ def _do_job(job: Job, ctx: JobContext, bdir: BatchDir, rec: JobRecord, steps: li
 
 
 def _ensure_store(job: Job, ctx: JobContext, ws: Workspace, bdir: BatchDir, steps: list[str]) -> None:
-    """Ingest the job's sequence unless its store exists; jobs of the same sequence take turns
-    (an OS file lock, released when its holder dies)."""
+    """Ingest the job's sequence unless its store exists, then build its prior cache unless it
+    is there. Jobs of the same sequence take turns here (an OS file lock, released when its
+    holder dies): the workspace's own entry locks refuse a second concurrent writer of a store
+    or a prior cache, they do not wait for it."""
     from gsffkit import pipeline
+    from gsffkit.io.store import SequenceStore
+    from gsffkit.priors import resolve_auto
 
     store = ws.sequence_dir(job.dataset, job.name)
-    if (store / "manifest.json").is_file():
-        return
     with _file_lock(bdir.lock_path(job.dataset, job.name)):
-        if (store / "manifest.json").is_file():
+        if not (store / "manifest.json").is_file():
+            steps.append("ingest")
+            seq = job.sequence
+            res = pipeline.ingest(seq.spec, workspace=ws, data_root=ctx.data_root, fmt=seq.format, name=job.name,
+                                  options=seq.options_dict(), store_overrides=seq.store)
+            if res.sequence.key != job.sequence_key:
+                raise WorkspaceError(f"ingest wrote {res.sequence.key}, the plan resolved {job.sequence_key}"
+                                     + where(res.sequence.path))
+        if job.options.priors == "none" or Path(job.options.priors).is_dir():
             return
-        steps.append("ingest")
-        seq = job.sequence
-        res = pipeline.ingest(seq.spec, workspace=ws, data_root=ctx.data_root, fmt=seq.format, name=job.name,
-                              options=seq.options_dict(), store_overrides=seq.store)
-        if res.sequence.key != job.sequence_key:
-            raise WorkspaceError(f"ingest wrote {res.sequence.key}, the plan resolved {job.sequence_key}"
-                                 + where(res.sequence.path))
+        with SequenceStore(store) as src:
+            kind = resolve_auto(job.options.priors, src)
+        if kind != "none":
+            res = pipeline.priors(job.sequence_key, kind=kind, workspace=ws, resume=True)
+            if not res.cached:
+                steps.append("priors")
 
 
 @contextlib.contextmanager

@@ -109,7 +109,7 @@ class OptionSet:
     """One point of the grid: the ``gsffkit run`` options of a job."""
 
     preset: str | None = None
-    priors: str = "gt"
+    priors: str = "auto"  # as gsffkit run: gt when the sequence has labels, else none
     overrides: tuple[str, ...] = ()
     frames: str | None = None
     resolution: tuple[int, int] | None = None
@@ -313,7 +313,7 @@ def expand_grid(grid: dict[str, Any], source: str = "command line") -> tuple[Opt
     from gsffkit.frames import parse_resolution
 
     presets = _values(grid, "preset", [None], source)
-    priors = _values(grid, "priors", ["gt"], source)
+    priors = _values(grid, "priors", ["auto"], source)
     raw_sets = _values(grid, "set", [[]], source) if "set" in grid else [[]]
     if all(isinstance(s, str) for s in raw_sets):  # set = ["a=1", "b=2"]: one set of overrides
         sets = [tuple(raw_sets)]
@@ -353,7 +353,7 @@ def _check_options(opt: OptionSet) -> None:
             raise ConfigError(f"grid.{k} value {v!r} has the wrong type")
     if opt.preset is not None and opt.preset not in PRESETS:
         raise ConfigError(f"unknown preset {opt.preset!r}; choose one of {', '.join(PRESETS)}")
-    if opt.priors not in PROVIDERS and opt.priors != "auto":
+    if opt.priors not in PROVIDERS and opt.priors != "auto" and not Path(opt.priors).is_dir():  # or a cache folder
         raise ConfigError(f"unknown priors {opt.priors!r}; available: {', '.join(sorted(PROVIDERS))}")
     if opt.device not in ("auto", "cpu") and not opt.device.startswith("cuda"):
         raise ConfigError(f"unknown device {opt.device!r} (auto | cpu | cuda)")
@@ -476,7 +476,7 @@ def simple_plan(sequences: list[str], *, presets: list[str] = (), priors: list[s
     source = "command line"
     if not sequences:
         raise ConfigError("give a PLAN file or --sequences" + where(param="--sequences"))
-    grid: dict[str, Any] = {"preset": list(presets) or [None], "priors": list(priors) or ["gt"],
+    grid: dict[str, Any] = {"preset": list(presets) or [None], "priors": list(priors) or ["auto"],
                             "set": [list(overrides)], "frames": [frames], "resolution": [resolution],
                             "device": [device]}
     option_sets = expand_grid(grid, source)

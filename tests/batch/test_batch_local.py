@@ -55,8 +55,13 @@ def test_local_batch_runs_every_job_and_tabulates_them(local_batch):
                                                                           / "trajectory.tum.txt").read_text()
         log = Path(rec.log).read_text()
         assert f"job {job.key}" in log and "run written to" in log and "done" in log.splitlines()[-1]
-    assert sorted(rec.steps for rec in summary.records.values()) == sorted(
-        [("ingest", "run", "eval", "export:trajectory-tum")] * 2 + [("run", "eval", "export:trajectory-tum")] * 2)
+    # each store ingested once, each gt job's prior cache built once (jobs of a sequence take turns)
+    steps = {(j.sequence_key, j.options.priors): summary.records[j.key].steps for j in summary.jobs}
+    for s in ("synthetic/room", "synthetic/office"):
+        assert [steps[s, p][:1] == ("ingest",) for p in ("gt", "none")].count(True) == 1
+        assert "priors" in steps[s, "gt"] and "priors" not in steps[s, "none"]
+        for p in ("gt", "none"):
+            assert [x for x in steps[s, p] if x not in ("ingest", "priors")] == ["run", "eval", "export:trajectory-tum"]
 
     class Cells(HTMLParser):
         rows: list = []
