@@ -53,7 +53,7 @@ def test_priors_command_builds_then_finds_the_cache(ws):
 
 def test_gt_through_the_cache_is_bit_identical(ws, tmp_path):
     ref = Workspace(ws).resolve_sequence(None)
-    opts = RunOptions(priors="gt", preset="cpu", overrides=TINY, run_id="x", resolution=(40, 30), frames="0:3",
+    opts = RunOptions(priors="gt", preset="cpu", overrides=TINY, run_id="x", resolution=(32, 24), frames="0:3",
                       evaluate=False)
     with SequenceStore(ref.path) as store:
         direct = pipeline.run_source(store, tmp_path / "direct", opts)
@@ -74,7 +74,7 @@ def test_run_auto_uses_gt_and_records_it(ws):
 def test_many_classes_raise_feature_dim(tmp_path):
     from gsffkit.io.synthetic import open_synthetic
 
-    room = open_synthetic("room", width=40, height=30, num_frames=3)
+    room = open_synthetic("room", width=32, height=24, num_frames=2)
 
     class Wide:  # the room's labels with a 101-class layout (Replica's), as a FrameSource
         info = room.info.__class__(**{**room.info.__dict__, "num_classes": 101, "class_names": ()})
