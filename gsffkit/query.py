@@ -291,21 +291,40 @@ def query_run(run_dir: str | Path, queries: Sequence[str], *, encoder=None, conf
     return QueryOutcome(run_dir, out_dir, enc.name, tuple(results))
 
 
-def _relevancy_image(gmap, intr, w2c, settings, config: QueryConfig, mode: str, decoder, qv, canon, cls_id, K) -> bytes:
-    import cv2
+def pixel_scores(out, mode: str, qv: torch.Tensor, config: QueryConfig, *, decoder=None, canon=None,
+                 cls_id: int | None = None, K: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(relevancy [H, W], match [H, W] bool) of a render ``out`` (features rendered) for one query,
+    by the same rule as the Gaussians: features mode relevancy >= threshold, labels mode the
+    pixel's decoded label is ``cls_id`` (relevancy: that class's softmax probability); pixels with
+    rendered opacity < ``min_alpha`` are 0 / no match."""
+    from gsffkit.engine.features import decode_labels
 
+    if mode == "features":
+        rel = relevancy(decoder(out.features), qv, canon)
+        match = rel >= config.threshold
+    else:
+        rel = torch.softmax(out.features[..., 1:K], dim=-1)[..., cls_id - 1]
+        match = decode_labels(out.features, K) == cls_id
+    covered = out.alpha.reshape(rel.shape) >= config.min_alpha
+    return torch.where(covered, rel, torch.zeros_like(rel)), match & covered
+
+
+def render_view(gmap, intr, w2c, settings):
+    """The map rendered with features at ``w2c`` ([4, 4] world_to_cam)."""
     from gsffkit.engine.render import Camera, render
 
     cam = Camera.from_intrinsics(intr, torch.as_tensor(w2c, dtype=gmap.means.dtype, device=gmap.means.device))
     with torch.no_grad():
-        out = render(gmap.means, gmap.log_scales, gmap.opacity_logits, gmap.colors, cam, features=gmap.features,
-                     render_features=True, settings=settings)
-        if mode == "features":
-            rel = relevancy(decoder(out.features), qv, canon)
-        else:
-            rel = torch.softmax(out.features[..., 1:K], dim=-1)[..., cls_id - 1]
-        alpha = out.alpha.reshape(rel.shape)
-        rel = torch.where(alpha >= config.min_alpha, rel, torch.zeros_like(rel))
+        return render(gmap.means, gmap.log_scales, gmap.opacity_logits, gmap.colors, cam, features=gmap.features,
+                      render_features=True, settings=settings)
+
+
+def _relevancy_image(gmap, intr, w2c, settings, config: QueryConfig, mode: str, decoder, qv, canon, cls_id, K) -> bytes:
+    import cv2
+
+    with torch.no_grad():
+        rel, _ = pixel_scores(render_view(gmap, intr, w2c, settings), mode, qv, config, decoder=decoder, canon=canon,
+                              cls_id=cls_id, K=K)
     img = np.clip(np.rint(rel.float().cpu().numpy() * 255.0), 0, 255).astype(np.uint8)
     ok, buf = cv2.imencode(".png", img)
     if not ok:  # pragma: no cover - cv2 encodes any uint8 image
