@@ -86,3 +86,31 @@ def test_bad_feature_files(room, tmp_path, kind, match):
 def test_missing_folder_option(room):
     with pytest.raises(PriorError, match="-o path=FOLDER"):
         make_producer("features", room)
+
+
+def test_names_give_the_features_a_vocabulary(room, tmp_path):
+    pytest.importorskip("transformers")
+    from gsffkit.priors.encoders import load_text_encoder
+
+    from .conftest import build_clip_text
+
+    enc_dir = build_clip_text(tmp_path / "clip")  # 24-d projection
+    names = tmp_path / "names.txt"
+    names.write_text("chair\ntable\nlamp\n")
+    d = tmp_path / "feats"
+    d.mkdir()
+    for i, a in enumerate(_maps(m=24)):
+        np.save(d / f"{i}.npy", a)
+    prior, _ = cached_priors("features", room, tmp_path / "c", options={"path": str(d), "names": str(names),
+                                                                        "text_encoder": str(enc_dir)})
+    enc = load_text_encoder(str(enc_dir), "cpu")
+    assert prior.vocabulary.names == ("chair", "table", "lamp") and prior.vocabulary.encoder == enc.name
+    np.testing.assert_allclose(prior.vocabulary.embeddings, enc.encode(["chair", "table", "lamp"]), atol=1e-3)
+    with pytest.raises(PriorError, match="gives 24-d embeddings but the features are 5-d"):
+        d5 = tmp_path / "f5"
+        d5.mkdir()
+        for i, a in enumerate(_maps()):
+            np.save(d5 / f"{i}.npy", a)
+        cached_priors("features", room, tmp_path / "c5", options={"path": str(d5), "names": str(names),
+                                                                  "text_encoder": str(enc_dir)})
+    assert not (tmp_path / "c5").exists() or not any((tmp_path / "c5").iterdir())
