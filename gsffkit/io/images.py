@@ -110,7 +110,11 @@ class _StderrCapture:
             os.ftruncate(fd, 0)
             with contextlib.suppress(Exception):
                 sys.stderr.flush()
-            saved = os.dup(2)
+            try:
+                saved = os.dup(2)
+            except OSError:  # no fd 2 (a daemon): nothing to capture from
+                yield out
+                return
             os.dup2(fd, 2)
             try:
                 yield out
