@@ -114,3 +114,15 @@ def test_mesh_semantic_needs_labels_mesh_does_not(tiny, tmp_path):
     (p,) = ex.export(tiny.plain, "mesh", tmp_path / "p.ply")
     names = [pr.name for pr in plyfile.PlyData.read(str(p))["vertex"].properties]
     assert "label" not in names and "red" in names
+
+
+def test_depth_edge_filter_by_hand():
+    from gsffkit.export.mesh import drop_depth_edges
+
+    d = np.full((4, 6), 2.0, np.float32)
+    d[:, 3:] = 3.0  # a step of 1 m between columns 2 and 3
+    d[0, 0] = 2.05  # 2.5 % of 2 m: below the 5 % jump, kept
+    out = drop_depth_edges(d, 0.05)
+    assert np.all(out[:, 2:4] == 0) and np.all(out[:, [0, 1, 4, 5]] > 0)
+    assert out[0, 0] == np.float32(2.05)
+    np.testing.assert_array_equal(drop_depth_edges(d, 0.6), d)  # 1 m < 0.6 x 2 m: nothing dropped
