@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 
@@ -49,6 +50,11 @@ class KeyframeConfig:
     cutoff: float = bounded(0.4, ge=0, le=1)
     """A window keyframe whose overlap coefficient with the newest keyframe is <= cutoff
     leaves the window (MonoGS kf_cutoff 0.4; TUM 0.3)."""
+    window_rule: Literal["recency", "covisibility"] = "recency"
+    """How the window is filled: "recency" (MonoGS: the previous window plus the new keyframe,
+    pruned by ``cutoff``) or "covisibility" (the new and the previous keyframe, then the
+    keyframes of the whole history that share most Gaussians with the new one, overlap
+    coefficient above ``cutoff``; a revisited place is mapped together with its first views)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -157,12 +163,25 @@ class KeyframeSet:
         """Append a keyframe and update the window; returns its id."""
         self.keyframes.append(kf)
         kid = len(self.keyframes) - 1
+        if cfg.window_rule == "covisibility":
+            self.window = self._covisible_window(kid, cfg)
+            return kid
         window = [kid] + [w for w in self.window]
         # MonoGS: drop window keyframes that hardly overlap the newest one (never the 2 newest).
         kept = window[:2] + [w for w in window[2:]
                              if overlap_coefficient(self.keyframes[w].visible, kf.visible) > cfg.cutoff]
         self.window = kept[: max(1, cfg.window_size)]
         return kid
+
+    def _covisible_window(self, kid: int, cfg: KeyframeConfig) -> list[int]:
+        """The new keyframe, the one before it, then the most co-visible older keyframes;
+        newest first, so that the pose window (the first few) stays the most recent."""
+        size = max(1, cfg.window_size)
+        fixed = [i for i in (kid, kid - 1) if i >= 0][:size]
+        new = self.keyframes[kid].visible
+        scored = [(overlap_coefficient(self.keyframes[i].visible, new), i) for i in range(kid - 1)]
+        chosen = [i for score, i in sorted(scored, key=lambda t: (-t[0], -t[1])) if score > cfg.cutoff]
+        return fixed + sorted(chosen[: size - len(fixed)], reverse=True)
 
     def apply_keep(self, keep: torch.Tensor) -> None:
         """Pruning removed Gaussians: keep each visibility vector aligned with the map."""

@@ -170,8 +170,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
             prev = torch.stack(state.world_to_cams)
             init = tracking.initial_pose(prev, cfg.tracking)
             try:
-                res = tracking.track(trgb, tdepth, tintr, state.gmap, init.to(device), cfg.tracking,
-                                     cfg.render, frame=int(obs.index))
+                res = _track(state, trgb, tdepth, tintr, init.to(device), cfg, int(obs.index))
                 w2c = res.world_to_cam.detach().to("cpu", torch.float64)
                 iters = int(res.iterations)
                 residual, converged = float(res.final_loss), bool(res.converged)
@@ -243,6 +242,38 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         quality=tuple(state.quality),
         decoder=state.decoder,
     )
+
+
+def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, cfg: SlamConfig,
+           index: int) -> tracking.TrackingResult:
+    """Track one frame; when the result fails the depth-inlier test (``tracking.recover``),
+    track again with a wider search (one more, coarser pyramid level and twice the renders)
+    from the previous pose and from the initial guess, and keep the result with the most
+    depth inliers (a residual-jump check alone cannot tell a hard frame from a lost one)."""
+    tc = cfg.tracking
+    res = tracking.track(rgb, depth, intr, state.gmap, init, tc, cfg.render, frame=index)
+    if not tc.recover:
+        return res
+    best = quality.inlier_ratio(res.render, depth, tc.quality_depth_tol)
+    if not (math.isfinite(best) and best < tc.quality_min_inliers):
+        return res
+    wide = dataclasses.replace(tc, gn_levels=tc.gn_levels + 1, gn_min_width=max(8, tc.gn_min_width // 2),
+                               gn_renders=2 * tc.gn_renders, iters=2 * tc.iters)
+    previous = state.world_to_cams[-1].to(init.device, init.dtype)
+    recovered = False
+    for start in (previous, init):
+        try:
+            cand = tracking.track(rgb, depth, intr, state.gmap, start, wide, cfg.render, frame=index)
+        except EngineError:
+            continue
+        ratio = quality.inlier_ratio(cand.render, depth, tc.quality_depth_tol)
+        if math.isfinite(ratio) and ratio > best:
+            res, best, recovered = cand, ratio, True
+    _count(state, "tracking_retries")
+    if recovered:
+        _count(state, "tracking_recoveries")
+        log.info("frame %d: tracking retried with a wider search; depth inlier ratio now %.2f", index, best)
+    return res
 
 
 WARN_FRAMES = 5

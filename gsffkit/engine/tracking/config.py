@@ -84,6 +84,11 @@ class TrackingConfig:
     term (2 passes ~ sigma 1 px), against the pixel-scale splat detail that bilinear resampling
     of a fixed render does not predict. Default 0 (off): in our measurements 2 passes helped on
     raw back-projected maps and hurt on mapped ones."""
+    gn_exposure: bool = False
+    """gn: estimate the frame's affine exposure (gain, bias) against the map at every render
+    and apply it to the observed intensities of the photometric term (MonoGS optimises a
+    per-frame (a, b) in tracking; here it is matched in closed form, see
+    :func:`gsffkit.engine.tracking.gn.estimate_exposure`). No effect without colour."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
     quality_depth_tol: float = bounded(0.05, gt=0)
@@ -97,6 +102,11 @@ class TrackingConfig:
     quality_residual_jump: float = bounded(4.0, gt=0)
     """Tracking quality: a frame whose final residual exceeds this times the median of the
     frames before it is flagged (ours)."""
+    recover: bool = False
+    """When a tracked frame's depth inlier ratio is below ``quality_min_inliers``, track it again
+    with a wider search from the previous pose and from the initial guess and keep the best
+    (gsffkit.engine.slam; ours: the anchors' tracking-failure check, re-initialising from the
+    previous pose)."""
     gn_native: bool = True
     """gn: build the normal equations with the compiled kernel on CPU when it is available
     (same math as the torch code, which runs otherwise and is its test reference; ours:
@@ -121,6 +131,8 @@ class TrackingResult:
     render: the last render (detached), e.g. for the keyframe rule's visibility.
     render_world_to_cam: the pose of ``render`` (equals ``world_to_cam`` up to the last, below-
         threshold update when converged).
+    exposure: the (gain, bias) the gn solver matched the observation to the map with
+        (``gn_exposure``; (1, 0) otherwise).
     """
 
     world_to_cam: torch.Tensor
@@ -132,3 +144,4 @@ class TrackingResult:
     loss_history: list[float] = field(default_factory=list)
     render: RenderOutput | None = None
     render_world_to_cam: torch.Tensor | None = None
+    exposure: tuple[float, float] = (1.0, 0.0)

@@ -185,9 +185,47 @@ def _model_geometry_native(ext, mz, m_valid, ol: _ObsLevel, cfg: TrackingConfig)
     return vert, normal, geo_ok.bool(), smooth.bool()
 
 
-def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig) -> list[_Level]:
+@dataclass(frozen=True)
+class Exposure:
+    """Affine exposure of the observed grey image relative to the map: the model's intensity
+    is predicted as ``gain * observed + bias`` (MonoGS's per-frame (a, b), here applied to the
+    observation so the map stays fixed)."""
+
+    gain: float = 1.0
+    bias: float = 0.0
+
+
+NO_EXPOSURE = Exposure()
+_GAIN_RANGE = (0.5, 2.0)  # an auto-exposure step between frames stays well inside this (ours)
+
+
+def estimate_exposure(obs_rgb: torch.Tensor, obs_depth: torch.Tensor, out: RenderOutput,
+                      cfg: TrackingConfig) -> Exposure:
+    """(gain, bias) that match the observed grey levels to the rendered ones over the pixels
+    both see (rendered alpha above ``alpha_mask``, valid observed depth and colour), by
+    matching medians and inter-quartile ranges: robust to the few-pixel misalignment of the
+    current pose estimate (which blurs a least-squares fit's slope towards 0) and to new
+    surfaces the map shows wrongly. Fewer than 1 % of the pixels in common: no change."""
+    ok = (out.alpha.detach() > cfg.alpha_mask) & (obs_depth > 0) & (obs_rgb.sum(-1) > cfg.rgb_boundary_threshold)
+    if int(ok.sum()) < max(64, ok.numel() // 100):
+        return NO_EXPOSURE
+    o = obs_rgb.mean(-1)[ok].double()
+    m = out.rgb.detach().mean(-1)[ok].double()
+    q = torch.tensor([0.25, 0.5, 0.75], dtype=o.dtype, device=o.device)
+    qo, qm = torch.quantile(o, q), torch.quantile(m, q)
+    spread = float(qo[2] - qo[0])
+    if spread < 1e-3:  # a flat view: only the offset is observable
+        return Exposure(1.0, float(qm[1] - qo[1]))
+    gain = min(max(float(qm[2] - qm[0]) / spread, _GAIN_RANGE[0]), _GAIN_RANGE[1])
+    return Exposure(gain, float(qm[1]) - gain * float(qo[1]))
+
+
+def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig,
+                  exposure: Exposure = NO_EXPOSURE) -> list[_Level]:
     """The pyramid for one render: the model's vertex / normal maps (and, with the photometric
-    term, its intensity and gradients) at each level of ``obs``; coarse to fine."""
+    term, its intensity and gradients) at each level of ``obs``; coarse to fine. ``exposure``
+    maps the observed intensities onto the model's (pooling and blur are linear, so applying
+    it per level equals applying it to the image)."""
     alpha = out.alpha.detach()
     model_ok = alpha > cfg.alpha_mask
     # Un-normalised rendered depth, as in eq. 6: mapping fits exactly this quantity to the
@@ -215,7 +253,8 @@ def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig) 
             color_ok = (F.max_pool2d(1.0 - mv, 2 * r + 1, stride=1, padding=r) < 0.5).to(g.dtype)
             grey_grad = torch.stack([g, gx, gy])[None]
         levels.append(_Level(
-            fx=ol.fx, fy=ol.fy, cx=ol.cx, cy=ol.cy, obs_pts=ol.pts, obs_grey=ol.grey,
+            fx=ol.fx, fy=ol.fy, cx=ol.cx, cy=ol.cy, obs_pts=ol.pts,
+            obs_grey=ol.grey if exposure == NO_EXPOSURE else ol.grey * exposure.gain + exposure.bias,
             obs_color_ok=ol.color_ok, vert=vert, normal=normal, geo_ok=geo_ok,
             grey_grad=grey_grad, color_ok=color_ok))
     return levels[::-1]  # coarse to fine
@@ -352,12 +391,15 @@ def _track_gn(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settin
     out, render_T = None, T0
     obs = _obs_levels(obs_rgb, obs_depth, edge, K, cfg)
     per_gaussian = per_gaussian_is_free(settings, T0.device)  # else only for the returned render
+    exposure = NO_EXPOSURE
     for _ in range(max(1, cfg.gn_renders)):
         render_T = T.to(T0.dtype)
         with torch.no_grad():
             out = _render(gmap, K, render_T, settings, per_gaussian=per_gaussian)
             history.append(float(_loss(out, obs_rgb, obs_depth, edge, cfg, frame).total))
-            levels = _build_levels(obs, out, cfg)
+            if cfg.gn_exposure and _uses_color(cfg):
+                exposure = estimate_exposure(obs_rgb, obs_depth, out, cfg)
+            levels = _build_levels(obs, out, cfg, exposure)
             M = torch.eye(4, dtype=torch.float64, device=T0.device)
             for lv in levels:
                 M, n = _gn_level(lv, M, cfg)
@@ -371,4 +413,5 @@ def _track_gn(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settin
     out, extra = _with_per_gaussian(_detached(out), gmap, K, render_T, settings)
     return TrackingResult(world_to_cam=T.to(T0.dtype), iterations=iters, renders=len(history) + extra,
                           converged=converged, final_loss=history[-1], seconds=0.0, loss_history=history,
-                          render=out, render_world_to_cam=render_T.detach())
+                          render=out, render_world_to_cam=render_T.detach(),
+                          exposure=(exposure.gain, exposure.bias))
