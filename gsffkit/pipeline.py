@@ -102,6 +102,8 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
     The store is written to a temporary folder and renamed at the end, so an error or Ctrl-C
     leaves the workspace as it was; an existing store is kept unless ``overwrite``.
     ``store_overrides`` are ``store.<StoreConfig field>=value`` strings (CLI ``--set``).
+    ``options`` may hold ``on_bad_frame``: "error" (default) or "skip" (an unreadable frame is
+    left out and listed in the manifest's dropped frames; gsffkit.io.store.write_store).
     """
     from gsffkit.io.sources import fingerprint
     from gsffkit.io.store import write_store
@@ -109,6 +111,10 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
     ws = workspace or Workspace()
     options = dict(options or {})
     names_file = options.pop("class_names", None)  # -o class_names=PATH: one name per class id
+    options = dict(options or {})
+    on_bad_frame = str(options.pop("on_bad_frame", "error"))
+    if on_bad_frame not in ("error", "skip"):
+        raise ConfigError(f"on_bad_frame={on_bad_frame!r} must be 'error' or 'skip' (param=on_bad_frame)")
     opened = open_dataset(spec, data_root=data_root, fmt=fmt, options=options)
     dataset, seq_name, source = opened.dataset, opened.name, opened.source
     if names_file is not None:
@@ -141,7 +147,7 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
                 fp = fingerprint(source)  # sources without files (synthetic) hash their SequenceInfo
                 t0 = time.perf_counter()
                 info = write_store(source, dest, overwrite=overwrite, progress=progress, fingerprint=fp,
-                                   config=store_config)
+                                   config=store_config, on_bad_frame=on_bad_frame)
         except BaseException:
             for d in created:
                 with contextlib.suppress(OSError):

@@ -61,6 +61,7 @@ BAD_OPTIONS = [
     (("-o", "nokey"), "param=--option"),
     (("--name", "a/b"), "param=--name"),
     (("--set", "store.bogus=1"), "param=--set"),
+    (("-o", "on_bad_frame=maybe"), "param=on_bad_frame"),
 ]
 
 
@@ -100,6 +101,29 @@ def test_corrupt_jpeg_names_file_and_frame(ws, capture):
     assert r.exit_code == 2
     one_line_error(r.stderr, "JPEG is damaged", str(jpgs[1]), "frame=1")
     assert_unchanged(before, ws)
+
+
+def test_on_bad_frame_skip_stores_the_rest_and_lists_the_dropped_frame(ws, capture):
+    """With the explicit option the damaged frame is left out and recorded in the manifest's
+    dropped list; the stored frames are the source's other frames, bit-exact."""
+    import json
+
+    from gsffkit.io.store import SequenceStore
+
+    jpgs = _jpeg_capture(capture)
+    _corrupt_scan(jpgs[1])
+    r = _ingest(ws, str(capture.root), "--format", "folder", "--name", "skip", "-o", "on_bad_frame=skip")
+    assert r.exit_code == 0, r.stderr
+    store = ws / "sequences" / "folder" / "skip"
+    info = json.loads((store / "manifest.json").read_text())["info"]
+    assert info["num_frames"] == 2
+    (drop,) = info["dropped"]
+    assert drop["source_index"] == 1 and drop["name"] == jpgs[1].name and "JPEG is damaged" in drop["reason"]
+    with SequenceStore(store) as s:
+        for pos, src in enumerate((0, 2)):
+            want = cv2.imread(str(jpgs[src]))[:, :, ::-1]
+            np.testing.assert_array_equal(s[pos].rgb, fx.expected_rgb(want))
+            assert s[pos].index == src
 
 
 def test_overwrite_from_a_damaged_source_keeps_the_old_store(ws, capture):

@@ -40,7 +40,7 @@ import numpy as np
 
 from gsffkit._version import __version__
 from gsffkit.atomic import atomic_dir
-from gsffkit.errors import StoreError, where
+from gsffkit.errors import ConfigError, DatasetError, StoreError, where
 from gsffkit.geometry import matrix_to_quat
 from gsffkit.io.store.encoding import (
     LeveledZstd,
@@ -73,7 +73,7 @@ from gsffkit.io.store.schema import (
     _sha256,
 )
 from gsffkit.log import ProgressFn, report
-from gsffkit.structures import Frame, FrameSource, SequenceInfo
+from gsffkit.structures import DroppedFrame, Frame, FrameSource, SequenceInfo
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ class _FrameWriter:
         self._warned = False
         self._try_source = True
 
-    def _color(self, pos: int, frame: Frame, lt: int, path: Path) -> tuple[Any, dict]:
+    def _color(self, pos: int, frame: Frame, lt: int, path: Path, src: int) -> tuple[Any, dict]:
         RawImage, CompressedImage = self.classes[0], self.classes[1]
         rgb = np.asarray(frame.rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -114,7 +114,7 @@ class _FrameWriter:
             u8, how = (codes if codes is not None else (None, None))
         enc, offered = (None, False)
         if self.cfg.color in ("auto", "source") and u8 is not None and self._try_source:
-            enc, offered = encoded_of(self.source, pos)
+            enc, offered = encoded_of(self.source, src)
         if enc is not None and not (enc.format in ("jpeg", "png")
                                     and np.array_equal(_decode_compressed(enc.data, path, pos), u8)):
             if not self._warned:
@@ -191,9 +191,10 @@ class _FrameWriter:
             raise StoreError("label ids exceed int32" + where(path, pos, "labels"))
         return raw_image(RawImage, arr, enc, lt, CAMERA_FRAME), {"encoding": enc, "dtype": lab.dtype.str}
 
-    def write(self, pos: int, frame: Frame, lt: int, path: Path) -> dict:
+    def write(self, pos: int, frame: Frame, lt: int, path: Path, src: int | None = None) -> dict:
+        """Store frame ``frame`` (the source's frame ``src``, default ``pos``) at store position ``pos``."""
         _, _, CameraCalibration, PoseInFrame, FrameTransform = self.classes
-        color_msg, color_meta = self._color(pos, frame, lt, path)
+        color_msg, color_meta = self._color(pos, frame, lt, path, pos if src is None else src)
         depth_msg, depth_meta = self._depth(pos, frame, lt, path)
         label_msg, label_meta = self._labels(pos, frame, lt, path)
         h, w = np.asarray(frame.depth).shape
@@ -254,13 +255,17 @@ class _FrameWriter:
 
 def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = False,
                 progress: ProgressFn | None = None, fingerprint: str = "",
-                config: StoreConfig | None = None) -> SequenceInfo:
+                config: StoreConfig | None = None, on_bad_frame: str = "error") -> SequenceInfo:
     """Write every frame of ``source`` to ``folder/sequence.mcap`` + ``folder/manifest.json``.
 
     The store is built in a temp folder beside ``folder`` and renamed into place at the end,
     so an exception or Ctrl-C leaves no partial store and any previous store intact. An
     existing store is refused (StoreError) unless ``overwrite``. Returns the stored
     SequenceInfo (frame count and invalid-pose count as observed while writing).
+
+    ``on_bad_frame``: "error" (default): a source frame that does not read (a damaged image: a
+    DatasetError naming file and frame) stops the ingest; "skip": the frame is left out and
+    recorded in the manifest's ``info.dropped`` list with the error as its reason.
     """
     from mcap.writer import CompressionType, Writer
 
@@ -273,6 +278,8 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
                                                      or not any(folder.iterdir()))):
         raise StoreError("refusing to overwrite a folder that is not a sequence store (no "
                          "manifest.json)" + where(folder, param="overwrite"))
+    if on_bad_frame not in ("error", "skip"):
+        raise ConfigError(f"on_bad_frame={on_bad_frame!r} must be 'error' or 'skip' (param=on_bad_frame)")
     info: SequenceInfo = source.info
     n = len(source)
     if info.num_frames != n:
@@ -283,6 +290,7 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
     with atomic_dir(folder, overwrite=overwrite, what="sequence store") as tmp:
         mcap_path = tmp / MCAP_NAME
         rows: list[dict] = []
+        skipped: list[DroppedFrame] = []
         with open(mcap_path, "wb") as f, zstd_level(cfg.zstd_level or 3) as zstd:
             writer = Writer(f, chunk_size=cfg.chunk_size, compression=compression)
             writer.start(profile="", library=f"gsffkit {__version__}")
@@ -290,20 +298,35 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
             last_lt = -1
             report(progress, "ingest", 0, n)
             for pos in range(n):
-                frame = source[pos]
+                try:
+                    frame = source[pos]
+                except DatasetError as exc:
+                    if on_bad_frame != "skip":
+                        raise
+                    log.warning("skipping frame %d (on_bad_frame=skip): %s", pos, exc)
+                    skipped.append(DroppedFrame(pos, _source_name(source, pos), f"unreadable: {exc}"))
+                    continue
                 if not math.isfinite(float(frame.timestamp)):
                     raise StoreError(f"timestamp {frame.timestamp} is not finite" + where(folder, pos, "timestamp"))
                 lt = max(int(round(float(frame.timestamp) * 1e9)), 0)
                 lt = max(lt, last_lt + 1)  # strictly increasing even when stamps repeat
                 last_lt = lt
-                rows.append(fw.write(pos, frame, lt, folder))
+                rows.append(fw.write(len(rows), frame, lt, folder, src=pos))
                 report(progress, "ingest", pos + 1, n)
+            if not rows:
+                raise DatasetError(f"none of the {n} frames is readable (on_bad_frame=skip)" + where(folder))
             writer.finish()
+        n_in = n
+        n = len(rows)  # the stored frames (n_in - len(skipped))
         invalid = [r["index"] for r in rows if not r["pose_valid"]]
         has_labels = any(r["has_labels"] for r in rows)
         stored_info = dataclasses.replace(
             info, num_frames=n, num_invalid_poses=len(invalid) if info.has_pose else info.num_invalid_poses,
             has_labels=info.has_labels or has_labels)
+        if skipped:
+            stored_info = dataclasses.replace(stored_info, dropped=tuple(info.dropped) + tuple(skipped))
+            log.warning("stored %d of %d frames; %d unreadable ones are listed in the manifest's info.dropped",
+                        n, n_in, len(skipped))
         color_schema = "foxglove.CompressedImage" if fw.color_schema == "compressed" else "foxglove.RawImage"
         import cv2
 
@@ -343,3 +366,12 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
     log.info("wrote store %s: %d frames, %.1f MB, colour %s, depth %s", folder, n,
              manifest["mcap"]["size"] / 1e6, fw.color_encodings, fw.depth_encodings)
     return stored_info
+
+
+def _source_name(source: Any, pos: int) -> str:
+    """The source's name for frame ``pos`` (its colour file for file readers), for the dropped list."""
+    records = getattr(source, "records", None)
+    try:
+        return str(Path(records[pos].color).name)
+    except (TypeError, IndexError, AttributeError, KeyError):
+        return str(pos)
