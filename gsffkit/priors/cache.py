@@ -46,6 +46,7 @@ import numpy as np
 
 from gsffkit.atomic import atomic_write_bytes, atomic_write_text
 from gsffkit.errors import GsffError, PriorError, where
+from gsffkit.locks import entry_lock
 from gsffkit.log import ProgressFn, report
 from gsffkit.structures import FrameSource, PriorFrame, Vocabulary
 
@@ -251,6 +252,23 @@ def build_cache(producer: Producer, source: FrameSource, priors_root: str | Path
     key = {"format": FORMAT_VERSION, "kind": producer.kind, "sequence": seq, **producer.key()}
     digest = cache_hash(key)
     final = cache_dir_for(Path(priors_root), producer.kind, digest)
+    root = Path(priors_root)
+    created = [d for d in (root, root.parent, root.parent.parent) if not d.exists()]
+    root.mkdir(parents=True, exist_ok=True)
+    try:
+        with entry_lock(final, what="prior cache"):  # one writer per cache (gsffkit.locks)
+            return _build(producer, source, key, seq, digest, final, resume=resume, overwrite=overwrite,
+                          progress=progress, batch=batch, t0=t0)
+    except GsffError:
+        for d in created:  # folders made for a cache that was refused
+            with contextlib.suppress(OSError):
+                d.rmdir()
+        raise
+
+
+def _build(producer: Producer, source: FrameSource, key: dict[str, Any], seq: dict[str, Any], digest: str,
+           final: Path, *,
+           resume: bool, overwrite: bool, progress: ProgressFn | None, batch: int, t0: float) -> BuildResult:
     if (final / MANIFEST).is_file() and not overwrite:
         manifest = read_manifest(final)
         log.info("priors %s: cached (%s)", producer.kind, final)

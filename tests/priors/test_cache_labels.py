@@ -158,3 +158,28 @@ def test_bad_options_are_one_line_errors(room, tmp_path):
     with pytest.raises(PriorError, match="unknown config key"):
         make_producer("gt", room, evry=2)
     assert not any(tmp_path.iterdir())
+
+
+def test_a_second_writer_of_a_cache_is_refused(room, tmp_path):
+    import threading
+
+    from gsffkit.locks import EntryLocked, entry_lock
+
+    res = build_cache(make_producer("gt", room), room, tmp_path)
+    held, release = threading.Event(), threading.Event()
+
+    def hold():
+        with entry_lock(res.path, what="prior cache"):
+            held.set()
+            release.wait(10)
+
+    t = threading.Thread(target=hold)
+    t.start()
+    assert held.wait(10)
+    try:
+        with pytest.raises(EntryLocked):
+            build_cache(make_producer("gt", room), room, tmp_path, overwrite=True)
+    finally:
+        release.set()
+        t.join()
+    assert verify_cache(res.path).ok

@@ -80,7 +80,7 @@ def test_bad_feature_files(room, tmp_path, kind, match):
     with pytest.raises(PriorError, match=match) as e:
         cached_priors("features", room, tmp_path / "cache", options={"path": str(d)})
     assert "\n" not in str(e.value) and "path=" in str(e.value)
-    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
+    assert not (tmp_path / "cache").exists()
 
 
 def test_missing_folder_option(room):
