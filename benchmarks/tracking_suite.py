@@ -82,14 +82,22 @@ def ate_cm(est, gt) -> float:
     return ate(est[ok], gt[ok]).value_cm
 
 
-def run_one(seq: Sequence, ws, stores: dict, threads: int) -> dict:
-    import torch
+@dataclass
+class Prepared:
+    """A sequence ingested into the benchmark's workspace and read back at SIZE."""
 
+    ref: object  # gsffkit.workspace.SequenceRef
+    frames: int
+    gt: np.ndarray  # [n, 4, 4] cam_to_world, nan where invalid
+    rgbs: np.ndarray
+    depths: np.ndarray
+    K: np.ndarray
+
+
+def prepare(seq: Sequence, ws, stores: dict) -> Prepared:
     from gsffkit import pipeline
     from gsffkit.frames import parse_frames
     from gsffkit.io.store import SequenceStore
-    from gsffkit.runinfo import RunOptions
-    from gsffkit.trajectory import read_tum
 
     key = (seq.spec, json.dumps(seq.options, sort_keys=True))
     if key not in stores:
@@ -97,22 +105,45 @@ def run_one(seq: Sequence, ws, stores: dict, threads: int) -> dict:
     ref = stores[key]
     with SequenceStore(ref.path) as store:
         positions = parse_frames(seq.frames, len(store))
-        rgbs, depths, gt, intr, idx = read_frames(store, positions)
-    row = {"frames": len(positions)}
+        rgbs, depths, gt, intr, _ = read_frames(store, positions)
+    return Prepared(ref, len(positions), gt, rgbs, depths, intr.K)
+
+
+def run_open3d(prep: Prepared) -> dict:
+    """Open3D's dense RGB-D SLAM and its RGB-D odometry on the prepared frames."""
+    row = {}
     for name, fn in (("open3d_dense", run_dense_slam), ("open3d_odometry", run_odometry)):
-        est, times, _ = fn(rgbs, depths, intr.K)
-        row[name] = {"ate_cm": ate_cm(est, gt), "s_per_frame": float(np.mean(times))}
+        est, times, _ = fn(prep.rgbs, prep.depths, prep.K)
+        row[name] = {"ate_cm": ate_cm(est, prep.gt), "s_per_frame": float(np.mean(times))}
+    return row
+
+
+def run_gsffkit(seq: Sequence, prep: Prepared, ws, threads: int, overrides: tuple[str, ...] = (),
+                run_id: str = "suite") -> dict:
+    """gsffkit's cpu preset (``--priors none``, ``--set`` ``overrides``) on the same frames."""
+    import torch
+
+    from gsffkit import pipeline
+    from gsffkit.runinfo import RunOptions
+    from gsffkit.trajectory import read_tum
+
     torch.set_num_threads(threads)
     opts = RunOptions(priors="none", preset="cpu", resolution=SIZE, frames=seq.frames, evaluate=False,
-                      run_id="suite", overwrite=True)
+                      run_id=run_id, overwrite=True, overrides=tuple(overrides))
     t0 = time.perf_counter()
-    out = pipeline.run(ref.key, workspace=ws, options=opts)
+    out = pipeline.run(prep.ref.key, workspace=ws, options=opts)
     wall = time.perf_counter() - t0
     est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
     q = out.info.extra["tracking_quality"]
-    row["gsffkit"] = {"ate_cm": ate_cm(est, gt), "s_per_frame": out.info.timings_s["total"] / len(est),
-                      "wall_s": wall, "keyframes": len(out.info.keyframe_indices),
-                      "degraded_frames": q["degraded_frames"], "median_inlier_ratio": q["median_inlier_ratio"]}
+    return {"ate_cm": ate_cm(est, prep.gt), "s_per_frame": out.info.timings_s["total"] / len(est),
+            "wall_s": wall, "keyframes": len(out.info.keyframe_indices),
+            "degraded_frames": q["degraded_frames"], "median_inlier_ratio": q["median_inlier_ratio"]}
+
+
+def run_one(seq: Sequence, ws, stores: dict, threads: int) -> dict:
+    prep = prepare(seq, ws, stores)
+    row = {"frames": prep.frames, **run_open3d(prep)}
+    row["gsffkit"] = run_gsffkit(seq, prep, ws, threads)
     return row
 
 

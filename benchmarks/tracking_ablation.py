@@ -1,0 +1,101 @@
+"""The ablation behind the engine's tracking defaults: each variant is a set of ``--set``
+overrides of the cpu preset, run on the same frames as Open3D's dense RGB-D SLAM (run once per
+sequence in the same script), so every row has its baseline beside it.
+
+    python -m benchmarks.tracking_ablation --only kitchen-b                  # the variants below
+    python -m benchmarks.tracking_ablation --only kitchen-a kitchen-b \\
+        --variant base: --variant it100:mapping.iterations=100
+    python -m benchmarks.tracking_ablation --out benchmarks/results/tracking_ablation.md
+
+Sequences are those of :mod:`benchmarks.tracking_suite` (same ingest, 320x240 read-back and
+ATE). A variant is ``NAME:key=value,key=value`` (``NAME:`` alone is the preset as it is).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from benchmarks.tracking_suite import SEQUENCES, prepare, run_gsffkit, run_open3d
+
+VARIANTS = (
+    "base:",
+    "mapping-iters-100:mapping.iterations=100",
+    "rho-1/2:mapping.rho_pc=0.5",
+    "tau-0.95:keyframes.overlap_tau=0.95",
+    "lambda_m-0.5:mapping.lambda_m=0.5",
+    "pose-window-0:mapping.pose_window=0",
+    "depth-sigma-2cm:tracking.gn_depth_sigma=0.02",
+    "covisibility:keyframes.window_rule=covisibility",
+    "exposure:tracking.gn_exposure=true",
+    "recover:tracking.recover=true",
+)
+
+
+def parse_variant(text: str) -> tuple[str, tuple[str, ...]]:
+    name, _, sets = text.partition(":")
+    if not name:
+        raise SystemExit(f"variant {text!r}: expected NAME:key=value,...")
+    return name, tuple(s for s in sets.split(",") if s)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.tracking_ablation", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", nargs="*", help="sequence names of benchmarks.tracking_suite (default: all)")
+    ap.add_argument("--variant", action="append", help="NAME:key=value,... (repeatable; default: VARIANTS)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=None, help="write the Markdown table here")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from benchmarks.machine import describe
+    from gsffkit.workspace import Workspace
+
+    variants = [parse_variant(v) for v in (args.variant or VARIANTS)]
+    chosen = [s for s in SEQUENCES if not args.only or s.name in args.only]
+    machine = describe()
+    results: dict[str, dict] = {}
+    t_all = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="gsff-ablation-") as tmp:
+        ws = Workspace(Path(tmp) / "ws")
+        stores: dict = {}
+        for seq in chosen:
+            if not seq.spec.startswith("synthetic/") and not Path(seq.spec).exists():
+                print(f"{seq.name}: {seq.spec} not found, skipped", flush=True)
+                continue
+            prep = prepare(seq, ws, stores)
+            row = {"frames": prep.frames, **run_open3d(prep), "variants": {}}
+            for name, sets in variants:
+                r = run_gsffkit(seq, prep, ws, args.threads, sets, run_id="ablation")
+                row["variants"][name] = {**r, "sets": list(sets)}
+                print(f"{seq.name} {name}: {r['ate_cm']:.2f} cm (Open3D dense {row['open3d_dense']['ate_cm']:.2f})",
+                      flush=True)
+            results[seq.name] = row
+    names = list(results)
+    lines = ["| variant | --set | " + " | ".join(f"{n} ATE cm (/ dense)" for n in names) + " |",
+             "|---|---|" + "---|" * len(names)]
+    lines.append("| Open3D dense SLAM | | " + " | ".join(f"{results[n]['open3d_dense']['ate_cm']:.2f}" for n in names)
+                 + " |")
+    for name, sets in variants:
+        cells = []
+        for n in names:
+            g, d = results[n]["variants"][name]["ate_cm"], results[n]["open3d_dense"]["ate_cm"]
+            cells.append(f"{g:.2f} ({g / d:.2f})")
+        lines.append(f"| {name} | `{' '.join(sets)}` | " + " | ".join(cells) + " |")
+    cmd = " ".join(["python -m benchmarks.tracking_ablation", *(sys.argv[1:] if argv is None else argv)])
+    text = "\n".join([f"Command: `{cmd}`", f"Machine: {machine}; total {time.perf_counter() - t_all:.0f} s", "",
+                      *lines])
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
