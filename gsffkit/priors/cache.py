@@ -256,7 +256,9 @@ def build_cache(producer: Producer, source: FrameSource, priors_root: str | Path
     created = [d for d in (root, root.parent, root.parent.parent) if not d.exists()]
     root.mkdir(parents=True, exist_ok=True)
     try:
-        with entry_lock(final, what="prior cache"):  # one writer per cache (gsffkit.locks)
+        # one writer per cache (gsffkit.locks); a second one (runs of one sequence started
+        # together) waits for it and then finds the cache complete
+        with entry_lock(final, what="prior cache", wait=True):
             return _build(producer, source, key, seq, digest, final, resume=resume, overwrite=overwrite,
                           progress=progress, batch=batch, t0=t0)
     except GsffError:

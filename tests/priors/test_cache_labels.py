@@ -160,26 +160,32 @@ def test_bad_options_are_one_line_errors(room, tmp_path):
     assert not any(tmp_path.iterdir())
 
 
-def test_a_second_writer_of_a_cache_is_refused(room, tmp_path):
+def test_a_second_writer_of_a_cache_waits_then_finds_it(room, tmp_path):
     import threading
 
-    from gsffkit.locks import EntryLocked, entry_lock
+    from gsffkit.locks import entry_lock
 
-    res = build_cache(make_producer("gt", room), room, tmp_path)
-    held, release = threading.Event(), threading.Event()
+    producer = make_producer("gt", room)
+    first = build_cache(producer, room, tmp_path / "probe")  # the folder name the cache will have
+    final = tmp_path / first.path.name
+    held, release, results = threading.Event(), threading.Event(), []
 
-    def hold():
-        with entry_lock(res.path, what="prior cache"):
+    def hold_and_build():  # another writer: holds the lock, builds, releases
+        with entry_lock(final, what="prior cache"):
             held.set()
             release.wait(10)
+            results.append(build_cache(make_producer("gt", room), room, tmp_path))
 
-    t = threading.Thread(target=hold)
+    t = threading.Thread(target=hold_and_build)
     t.start()
     assert held.wait(10)
-    try:
-        with pytest.raises(EntryLocked):
-            build_cache(make_producer("gt", room), room, tmp_path, overwrite=True)
-    finally:
-        release.set()
-        t.join()
-    assert verify_cache(res.path).ok
+    second: list = []
+    w = threading.Thread(target=lambda: second.append(build_cache(make_producer("gt", room), room, tmp_path)))
+    w.start()
+    w.join(0.5)
+    assert w.is_alive() and not second  # waiting for the first writer
+    release.set()
+    t.join()
+    w.join(30)
+    assert not results[0].cached and second[0].cached and second[0].path == final
+    assert verify_cache(final).ok
