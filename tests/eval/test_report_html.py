@@ -304,8 +304,21 @@ class Browser:
         os.close(to_child)
         os.close(from_child)
         self._buf, self._id, self.events = b"", 0, []
-        targets = self.call("Target.getTargets")["targetInfos"]
-        page = next(t for t in targets if t["type"] == "page")
+        try:
+            self._attach()
+        except BaseException:
+            self.close()
+            raise
+
+    def _attach(self) -> None:
+        deadline = time.monotonic() + 30
+        while True:  # the first tab can appear a moment after the browser answers
+            page = next((t for t in self.call("Target.getTargets")["targetInfos"] if t["type"] == "page"), None)
+            if page is not None or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        if page is None:
+            raise RuntimeError("chromium opened no page")
         self.session = self.call("Target.attachToTarget", {"targetId": page["targetId"], "flatten": True})["sessionId"]
         for domain in ("Page", "Runtime", "Log"):
             self.call(f"{domain}.enable", session=True)
@@ -347,6 +360,7 @@ class Browser:
             self.events.append(self._message(deadline))
 
     def open(self, url: str) -> None:
+        self.events = [e for e in self.events if e.get("method") != "Page.loadEventFired"]
         self.call("Page.navigate", {"url": url}, session=True)
         self.wait_for("Page.loadEventFired")
 
