@@ -20,8 +20,13 @@ Layout (``priors/<dataset>/<name>/<kind>-<hash>/`` in the workspace)::
 Every file is written atomically into ``.<kind>-<hash>.partial/``; manifest.json is written last
 and the folder is renamed into place, so a cache folder without the dot is complete. A
 half-built partial (Ctrl-C) is continued by ``--resume`` (frames already there are reused);
-an error while building removes it. ``.npz`` files are plain numpy archives read with
-``allow_pickle=False``.
+an error while building removes it. One process builds a cache at a time (the entry lock of
+:mod:`gsffkit.locks`); a second waits and then finds it complete. ``.npz`` files are plain numpy
+archives read with ``allow_pickle=False``.
+
+Every-k caches (``-o every=k``) list only every k-th position; a frame between two prior frames
+is served the nearest one by frame index (ties: the earlier). A listed frame without a file
+(sparse labels, frames without ground truth) has no prior.
 
 The hash is the first 12 hex digits of sha256 over the canonical JSON of the key, so the same
 inputs always name the same folder and a second build finds it ("cached").
