@@ -259,7 +259,7 @@ def run_source(source: FrameSource, runs_dir: str | Path, options: RunOptions = 
     backend = select_backend(cfg.render, device)
     # everything above can reject the options: only then is a partial folder created
     if not options.resume:
-        run_id = options.run_id or f"{preset_name}-{options.priors}-{time.strftime('%Y%m%d-%H%M%S')}"
+        run_id = options.run_id or f"{preset_name}-{Path(options.priors).name}-{time.strftime('%Y%m%d-%H%M%S')}"
         options = dataclasses.replace(options, run_id=run_id, preset=preset_name)
     final = runs_dir / options.run_id
     # one writer per run id (its partial folder included), from the --overwrite decision to the

@@ -130,6 +130,8 @@ def run_priors(name: str, source: FrameSource, view: FrameSource, size: tuple[in
     opts = parse_prior_options(options)
     if priors_root is None and resolved in ("gt", "none") and not opts:
         return build_priors(resolved, view), resolved
+    if resolved not in PROVIDERS and Path(resolved).is_dir():
+        resolved = str(Path(resolved).resolve())  # a cache folder: the run (and its --resume) reads that one
     prior, _ = cached_priors(resolved, source, priors_root, size=size, options=opts, progress=progress)
     return prior, resolved
 

@@ -133,3 +133,12 @@ def test_ingest_class_names_file(tmp_path):
     r = invoke(ws, ws, "ingest", "synthetic/room", *small, "-o", f"class_names={short}", "--name", "b")
     assert r.exit_code == 2 and "2 class names for 16 class ids" in r.stderr
     assert not Workspace(ws).sequence_dir("synthetic", "b").exists()
+
+
+def test_run_on_a_cache_folder(ws):
+    res = pipeline.priors(kind="sparse", options=("frames=0.5",), workspace=Workspace(ws))
+    r = ok(invoke(ws, ws, "run", "--priors", str(res.cache), "--preset", "cpu", "--no-eval", "--frames", "0:2",
+                  *[a for o in TINY for a in ("--set", o)]))
+    assert f"priors: {res.cache}" in r.stdout
+    run = [x for x in Workspace(ws).runs() if x.run_id.startswith(f"cpu-{res.cache.name}-")]
+    assert len(run) == 1
