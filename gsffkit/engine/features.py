@@ -63,7 +63,8 @@ class FeatureConfig:
     decoder_lr: float = bounded(0.05, ge=0)
     """Adam lr of the 1x1 decoder o(.) of feature priors (eq. 11; the paper gives none). Ours,
     measured on the synthetic room (160x120, 20 frames, cpu preset, targets = the class names'
-    384-d MiniLM embeddings, eq. 12 mIoU on every 5th frame): 0.01 -> 62 %, 0.05 -> 93 %."""
+    384-d MiniLM embeddings, eq. 12 mIoU on every 5th frame): 0.01 -> 62 %, 0.05 -> 93 %,
+    0.1 -> 92 %."""
 
     def __post_init__(self) -> None:
         check_fields(self)
