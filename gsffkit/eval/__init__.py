@@ -3,11 +3,14 @@ hold the code; this package re-exports their public names).
 
     align                 Umeyama alignment
     trajectory_metrics    ATE / RPE
-    render_metrics        PSNR / SSIM / depth L1 (LPIPS: unavailable without weights)
+    render_metrics        PSNR / SSIM / depth L1
+    lpips                 LPIPS weights (--lpips-weights) and the reason when it is not computed
     semantic_metrics      confusion matrix, mIoU, pixel accuracy, label decoding
     records               RunMetrics and its parts (metrics.json)
     run                   evaluate_run: a run folder + its sequence store -> RunMetrics
-    report                report/ (Markdown + JSON)
+    report                report/: report.md, metrics JSON and index.html
+    plots, html           the report's figures (matplotlib) and its self-contained HTML page
+    table                 the comparison table of several runs (gsffkit eval A B, batch)
 """
 
 from gsffkit.eval.align import Alignment, umeyama

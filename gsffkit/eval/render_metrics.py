@@ -1,4 +1,4 @@
-"""Rendering metrics on one frame: PSNR, SSIM, depth L1; LPIPS recorded as unavailable.
+"""Rendering metrics on one frame: PSNR, SSIM, depth L1 (LPIPS: gsffkit.eval.lpips).
 
 Images are torch tensors [H, W, 3] in [0, 1] (channels last, as the renderer returns them);
 depth [H, W] metres with 0 = invalid. Device and dtype follow the inputs.
@@ -11,8 +11,8 @@ depth [H, W] metres with 0 = invalid. Device and dtype follow the inputs.
   K2 0.03, data range 1) via ``pytorch_msssim.ssim`` on the full, unmasked image; it uses valid
   (unpadded) convolution and averages the SSIM map. Not MS-SSIM (SplaTAM / Gaussian-SLAM).
 - Depth L1: SplaTAM's ``sum |D_hat - D| over GT > 0 / count(GT > 0)``, in centimetres.
-- LPIPS: its AlexNet/VGG backbone weights cannot be fetched offline here
-  (reference/dependencies.md section 6), so it is reported as unavailable, never estimated.
+- LPIPS needs backbone weights the user supplies (``--lpips-weights``); without them the
+  report says it was not computed and why (gsffkit.eval.lpips), never an estimate.
 """
 
 from __future__ import annotations
@@ -28,8 +28,6 @@ SSIM_DESCRIPTION = ("SSIM: Gaussian window 11x11 sigma 1.5 (3DGS/MonoGS), pytorc
                     "data_range 1, full image, valid convolution")
 PSNR_DESCRIPTION = "PSNR: -10 log10(MSE) over pixels with GT depth > 0 (MonoGS masking), rgb in [0, 1]"
 DEPTH_L1_DESCRIPTION = "depth L1: mean |D_hat - D| over GT depth > 0 (SplaTAM), centimetres"
-LPIPS_UNAVAILABLE = ("LPIPS not computed: its AlexNet/VGG ImageNet backbone weights cannot be downloaded "
-                     "offline on this machine (torchvision/lpips fetch them at run time)")
 
 
 @dataclass(frozen=True)
@@ -90,7 +88,3 @@ def depth_l1_cm(pred_depth: torch.Tensor, gt_depth: torch.Tensor) -> float:
     if not bool(m.any()):
         raise EvalError("depth L1: the GT depth has no valid pixel (param=depth)")
     return 100.0 * float((pred_depth.to(torch.float64) - gt_depth.to(torch.float64))[m].abs().mean())
-
-
-def lpips_unavailable() -> Unavailable:
-    return Unavailable("lpips", LPIPS_UNAVAILABLE)

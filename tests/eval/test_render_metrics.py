@@ -10,7 +10,6 @@ import torch
 
 from gsffkit.errors import EvalError
 from gsffkit.eval import depth_l1_cm, psnr, ssim
-from gsffkit.eval.render_metrics import lpips_unavailable
 
 
 def test_psnr_constant_offset_is_20_db():
@@ -70,9 +69,3 @@ def test_depth_l1_over_valid_gt_in_cm():
     assert depth_l1_cm(pred, gt) == pytest.approx((2 + 4 + 0) / 3, abs=1e-5)
     with pytest.raises(EvalError, match="no valid"):
         depth_l1_cm(pred, torch.zeros(2, 2))
-
-
-def test_lpips_is_reported_unavailable_with_reason():
-    u = lpips_unavailable()
-    assert u.name == "lpips" and "offline" in u.reason
-    assert u.to_dict()["available"] is False
