@@ -175,8 +175,8 @@ def _write(args, machine, rows, queries) -> None:
              f"Command: `python -m benchmarks.priors_miou --frames {args.frames} --priors {args.priors} --jobs {args.jobs}`",
              "",
              f"Machine: {machine}", "",
-             f"Synthetic room 320x240, cpu preset, {args.frames} frames, one run per prior back to back in one process "
-             "(the run stage: provider -> prior cache -> engine -> eval). mIoU: eval's, every 5th processed frame, one "
+             f"Synthetic room 320x240, cpu preset, {args.frames} frames, one run per prior in one invocation, "
+             f"{args.jobs} at a time (the run stage: provider -> prior cache -> engine -> eval). mIoU: eval's, every 5th processed frame, one "
              "confusion matrix, void ignored; feature priors decoded by eq. 12 over the vocabulary.", "",
              f"Provider options (their defaults): `{json.dumps(opts)}`", "",
              "| prior | mIoU % | pixel acc % | vs gt | goal | ATE cm | PSNR dB | Gaussians | keyframes | feature pass s | "
