@@ -21,7 +21,7 @@ def _frames(value: str | None) -> tuple[int, ...]:
 
 
 @click.command()
-@click.argument("args", nargs=-1)
+@click.argument("args", nargs=-1, metavar="[RUN] TEXT...")
 @click.option("--run", "run", default=None, help="Run to query (default: RUN when the first argument names one, "
                                                  "else the last run).")
 @click.option("--frames", default=None, metavar="I,J,...", help="Processed frame indices to write relevancy images for.")
