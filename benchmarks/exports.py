@@ -6,8 +6,8 @@ Without ``--run`` the demo run is built first in ``--work`` (default: a temporar
 ``synthetic/room`` ingested with its defaults (100 frames, 320x240), then ``gsffkit run
 --priors gt`` with the default preset (cpu on a CPU machine), as ``scripts/demo.sh`` does;
 an existing ``demo`` run in ``--work`` is reused. Every format is exported ``--reps`` times
-into a temporary folder (never into the run's exports/); the table gives the median wall
-time, the output size (all files of the format) and the size per Gaussian. The same-run
+into a temporary folder (never into the run's exports/) after one untimed warm-up export;
+the table gives the median wall time, the output size (all files of the format) and the size per Gaussian. The same-run
 baseline is the standard 3DGS ``ply``. Prints a markdown table; a JSON line with everything
 goes to stderr.
 """
@@ -58,11 +58,12 @@ def measure(run: Path, reps: int) -> list[dict]:
     rows = []
     for fmt in FORMATS:
         times, size, files = [], 0, 0
-        for _ in range(reps):
+        for rep in range(reps + 1):  # rep 0 warms up (imports, the renderer's first call) untimed
             with tempfile.TemporaryDirectory(prefix="gsffkit-bench-export-") as tmp:
                 t0 = time.perf_counter()
                 paths = ex.export(run, fmt, Path(tmp) / ex.FORMATS[fmt].default_name)
-                times.append(time.perf_counter() - t0)
+                if rep:
+                    times.append(time.perf_counter() - t0)
                 size, files = _size(paths), len(paths)
         rows.append({"format": fmt, "median_s": statistics.median(times), "times_s": times, "bytes": size,
                      "files": files, "bytes_per_gaussian": size / max(1, info.num_gaussians)})
