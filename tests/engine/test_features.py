@@ -79,8 +79,9 @@ def test_more_classes_than_feature_channels_is_an_error():
 def test_check_prior_kinds():
     feat.check_prior("none", 0, 16)
     feat.check_prior("labels", 16, 16)
-    with pytest.raises(PriorError, match="not implemented"):
-        feat.check_prior("features", 0, 16)
+    feat.check_prior("features", 0, 16, 384)
+    with pytest.raises(PriorError, match="feature_dim M >= 1"):
+        feat.check_prior("features", 0, 16, 0)
     with pytest.raises(PriorError, match="unknown prior kind"):
         feat.check_prior("magic", 0, 16)
 
