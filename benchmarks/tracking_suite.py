@@ -12,6 +12,10 @@ Sequences (real data from ../shared/data, synthetic rooms generated here):
     room-s0                               the built-in room, seed 0 (the demo's scene), 100 frames
     room-s1-fast                          seed 1, twice the speed, 5 mm depth noise
     room-s2-faster                        seed 2, three times the speed
+    handheld-fast, rpy-rotation,          the harder synthetic variants (fast jerky motion, fast
+    office-lowtex-exposure,               rotation, low texture + auto exposure, Kinect noise +
+    corridor-kinect-holes,                holes + edge dropout, clutter): SUITE_PRESETS of
+    cluttered-mixed                       gsffkit.io.synthetic.stats, 100 frames each
 
 Every sequence is ingested with gsffkit's own reader into a temporary workspace, read back
 at 320x240 (colour INTER_AREA, depth INTER_NEAREST) and handed to all three methods: Open3D
@@ -34,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.redkitchen import run_dense_slam, run_odometry
+from gsffkit.io.synthetic.stats import SUITE_PRESETS
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"
@@ -56,6 +61,10 @@ SEQUENCES = (
     Sequence("room-s0", "synthetic/room", {"seed": 0}),
     Sequence("room-s1-fast", "synthetic/room", {"seed": 1, "speed": 2.0, "depth_noise_std": 0.005}),
     Sequence("room-s2-faster", "synthetic/room", {"seed": 2, "speed": 3.0}),
+    # the harder variants of the synthetic scene (gsffkit.io.synthetic.stats.SUITE_PRESETS,
+    # benchmarks/results/synthetic_variants.md): 100 frames each, like the rooms above
+    *(Sequence(name, "synthetic/room", {**opts, "num_frames": 100}) for name, opts in SUITE_PRESETS.items()
+      if name != "room-s0"),
 )
 
 
