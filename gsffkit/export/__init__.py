@@ -149,12 +149,12 @@ def _write_all(targets: dict[Path, bytes]) -> None:
 def _register_builtin() -> None:
     from gsffkit.export import ply, trajectory
 
-    register(ExportFormat("ply", "3DGS PLY (INRIA layout, SH degree 0)", "map.ply", ply.export_ply))
+    register(ExportFormat("ply", "3DGS PLY (INRIA layout, SH degree 0); the run's world, OpenCV camera axes, metres", "map.ply", ply.export_ply))
     register(ExportFormat("ply-semantic", "3DGS PLY coloured by label + label/f_feat_* properties and "
-                          ".features.npy/.labels.npy sidecars", "map-semantic.ply", ply.export_ply_semantic))
-    register(ExportFormat("trajectory-tum", "estimated cam_to_world, TUM text", "trajectory.tum.txt",
+                          ".features.npy/.labels.npy sidecars; frame as ply", "map-semantic.ply", ply.export_ply_semantic))
+    register(ExportFormat("trajectory-tum", "estimated cam_to_world, TUM text; OpenCV camera axes, run's world", "trajectory.tum.txt",
                           trajectory.export_tum))
-    register(ExportFormat("trajectory-kitti", "estimated cam_to_world, KITTI 3x4 rows", "trajectory.kitti.txt",
+    register(ExportFormat("trajectory-kitti", "estimated cam_to_world, KITTI 3x4 rows; OpenCV camera axes, run's world", "trajectory.kitti.txt",
                           trajectory.export_kitti))
     _register_extended()
 

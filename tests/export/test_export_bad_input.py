@@ -87,5 +87,6 @@ def test_list_shows_every_format_with_its_frame(tiny):
     assert set(FORMATS) <= set(rows)
     for fmt in ("glb", "gltf"):
         assert "y-up" in rows[fmt]
-    for fmt in ("splat", "mesh", "colmap", "exr", "mcap"):
+    for fmt in ("splat", "mesh", "colmap", "exr", "mcap", "ply", "trajectory-tum", "trajectory-kitti"):
         assert "OpenCV" in rows[fmt], rows[fmt]
+    assert "frame as" in rows["ply-semantic"] and "frames as" in rows["mesh-semantic"]
