@@ -71,7 +71,9 @@ def intrinsics_matrix() -> np.ndarray:
 
 def run_dense_slam(rgbs, depths, K=None):
     """Open3D dense SLAM on uint8 rgb [n,H,W,3] and uint16 depth mm [n,H,W]; ``K`` 3x3 (default:
-    7-Scenes at this benchmark's size)."""
+    7-Scenes at this benchmark's size). A frame whose tracking fails (Open3D raises on a singular
+    system, e.g. on a low-texture view) keeps the last pose and is not fused; the count is in the
+    returned info's ``tracking_failures``."""
     import open3d as o3d
     import open3d.core as o3c
 
@@ -84,25 +86,31 @@ def run_dense_slam(rgbs, depths, K=None):
     model = o3d.t.pipelines.slam.Model(voxel_size, block_res, block_count, T, dev)
     inp = o3d.t.pipelines.slam.Frame(H, W, K, dev)
     ray = o3d.t.pipelines.slam.Frame(H, W, K, dev)
-    poses, times, cpu = [], [], []
+    poses, times, cpu, failures = [], [], [], 0
     for i in range(len(rgbs)):
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depths[i][..., None])))
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgbs[i])))
         t0, c0 = time.perf_counter(), time.process_time()
         inp.set_data_from_image("depth", depth)
         inp.set_data_from_image("color", color)
+        lost = False
         if i > 0:
-            res = model.track_frame_to_model(inp, ray, depth_scale, depth_max, dist_thr)
-            T = T @ res.transformation
+            try:
+                res = model.track_frame_to_model(inp, ray, depth_scale, depth_max, dist_thr)
+                T = T @ res.transformation
+            except RuntimeError:  # "Singular 6x6 linear system": keep the last pose, do not fuse
+                lost = True
+                failures += 1
         poses.append(T.cpu().numpy())
         model.update_frame_pose(i, T)
-        model.integrate(inp, depth_scale, depth_max, trunc)
+        if not lost:
+            model.integrate(inp, depth_scale, depth_max, trunc)
         model.synthesize_model_frame(ray, depth_scale, depth_min, depth_max, trunc, False)
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     return np.stack(poses), times, {"voxel_size_m": voxel_size, "block_count": block_count, "depth_max": depth_max,
                                     "odometry_distance_thr": dist_thr, "trunc_voxel_multiplier": trunc,
-                                    "cpu_s_per_frame_mean": float(np.mean(cpu))}
+                                    "cpu_s_per_frame_mean": float(np.mean(cpu)), "tracking_failures": failures}
 
 
 def run_odometry(rgbs, depths, K=None):

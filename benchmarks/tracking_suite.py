@@ -122,8 +122,9 @@ def run_open3d(prep: Prepared) -> dict:
     """Open3D's dense RGB-D SLAM and its RGB-D odometry on the prepared frames."""
     row = {}
     for name, fn in (("open3d_dense", run_dense_slam), ("open3d_odometry", run_odometry)):
-        est, times, _ = fn(prep.rgbs, prep.depths, prep.K)
-        row[name] = {"ate_cm": ate_cm(est, prep.gt), "s_per_frame": float(np.mean(times))}
+        est, times, info = fn(prep.rgbs, prep.depths, prep.K)
+        lost = info.get("tracking_failures", info.get("failures", 0))
+        row[name] = {"ate_cm": ate_cm(est, prep.gt), "s_per_frame": float(np.mean(times)), "lost_frames": lost}
     return row
 
 
@@ -185,7 +186,8 @@ def main(argv=None) -> int:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         g, d, o = r["gsffkit"], r["open3d_dense"], r["open3d_odometry"]
-        lines.append(f"| {name} | {r['frames']} | {g['ate_cm']:.2f} | {d['ate_cm']:.2f} | {o['ate_cm']:.2f} "
+        lost = f" ({d['lost_frames']} lost)" if d.get("lost_frames") else ""
+        lines.append(f"| {name} | {r['frames']} | {g['ate_cm']:.2f} | {d['ate_cm']:.2f}{lost} | {o['ate_cm']:.2f} "
                      f"| {g['ate_cm'] / d['ate_cm']:.2f} | {g['s_per_frame']:.3f} | {d['s_per_frame']:.3f} "
                      f"| {g['degraded_frames']} | {g['median_inlier_ratio']:.3f} |")
     ratios = [r["gsffkit"]["ate_cm"] / r["open3d_dense"]["ate_cm"] for r in rows.values()]
