@@ -28,6 +28,8 @@ from pathlib import Path
 
 import torch
 
+from gsffkit.locks import entry_lock
+
 log = logging.getLogger(__name__)
 
 _CSRC = Path(__file__).resolve().parent / "csrc"
@@ -115,10 +117,21 @@ def _build():
     name = _module_name(tag)
     cflags = ["-O3", "-fopenmp", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi", *isa_flags,
               f"-DGSFF_SRC_HASH={_source_hash()}"]
-    return cpp_extension.load(
-        name=name, sources=[str(_CSRC / s) for s in _SOURCES], extra_cflags=cflags,
-        extra_ldflags=["-fopenmp"], extra_include_paths=[str(_CSRC)],
-        build_directory=str(_build_dir(name)), verbose=False)
+    build_dir = _build_dir(name)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    # torch marks a build in progress with a plain "lock" file and waits, without end, for it
+    # to disappear; a build killed half-way leaves it behind and every later process hangs.
+    # An OS lock of our own (released by the kernel when its holder dies) serialises gsffkit's
+    # builders, so inside it a "lock" file can only be such a leftover.
+    with entry_lock(build_dir, what="compiled extension build", wait=True):
+        stale = build_dir / "lock"
+        if stale.exists():
+            log.warning("removing a stale build lock left by a killed process (path=%s)", stale)
+            stale.unlink(missing_ok=True)
+        return cpp_extension.load(
+            name=name, sources=[str(_CSRC / s) for s in _SOURCES], extra_cflags=cflags,
+            extra_ldflags=["-fopenmp"], extra_include_paths=[str(_CSRC)],
+            build_directory=str(build_dir), verbose=False)
 
 
 def build_info() -> dict[str, str]:

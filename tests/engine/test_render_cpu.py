@@ -332,3 +332,20 @@ def test_native_pose_delta_matches_torch_backend(xi):
                                    "means": args[0].grad}
     for name, want in grads["torch"].items():
         _assert_grad_close(name, grads["cpu"][name], want)
+
+
+def test_stale_torch_build_lock_is_removed_not_waited_on(caplog):
+    """A build killed half-way leaves torch's "lock" file; torch would wait for it forever."""
+    ext = native.extension()  # built (or loaded) once, so the folder holds a finished build
+    stale = native._build_dir(ext.__name__) / "lock"
+    stale.write_text("")
+    try:
+        native.reset_build_cache()
+        with caplog.at_level(logging.WARNING, logger="gsffkit.engine.native"):
+            again = native.extension()
+        assert again is not None and not stale.exists()
+        assert any("stale build lock" in r.getMessage() for r in caplog.records)
+    finally:
+        stale.unlink(missing_ok=True)
+        native.reset_build_cache()
+        backends.reset_backend_cache()
