@@ -54,7 +54,9 @@ class KeyframeConfig:
     """How the window is filled: "recency" (MonoGS: the previous window plus the new keyframe,
     pruned by ``cutoff``) or "covisibility" (the new and the previous keyframe, then the
     keyframes of the whole history that share most Gaussians with the new one, overlap
-    coefficient above ``cutoff``; a revisited place is mapped together with its first views)."""
+    coefficient above ``cutoff``; a revisited place is mapped together with its first views).
+    Default recency: co-visibility gave 4.94 cm against 4.84 on redkitchen 300-599 (ours,
+    benchmarks/results/tracking_ablation.md)."""
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -88,7 +88,10 @@ class TrackingConfig:
     """gn: estimate the frame's affine exposure (gain, bias) against the map at every render
     and apply it to the observed intensities of the photometric term (MonoGS optimises a
     per-frame (a, b) in tracking; here it is matched in closed form, see
-    :func:`gsffkit.engine.tracking.gn.estimate_exposure`). No effect without colour."""
+    :func:`gsffkit.engine.tracking.gn.estimate_exposure`). No effect without colour. Default off
+    (ours, benchmarks/results/tracking_ablation.md): on a low-texture auto-exposure room ATE
+    2.05 -> 1.34 cm, on the fixed-exposure room 0.38 -> 0.42, TUM fr1/rpy 2.79 -> 2.81; turn it
+    on for cameras with auto exposure."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
     quality_depth_tol: float = bounded(0.05, gt=0)
@@ -106,7 +109,8 @@ class TrackingConfig:
     """When a tracked frame's depth inlier ratio is below ``quality_min_inliers``, track it again
     with a wider search from the previous pose and from the initial guess and keep the best
     (gsffkit.engine.slam; ours: the anchors' tracking-failure check, re-initialising from the
-    previous pose)."""
+    previous pose). Default off: no measured sequence has changed with it yet
+    (benchmarks/results/tracking_ablation.md)."""
     gn_native: bool = True
     """gn: build the normal equations with the compiled kernel on CPU when it is available
     (same math as the torch code, which runs otherwise and is its test reference; ours:

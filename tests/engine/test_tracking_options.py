@@ -1,0 +1,121 @@
+"""The tracking options of the issue-14 ablation: exposure matching, the recovery pass and the
+co-visibility keyframe window, each against a hand-built case."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from gsffkit.engine import slam, tracking
+from gsffkit.engine.config import preset
+from gsffkit.engine.keyframes import Keyframe, KeyframeConfig, KeyframeSet
+from gsffkit.engine.render import RenderOutput
+from gsffkit.engine.state import new_state
+from gsffkit.engine.tracking.gn import NO_EXPOSURE, estimate_exposure
+from gsffkit.structures import Intrinsics
+
+CFG = tracking.TrackingConfig()
+
+
+def _render(rgb: torch.Tensor, alpha: torch.Tensor) -> RenderOutput:
+    h, w = alpha.shape
+    return RenderOutput(rgb=rgb, depth=torch.ones(h, w), alpha=alpha, features=None, visible=None, touched=None,
+                        radii=None)
+
+
+def _scene(seed: int = 0, h: int = 48, w: int = 64) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return 0.2 + 0.6 * torch.rand(h, w, 3, generator=g)
+
+
+def test_exposure_recovers_a_known_gain_and_bias():
+    model = _scene()
+    gain, bias = 1.3, -0.05
+    observed = (model - bias) / gain  # the camera saw the scene darker: model = gain * obs + bias
+    est = estimate_exposure(observed, torch.ones(48, 64), _render(model, torch.ones(48, 64)), CFG)
+    assert est.gain == pytest.approx(gain, abs=1e-3) and est.bias == pytest.approx(bias, abs=1e-3)
+
+
+def test_exposure_uses_only_pixels_the_map_covers_and_the_sensor_measured():
+    model = _scene()
+    observed = model.clone()
+    alpha = torch.ones(48, 64)
+    alpha[:, :32] = 0.0  # the map does not cover the left half ...
+    observed[:, :32] = 1.0 - observed[:, :32]  # ... where the observation is something else
+    depth = torch.ones(48, 64)
+    depth[:10] = 0.0
+    observed[:10] = 0.0  # no depth there either: ignored too
+    est = estimate_exposure(observed, depth, _render(model, alpha), CFG)
+    assert est.gain == pytest.approx(1.0, abs=1e-6) and est.bias == pytest.approx(0.0, abs=1e-6)
+
+
+def test_exposure_falls_back_when_too_few_pixels_are_shared():
+    model = _scene()
+    alpha = torch.zeros(48, 64)
+    alpha[0, :10] = 1.0
+    assert estimate_exposure(model * 0.5, torch.ones(48, 64), _render(model, alpha), CFG) == NO_EXPOSURE
+
+
+def test_exposure_gain_is_clamped_to_a_plausible_range():
+    model = _scene()
+    est = estimate_exposure(model * 0.01, torch.ones(48, 64), _render(model, torch.ones(48, 64)), CFG)
+    assert est.gain == 2.0
+
+
+def _kf(pos: int, visible: list[int], n: int = 10) -> Keyframe:
+    v = torch.zeros(n, dtype=torch.bool)
+    v[visible] = True
+    return Keyframe(pos, pos, torch.eye(4, dtype=torch.float64), v)
+
+
+def test_covisibility_window_takes_the_most_co_visible_keyframes_newest_first():
+    cfg = KeyframeConfig(window_size=4, cutoff=0.4, window_rule="covisibility")
+    ks = KeyframeSet()
+    for pos, vis in enumerate([[0, 1, 2, 3], [4, 5], [0, 1, 2], [6, 7], [8, 9], [0, 1, 2, 3]]):
+        ks.add(_kf(pos, vis), cfg)
+    # new: 5, the one before: 4; then by overlap with {0,1,2,3}: 0 (1.0) and 2 (1.0); 1 and 3 share nothing
+    assert ks.window == [5, 4, 2, 0]
+
+
+def test_recency_window_is_unchanged_by_the_new_rule():
+    cfg = KeyframeConfig(window_size=4, cutoff=0.4)
+    ks = KeyframeSet()
+    for pos, vis in enumerate([[0, 1, 2, 3], [4, 5], [0, 1, 2], [6, 7], [8, 9], [0, 1, 2, 3]]):
+        ks.add(_kf(pos, vis), cfg)
+    # MonoGS's rule prunes against each new keyframe: 0 and 2 left when 3 and 4 (sharing nothing)
+    # came, so the revisit of keyframe 0's view is mapped without it
+    assert ks.window == [5, 4]
+
+
+def test_recovery_keeps_the_retry_with_more_depth_inliers(monkeypatch):
+    """A frame that fails the inlier test is tracked again (wider search) from the previous pose;
+    the retry with the most inliers is kept, and counted."""
+    good, bad = torch.eye(4), torch.eye(4)
+    bad[0, 3] = 0.5
+    calls = []
+
+    def fake_track(rgb, depth, intr, gmap, init, cfg, settings, frame=None):
+        calls.append((init.clone(), cfg.gn_renders))
+        pose = good if torch.equal(init, good) else bad
+        return tracking.TrackingResult(world_to_cam=pose, iterations=1, renders=1, converged=True, final_loss=0.0,
+                                       seconds=0.0, render=pose)  # the "render" carries the pose
+
+    monkeypatch.setattr(slam.tracking, "track", fake_track)
+    monkeypatch.setattr(slam.quality, "inlier_ratio", lambda r, d, tol: 0.9 if torch.equal(r, good) else 0.1)
+    base = preset("cpu")
+    cfg = dataclasses.replace(base, tracking=dataclasses.replace(base.tracking, recover=True))
+    state = new_state(cfg)
+    state.world_to_cams.append(good.double())
+    intr = Intrinsics(fx=50.0, fy=50.0, cx=32.0, cy=24.0, width=64, height=48)
+    res = slam._track(state, None, torch.ones(48, 64), intr, bad, cfg, 7)
+    assert torch.equal(res.world_to_cam, good)
+    assert [c[1] for c in calls] == [cfg.tracking.gn_renders] + [2 * cfg.tracking.gn_renders] * 2
+    assert state.counts == {"tracking_retries": 1, "tracking_recoveries": 1}
+    # off: the first result stands and nothing is retried
+    calls.clear()
+    state = new_state(base)
+    state.world_to_cams.append(good.double())
+    assert torch.equal(slam._track(state, None, torch.ones(48, 64), intr, bad, base, 7).world_to_cam, bad)
+    assert len(calls) == 1 and state.counts == {}
