@@ -14,13 +14,12 @@ ATE). A variant is ``NAME:key=value,key=value`` (``NAME:`` alone is the preset a
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.tracking_suite import SEQUENCES, prepare, run_gsffkit, run_open3d
+from benchmarks.tracking_suite import SEQUENCES, emit, prepare, run_gsffkit, run_open3d
 
 VARIANTS = (
     "base:",
@@ -89,11 +88,7 @@ def main(argv=None) -> int:
     cmd = " ".join(["python -m benchmarks.tracking_ablation", *(sys.argv[1:] if argv is None else argv)])
     text = "\n".join([f"Command: `{cmd}`", f"Machine: {machine}; total {time.perf_counter() - t_all:.0f} s", "",
                       *lines])
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
-    if args.json:
-        args.json.write_text(json.dumps(results, indent=1))
+    emit(text, args.out, args.json, results)
     return 0
 
 

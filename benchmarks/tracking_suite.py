@@ -196,12 +196,17 @@ def main(argv=None) -> int:
                       f"Machine: {machine}; total {time.perf_counter() - t_all:.0f} s", "", *lines, "",
                       f"gsffkit / Open3D dense SLAM ATE: median {statistics.median(ratios):.2f}, "
                       f"worst {max(ratios):.2f}" if ratios else ""])
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
-    if args.json:
-        args.json.write_text(json.dumps(rows, indent=1))
+    emit(text, args.out, args.json, rows)
     return 0
+
+
+def emit(text: str, out: Path | None, json_path: Path | None, data: dict) -> None:
+    """Print the Markdown, and write it and the raw rows where asked."""
+    print(text)
+    if out:
+        out.write_text(text + "\n")
+    if json_path:
+        json_path.write_text(json.dumps(data, indent=1))
 
 
 if __name__ == "__main__":
