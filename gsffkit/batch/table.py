@@ -19,7 +19,7 @@ from typing import Sequence
 from gsffkit.atomic import atomic_dir
 from gsffkit.batch.jobs import BatchDir, JobContext, JobRecord, run_dir_of
 from gsffkit.batch.plan import Job
-from gsffkit.eval.table import COLUMNS, TABLE_CSS, Column, ResultsRow
+from gsffkit.eval.table import COLUMNS, TABLE_CSS, Column, ResultsRow, best_values, format_value, html_value_cells
 
 EXTRA_COLUMNS: tuple[Column, ...] = (
     Column("peak_memory_mb", "Peak memory (MB)", 0, False),
@@ -72,30 +72,17 @@ def collect_rows(jobs: Sequence[Job], ctx: JobContext, records: dict[str, JobRec
     return rows
 
 
-def _fmt(v: float | None, digits: int) -> str:
-    return "-" if v is None else f"{v:.{digits}f}"
-
-
-def _best(rows: Sequence[BatchRow]) -> dict[str, float]:
-    out = {}
-    for c in ALL_COLUMNS:
-        vals = [r.value(c.key) for r in rows if r.value(c.key) is not None]
-        if len(vals) >= 2:
-            out[c.key] = max(vals) if c.higher_is_better else min(vals)
-    return out
-
-
 def _cells(r: BatchRow, best: dict[str, float], bold) -> list[str]:
     out = []
     for c in ALL_COLUMNS:
         v = r.value(c.key)
-        s = _fmt(v, c.digits)
+        s = format_value(v, c.digits)
         out.append(bold(s) if v is not None and best.get(c.key) == v else s)
     return out
 
 
 def render_markdown(rows: Sequence[BatchRow], title: str = "") -> str:
-    best = _best(rows)
+    best = best_values(rows, ALL_COLUMNS)
     lines = [f"# {title}", ""] if title else []
     lines.append("| sequence | options | state | " + " | ".join(c.title for c in ALL_COLUMNS) + " |")
     lines.append("|---|---|---|" + "---:|" * len(ALL_COLUMNS))
@@ -137,19 +124,15 @@ def render_csv(rows: Sequence[BatchRow]) -> str:
 
 
 def render_html(rows: Sequence[BatchRow], title: str) -> str:
-    best = _best(rows)
+    best = best_values(rows, ALL_COLUMNS)
     t = html.escape(title)
     head = "".join(f"<th>{html.escape(c.title)}</th>" for c in ALL_COLUMNS)
     body = []
     for r in rows:
-        tds = []
-        for c in ALL_COLUMNS:
-            v = r.value(c.key)
-            cls = "num best" if v is not None and best.get(c.key) == v else "num"
-            tds.append(f'<td class="{cls}">{_fmt(v, c.digits)}</td>')
+        tds = html_value_cells(r, ALL_COLUMNS, best)
         err = f' title="{html.escape(r.error)}"' if r.error else ""
         body.append(f"<tr><td>{html.escape(r.sequence)}</td><td>{html.escape(r.options)}</td>"
-                    f"<td{err}>{html.escape(r.status)}</td>{''.join(tds)}</tr>")
+                    f"<td{err}>{html.escape(r.status)}</td>{tds}</tr>")
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{t}</title>'
             f"<style>{TABLE_CSS}</style></head><body><h1>{t}</h1>"
             f'<table class="results"><thead><tr><th>sequence</th><th>options</th><th>state</th>{head}</tr></thead>'

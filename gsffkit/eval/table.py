@@ -123,18 +123,29 @@ def _num(v) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def _best(rows: Sequence[ResultsRow]) -> dict[str, float]:
-    """Column key -> best value, for columns where at least two rows have a value."""
+def best_values(rows: Sequence, columns: Sequence[Column] = COLUMNS) -> dict[str, float]:
+    """Column key -> best value, for columns where at least two rows have a value (rows: anything
+    with ``value(key)``, e.g. :class:`ResultsRow` or a batch row)."""
     out = {}
-    for c in COLUMNS:
+    for c in columns:
         vals = [r.value(c.key) for r in rows if r.value(c.key) is not None]
         if len(vals) >= 2:
             out[c.key] = max(vals) if c.higher_is_better else min(vals)
     return out
 
 
-def _fmt(v: float | None, digits: int) -> str:
+def format_value(v: float | None, digits: int) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
+
+
+def html_value_cells(row, columns: Sequence[Column], best: dict[str, float]) -> str:
+    """The ``<td>`` cells of ``row``'s values, the best of each column marked."""
+    tds = []
+    for c in columns:
+        v = row.value(c.key)
+        cls = "num best" if v is not None and best.get(c.key) == v else "num"
+        tds.append(f'<td class="{cls}">{format_value(v, c.digits)}</td>')
+    return "".join(tds)
 
 
 def _md_cell(text: str) -> str:
@@ -146,7 +157,7 @@ def _arrow(c: Column) -> str:
 
 
 def render_markdown(rows: Sequence[ResultsRow], title: str = "") -> str:
-    best = _best(rows)
+    best = best_values(rows)
     lines = [f"# {title}", ""] if title else []
     lines.append("| run | " + " | ".join(f"{c.title} {_arrow(c)}" for c in COLUMNS) + " |")
     lines.append("|---|" + "---:|" * len(COLUMNS))
@@ -154,7 +165,7 @@ def render_markdown(rows: Sequence[ResultsRow], title: str = "") -> str:
         cells = []
         for c in COLUMNS:
             v = r.value(c.key)
-            s = _fmt(v, c.digits)
+            s = format_value(v, c.digits)
             cells.append(f"**{s}**" if v is not None and best.get(c.key) == v else s)
         lines.append(f"| {_md_cell(r.label)} | " + " | ".join(cells) + " |")
     lines += ["", "Best value per column in bold; - = not computed (the run's report says why).", ""]
@@ -180,16 +191,9 @@ TABLE_CSS = ("body{font-family:system-ui,sans-serif;margin:1.5em;color:#222}"
 
 def render_html_table(rows: Sequence[ResultsRow]) -> str:
     """The ``<table>`` element alone (the HTML report embeds it as well)."""
-    best = _best(rows)
+    best = best_values(rows)
     head = "".join(f"<th>{html.escape(c.title)} {_arrow(c)}</th>" for c in COLUMNS)
-    body = []
-    for r in rows:
-        tds = []
-        for c in COLUMNS:
-            v = r.value(c.key)
-            cls = "num best" if v is not None and best.get(c.key) == v else "num"
-            tds.append(f'<td class="{cls}">{_fmt(v, c.digits)}</td>')
-        body.append(f"<tr><td>{html.escape(r.label)}</td>{''.join(tds)}</tr>")
+    body = [f"<tr><td>{html.escape(r.label)}</td>{html_value_cells(r, COLUMNS, best)}</tr>" for r in rows]
     return (f'<table class="results"><thead><tr><th>run</th>{head}</tr></thead><tbody>{"".join(body)}</tbody>'
             "<caption>Best value per column in bold; - = not computed (the run's report says why).</caption>"
             "</table>")
