@@ -33,7 +33,7 @@ matching void (id 0), is never predicted when labels are scored against the data
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -147,6 +147,20 @@ class LabelledView:
     labels: torch.Tensor  # [H, W] int64
 
 
+def _mean_view_loss(gmap: GaussianMap, feats: torch.Tensor, views: Sequence, settings: RenderSettings,
+                    loss_of: Callable[[torch.Tensor, object], torch.Tensor]) -> torch.Tensor:
+    """Mean over ``views`` of ``loss_of(rendered feature map, view)``, rendering ``feats`` over
+    the map's frozen geometry (the feature pass of eq. 9 and eq. 11 alike)."""
+    means, log_scales = gmap.means.detach(), gmap.log_scales.detach()
+    opac, colors = gmap.opacity_logits.detach(), gmap.colors.detach()
+    loss = feats.new_zeros(())
+    for v in views:
+        out = render(means, log_scales, opac, colors, Camera.from_intrinsics(v.intrinsics, v.world_to_cam),
+                     features=feats, render_features=True, per_gaussian=False, settings=settings)
+        loss = loss + loss_of(out.features, v)
+    return loss / len(views)
+
+
 def optimise_features(gmap: GaussianMap, views: Sequence[LabelledView], num_classes: int, cfg: FeatureConfig,
                       settings: RenderSettings, generator: torch.Generator) -> tuple[GaussianMap, FeatureStats]:
     """Optimise ``gmap.features`` alone on the labelled views (views[0] = current keyframe).
@@ -156,20 +170,13 @@ def optimise_features(gmap: GaussianMap, views: Sequence[LabelledView], num_clas
     check_prior("labels", num_classes, gmap.feature_dim)
     feats = gmap.features.detach().clone().requires_grad_(True)
     opt = torch.optim.Adam([feats], lr=cfg.lr)
-    means, log_scales = gmap.means.detach(), gmap.log_scales.detach()
-    opac, colors = gmap.opacity_logits.detach(), gmap.colors.detach()
     renders, loss_val = 0, float("nan")
     n = len(views)
     for it in range(cfg.iterations):
         chosen = _choose_views(it, n, cfg, generator)
-        loss = feats.new_zeros(())
-        for i in chosen:
-            v = views[i]
-            out = render(means, log_scales, opac, colors, Camera.from_intrinsics(v.intrinsics, v.world_to_cam),
-                         features=feats, render_features=True, per_gaussian=False, settings=settings)
-            loss = loss + semantic_loss(out.features, v.labels, num_classes)
-            renders += 1
-        loss = loss / len(chosen)
+        loss = _mean_view_loss(gmap, feats, [views[i] for i in chosen], settings,
+                               lambda f, v: semantic_loss(f, v.labels, num_classes))
+        renders += len(chosen)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -334,20 +341,13 @@ def optimise_feature_priors(gmap: GaussianMap, decoder: FeatureDecoder, views: S
                                  "exp_avg_sq": a["exp_avg_sq_weight"].clone()}
         opt_dec.state[bias] = {"step": a["step"].clone(), "exp_avg": a["exp_avg_bias"].clone(),
                                "exp_avg_sq": a["exp_avg_sq_bias"].clone()}
-    means, log_scales = gmap.means.detach(), gmap.log_scales.detach()
-    opac, colors = gmap.opacity_logits.detach(), gmap.colors.detach()
     renders, loss_val = 0, float("nan")
     n = len(views)
     for it in range(cfg.iterations):
         chosen = _choose_views(it, n, cfg, generator)
-        loss = feats.new_zeros(())
-        for i in chosen:
-            v = views[i]
-            out = render(means, log_scales, opac, colors, Camera.from_intrinsics(v.intrinsics, v.world_to_cam),
-                         features=feats, render_features=True, per_gaussian=False, settings=settings)
-            loss = loss + feature_loss(decode_features(out.features, weight, bias), v.target, v.confidence)
-            renders += 1
-        loss = loss / len(chosen)
+        loss = _mean_view_loss(gmap, feats, [views[i] for i in chosen], settings,
+                               lambda f, v: feature_loss(decode_features(f, weight, bias), v.target, v.confidence))
+        renders += len(chosen)
         opt.zero_grad(set_to_none=True)
         opt_dec.zero_grad(set_to_none=True)
         loss.backward()
