@@ -20,7 +20,6 @@ with; the RNG state makes the continuation bit-identical.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Sequence
@@ -35,6 +34,7 @@ from gsffkit.engine.keyframes import Keyframe, KeyframeSet
 from gsffkit.engine.quality import FrameQuality
 from gsffkit.engine.state import SlamState
 from gsffkit.errors import EngineError, where
+from gsffkit.hashing import sha256_file
 
 SCHEMA = 1
 CHECKSUMMED = ("map.safetensors", "state.safetensors")
@@ -98,16 +98,9 @@ def save(folder: str | Path, state: SlamState, cfg, observations: Sequence) -> N
         save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp / "state.safetensors"))
         if state.decoder is not None:
             save_file(state.decoder.tensors(), str(tmp / DECODER))
-        meta["checksums"] = {name: _sha256(tmp / name) for name in written}
+        meta["checksums"] = {name: sha256_file(tmp / name) for name in written}
         (tmp / "state.json").write_text(json.dumps(meta, indent=1))
 
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _damaged(path: Path, why: str) -> EngineError:
@@ -132,7 +125,7 @@ def verify(folder: str | Path) -> dict:
     for name, digest in (meta.get("checksums") or {}).items():
         path = folder / name
         try:
-            actual = _sha256(path)
+            actual = sha256_file(path)
         except OSError as exc:
             raise _damaged(path, f"unreadable: {type(exc).__name__}") from None
         if actual != digest:

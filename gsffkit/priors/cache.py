@@ -51,6 +51,7 @@ import numpy as np
 
 from gsffkit.atomic import atomic_write_bytes, atomic_write_text
 from gsffkit.errors import GsffError, PriorError, where
+from gsffkit.hashing import sha256_file
 from gsffkit.locks import entry_lock
 from gsffkit.log import ProgressFn, report
 from gsffkit.structures import FrameSource, PriorFrame, Vocabulary
@@ -223,13 +224,6 @@ def _npz_bytes(**arrays: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
 
 def frame_file(position: int) -> str:
     return f"{FRAMES_DIR}/{position:06d}.npz"
@@ -318,7 +312,7 @@ def _build(producer: Producer, source: FrameSource, key: dict[str, Any], seq: di
             if has:
                 p = partial / frame_file(pos)
                 row["file"] = frame_file(pos)
-                row["sha256"] = _sha256(p)
+                row["sha256"] = sha256_file(p)
                 if producer.output != "dense":
                     with np.load(p, allow_pickle=False) as z:
                         row["masks"] = int(len(z["labels"]))
@@ -328,7 +322,7 @@ def _build(producer: Producer, source: FrameSource, key: dict[str, Any], seq: di
             "hash": digest, "key": key, "sequence": seq, "every": int(getattr(producer, "every", 1)),
             **producer.meta(), "vocabulary": {"names": list(names), "encoder": encoder,
                                               "dim": int(emb16.shape[1])},
-            "files": {name: _sha256(partial / name) for name in extra_files},
+            "files": {name: sha256_file(partial / name) for name in extra_files},
             "frames": frames, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "build_seconds": round(time.perf_counter() - t0, 3),
         }
@@ -522,7 +516,7 @@ def verify_cache(folder: str | Path, expect_sequence: dict[str, Any] | None = No
         p = folder / name
         if not p.is_file():
             problems.append(f"{name} is missing")
-        elif _sha256(p) != digest:
+        elif sha256_file(p) != digest:
             problems.append(f"{name}: sha256 differs from the manifest")
     n = 0
     for row in m["frames"]:
@@ -531,7 +525,7 @@ def verify_cache(folder: str | Path, expect_sequence: dict[str, Any] | None = No
         p = folder / row["file"]
         if not p.is_file():
             problems.append(f"{row['file']} is missing (frame {row['index']})")
-        elif _sha256(p) != row.get("sha256"):
+        elif sha256_file(p) != row.get("sha256"):
             problems.append(f"{row['file']}: sha256 differs from the manifest (frame {row['index']})")
         elif not _usable(p):
             problems.append(f"{row['file']}: not a readable .npz (frame {row['index']})")

@@ -29,6 +29,7 @@ from typing import Protocol
 import numpy as np
 
 from gsffkit.errors import PriorError, require, where
+from gsffkit.hashing import update_from_file
 
 log = logging.getLogger(__name__)
 
@@ -59,9 +60,7 @@ def _digest(entries: tuple[tuple[str, str, int, int], ...]) -> str:
     h = hashlib.sha256()
     for rel, path, _, _ in entries:
         h.update(rel.encode())
-        with open(path, "rb") as f:
-            for chunk in iter(lambda: f.read(1 << 20), b""):
-                h.update(chunk)
+        update_from_file(h, path)
     return h.hexdigest()
 
 

@@ -6,8 +6,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from gsffkit.errors import StoreError, where
+from gsffkit.hashing import sha256_file
 from gsffkit.io.store.reader import _Decoder, _read_manifest
-from gsffkit.io.store.schema import MCAP_NAME, TOPIC_LABELS, TOPIC_META, TOPIC_POSE, _sha256
+from gsffkit.io.store.schema import MCAP_NAME, TOPIC_LABELS, TOPIC_META, TOPIC_POSE
 from gsffkit.log import ProgressFn, report
 from gsffkit.structures import SequenceInfo
 
@@ -59,7 +60,7 @@ def check_store(folder: str | Path, progress: ProgressFn | None = None) -> Store
     size = path.stat().st_size
     if size != m["mcap"].get("size"):
         problems.append(f"mcap size {size} != manifest {m['mcap'].get('size')}{where(path)}")
-    sha = _sha256(path)
+    sha = sha256_file(path)
     if sha != m["mcap"].get("sha256"):
         problems.append(f"mcap sha256 {sha[:12]}... != manifest {str(m['mcap'].get('sha256'))[:12]}...{where(path)}")
 

@@ -23,7 +23,6 @@ topic                  schema                          content
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -169,10 +168,3 @@ def _decode_compressed(data: bytes, path: Path, frame: int) -> np.ndarray:
         raise StoreError("colour image does not decode" + where(path, frame, TOPIC_COLOR))
     return rgb
 
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()

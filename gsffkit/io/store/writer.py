@@ -42,6 +42,7 @@ from gsffkit._version import __version__
 from gsffkit.atomic import atomic_dir
 from gsffkit.errors import ConfigError, DatasetError, StoreError, where
 from gsffkit.geometry import matrix_to_quat
+from gsffkit.hashing import sha256_file
 from gsffkit.io.store.encoding import (
     LeveledZstd,
     ProtobufChannels,
@@ -70,7 +71,6 @@ from gsffkit.io.store.schema import (
     StoreConfig,
     _decode_compressed,
     _pb,
-    _sha256,
 )
 from gsffkit.log import ProgressFn, report
 from gsffkit.structures import DroppedFrame, Frame, FrameSource, SequenceInfo
@@ -355,7 +355,7 @@ def write_store(source: FrameSource, folder: str | Path, *, overwrite: bool = Fa
                 TOPIC_TF: {"schema": "foxglove.FrameTransform", "message_encoding": "protobuf",
                            "messages": n - len(invalid)},
             },
-            "mcap": {"file": MCAP_NAME, "size": mcap_path.stat().st_size, "sha256": _sha256(mcap_path)},
+            "mcap": {"file": MCAP_NAME, "size": mcap_path.stat().st_size, "sha256": sha256_file(mcap_path)},
             "frames": rows,
         }
         if not manifest["topics"][TOPIC_LABELS]["messages"]:
