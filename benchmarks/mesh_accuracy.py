@@ -52,20 +52,13 @@ def sample_surface(vertices: np.ndarray, triangles: np.ndarray, spacing: float, 
 
 def visible(points: np.ndarray, frames, tol: float = 0.01) -> np.ndarray:
     """Mask of points some frame sees (inside the image, depth within ``tol`` of its GT depth)."""
-    from gsffkit.geometry import invert_se3
+    from gsffkit.geometry import invert_se3, project_to_pixels
 
     seen = np.zeros(len(points), bool)
     for fr in frames:
-        K, T = fr.intrinsics, invert_se3(fr.cam_to_world)
-        pc = points @ T[:3, :3].T + T[:3, 3]
-        z = pc[:, 2]
-        ok = z > 1e-3
-        u = np.floor(K.fx * pc[:, 0] / np.where(ok, z, 1) + K.cx).astype(np.int64)
-        v = np.floor(K.fy * pc[:, 1] / np.where(ok, z, 1) + K.cy).astype(np.int64)
-        ok &= (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-        idx = np.nonzero(ok)[0]
-        d = np.asarray(fr.depth)[v[idx], u[idx]]
-        seen[idx[(d > 0) & (np.abs(d - z[idx]) < tol)]] = True
+        idx, u, v, z = project_to_pixels(points, invert_se3(fr.cam_to_world), fr.intrinsics, 1e-3)
+        d = np.asarray(fr.depth)[v, u]
+        seen[idx[(d > 0) & (np.abs(d - z) < tol)]] = True
     return seen
 
 

@@ -90,3 +90,18 @@ def rigidity_error(T: np.ndarray) -> float:
     e2 = abs(np.linalg.det(R) - 1.0)
     e3 = np.abs(T[3] - np.array([0, 0, 0, 1.0])).max()
     return float(max(e1, e2, e3))
+
+
+def project_to_pixels(points: np.ndarray, world_to_cam: np.ndarray, K, min_depth: float):
+    """Which of the world ``points`` [N, 3] land inside the image of a pinhole camera ``K``
+    (fx, fy, cx, cy, width, height) at ``world_to_cam``, in front of it (camera z > ``min_depth``):
+    (indices [M], pixel columns u [M], rows v [M], camera depths z [M]); u, v are the integer pixels
+    (floor of the projection, pixel centres at +0.5)."""
+    pc = points @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
+    z = pc[:, 2]
+    ok = z > min_depth
+    u = np.floor(K.fx * pc[:, 0] / np.where(ok, z, 1) + K.cx).astype(np.int64)
+    v = np.floor(K.fy * pc[:, 1] / np.where(ok, z, 1) + K.cy).astype(np.int64)
+    ok &= (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    idx = np.nonzero(ok)[0]
+    return idx, u[idx], v[idx], z[idx]

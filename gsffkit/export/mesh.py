@@ -30,6 +30,7 @@ import numpy as np
 
 from gsffkit.config import bounded, check_fields
 from gsffkit.errors import ConfigError, ExportError, where
+from gsffkit.geometry import project_to_pixels
 
 log = logging.getLogger(__name__)
 
@@ -166,17 +167,10 @@ def vote_labels(verts: np.ndarray, views, intr, num_classes: int, max_gap: float
     ``max_gap`` of the view's depth there. Ties go to the smaller id; no vote: 0."""
     votes = np.zeros((len(verts), num_classes), np.int64)
     for w2c, depth, lab in views:
-        pc = verts @ w2c[:3, :3].T + w2c[:3, 3]
-        z = pc[:, 2]
-        ok = z > 1e-6
-        u = np.floor(intr.fx * pc[:, 0] / np.where(ok, z, 1) + intr.cx).astype(np.int64)
-        v = np.floor(intr.fy * pc[:, 1] / np.where(ok, z, 1) + intr.cy).astype(np.int64)
-        ok &= (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
-        idx = np.nonzero(ok)[0]
-        d = depth[v[idx], u[idx]]
-        keep = (d > 0) & (np.abs(d - z[idx]) <= max_gap)
-        idx = idx[keep]
-        np.add.at(votes, (idx, lab[v[idx], u[idx]]), 1)
+        idx, u, v, z = project_to_pixels(verts, w2c, intr, 1e-6)
+        d = depth[v, u]
+        keep = (d > 0) & (np.abs(d - z) <= max_gap)
+        np.add.at(votes, (idx[keep], lab[v[keep], u[keep]]), 1)
     out = votes.argmax(1).astype(np.int32)
     out[votes.sum(1) == 0] = 0
     return out
