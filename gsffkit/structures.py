@@ -122,6 +122,10 @@ class DroppedFrame:
     reason: str
 
 
+DEPTH_NOISE = ("quadratic", "constant", "none", "unknown")
+"""Depth-noise kinds a reader can report in :attr:`SequenceInfo.depth_noise`."""
+
+
 @dataclass(frozen=True)
 class SequenceInfo:
     """Metadata of a sequence (what a reader found, what the store's manifest records)."""
@@ -142,6 +146,9 @@ class SequenceInfo:
     extra: dict[str, Any] = field(default_factory=dict)  # reader options and constants used
     rgb_depth_registered: bool = True  # False: colour pixels do not line up with depth pixels
     # (two unregistered cameras, e.g. 7-Scenes); the engine then tracks on depth alone
+    depth_noise: str = "unknown"  # how depth error grows with range, from the sensor (DEPTH_NOISE):
+    # "quadratic" (structured light / stereo: Kinect v1, Structure sensor, RealSense), "constant",
+    # "none" (rendered depth), "unknown"; the engine weights far depth less when quadratic
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

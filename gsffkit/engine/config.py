@@ -110,12 +110,26 @@ def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[s
       under a depth pixel shows a different surface point near every depth edge. Measured on
       7-Scenes redkitchen, 300 frames at 320x240, cpu preset: ATE 3.84 cm with lambda_t 0.9,
       2.88 cm with 0.5, 1.84 cm with depth alone (benchmarks/results/slam.md).
+    - Depth whose error grows quadratically with range (``info.depth_noise == "quadratic"``:
+      structured light / stereo, the Kinect v1 of TUM and 7-Scenes, ScanNet's Structure
+      sensor): the gn tracker divides each point-to-plane row by (z / 1.5 m)
+      (``tracking.gn_depth_noise_power = 1``). Measured at 320x240, cpu preset
+      (benchmarks/results/tracking_ablation.md): redkitchen 0-299 1.88 -> 1.73 cm, 300-599
+      4.80 -> 4.17 cm, the synthetic Kinect-noise corridor 0.57 -> 0.43 cm; power 2 (the
+      noise's own growth) 2.39 / 3.75 cm. On exact (rendered) depth the same weighting loses
+      the far walls' constraints (the low-texture office: 1.13 -> 5.70 cm), so it follows the
+      data, not the preset.
     """
     keys = {split_override(o)[0] for o in overrides}
     if not info.rgb_depth_registered and "tracking.lambda_t" not in keys and cfg.tracking.lambda_t != 0.0:
         log.info("%s: colour is not registered to depth; tracking on depth alone (tracking.lambda_t=0; "
                  "--set tracking.lambda_t=... to override)", info.name)
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, lambda_t=0.0))
+    if (getattr(info, "depth_noise", "unknown") == "quadratic" and "tracking.gn_depth_noise_power" not in keys
+            and cfg.tracking.gn_depth_noise_power == 0.0):
+        log.info("%s: depth noise grows with range; tracking weights far depth less "
+                 "(tracking.gn_depth_noise_power=1; --set tracking.gn_depth_noise_power=0 to override)", info.name)
+        cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, gn_depth_noise_power=1.0))
     return cfg
 
 

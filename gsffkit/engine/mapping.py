@@ -98,6 +98,15 @@ class MappingConfig:
     """Refine the poses of the newest this-many window keyframes jointly with the map, the
     first keyframe of the run excepted (it fixes the world frame) (MonoGS pose_window: 3 TUM,
     5 Replica; 0 = poses fixed)."""
+    pose_correction: Literal["reference", "interpolate"] = "interpolate"
+    """How a refined keyframe pose moves the frames around it: "reference" (the frames tracked
+    after it, up to the next keyframe, keep their pose relative to it, as ORB-SLAM's frames
+    follow their reference keyframe) or "interpolate" (each frame between two keyframes gets
+    the geodesic blend of the corrections of both, by its position between them, so a
+    refinement does not leave a step at the keyframe). Default interpolate (ours,
+    benchmarks/results/tracking_ablation.md): per-frame RPE on redkitchen 300-599 3.24 -> 2.66
+    mm and 0.146 -> 0.108 deg, 0-299 3.07 -> 2.54 mm and 0.167 -> 0.123 deg, ATE unchanged
+    (4.17 -> 4.21, 1.73 -> 1.72 cm)."""
     lr_pose_rot: float = bounded(0.003 * 0.5, ge=0)
     """Adam lr of a keyframe's rotation delta (MonoGS cam_rot_delta 0.003 x 0.5 in mapping)."""
     lr_pose_trans: float = bounded(0.001 * 0.5, ge=0)

@@ -36,6 +36,7 @@ from gsffkit.engine import features as feat
 from gsffkit.engine import mapping, quality, tracking
 from gsffkit.engine.config import SlamConfig
 from gsffkit.engine.keyframes import Keyframe, KeyframeDecision, decide
+from gsffkit.engine.lie import se3_exp, se3_log
 from gsffkit.engine.render import RenderOutput
 from gsffkit.engine.state import SlamResult, SlamState, new_state
 from gsffkit.errors import EngineError, where
@@ -387,7 +388,7 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
     _count(state, "mapping_renders", mstats.renders)
     for j, kf_id in enumerate(ids):
         if free[j]:
-            _move_keyframe(state, kf_id, mstats.world_to_cams[j])
+            _move_keyframe(state, kf_id, mstats.world_to_cams[j], cfg.mapping.pose_correction)
     w2c_dev = state.keyframes.keyframes[kid].world_to_cam.to(device, w2c_dev.dtype)
     before = len(state.gmap)
     state.gmap, keep = mapping.prune(state.gmap, cfg.mapping, state.scene_radius)
@@ -456,10 +457,15 @@ def _feature_views(state: SlamState, ids: list[int], views: list[mapping.View], 
     return out
 
 
-def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor) -> None:
+def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor,
+                   rule: str = "reference") -> None:
     """Give keyframe ``kf_id`` a refined pose: its record, its cached view, its frame's
-    trajectory entry, and the frames tracked after it up to the next keyframe, which keep
-    their pose relative to it (the keyframe is their reference, as in ORB-SLAM)."""
+    trajectory entry, and the frames around it (``MappingConfig.pose_correction``):
+    "reference": the frames tracked after it up to the next keyframe keep their pose relative
+    to it (the keyframe is their reference, as in ORB-SLAM); "interpolate": a frame between
+    this keyframe and a neighbouring one gets the fraction of the correction given by its
+    position between them (1 at this keyframe, 0 at the neighbour; frames after the newest
+    keyframe take all of it)."""
     kfs = state.keyframes.keyframes
     kf = kfs[kf_id]
     old = kf.world_to_cam
@@ -472,8 +478,20 @@ def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor) -> 
     correction = torch.linalg.inv(old) @ new  # w2c_f <- w2c_f @ old^-1 @ new keeps w2c_f @ old^-1
     end = kfs[kf_id + 1].position if kf_id + 1 < len(kfs) else len(state.world_to_cams)
     state.world_to_cams[kf.position] = new
-    for f in range(kf.position + 1, end):
-        state.world_to_cams[f] = state.world_to_cams[f] @ correction
+    if rule == "reference":
+        for f in range(kf.position + 1, end):
+            state.world_to_cams[f] = state.world_to_cams[f] @ correction
+        return
+    xi = se3_log(correction)
+    start = kfs[kf_id - 1].position if kf_id > 0 else kf.position
+    for f in range(start + 1, end):
+        if f == kf.position:
+            continue
+        if f < kf.position:
+            frac = (f - start) / (kf.position - start)
+        else:
+            frac = 1.0 if kf_id + 1 == len(kfs) else (end - f) / (end - kf.position)
+        state.world_to_cams[f] = state.world_to_cams[f] @ se3_exp(frac * xi)
 
 
 def peak_memory_mb(device: torch.device | str) -> float:

@@ -65,6 +65,7 @@ class ImageSpec:
     label_lut: np.ndarray | None = None  # raw id -> class id (ids past the end -> 0)
     num_classes: int = 0  # > 0: mapped ids must be < num_classes
     rgb_depth_registered: bool = True  # False: colour comes from a second camera not registered to depth
+    depth_noise: str = "unknown"  # the sensor's depth-noise kind (gsffkit.structures.DEPTH_NOISE)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -236,6 +237,7 @@ class SequenceReader:
             class_names=tuple(class_names) if has_labels else (),
             label_mapping=label_mapping if has_labels else "", num_invalid_poses=n_invalid,
             dropped=tuple(dropped), extra=info_extra, rgb_depth_registered=spec.rgb_depth_registered,
+            depth_noise=spec.depth_noise,
         )
 
     # -- FrameSource

@@ -27,6 +27,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -100,6 +101,11 @@ class FolderOptions(LensOverrides):
     """Colour is registered to depth (pixel (u, v) of both shows the same point; what RealSense
     ``align`` / Azure Kinect transformation give); default True. False: tracking uses depth
     alone."""
+    depth_noise: Literal["quadratic", "constant", "none", "unknown"] = "unknown"
+    """How the depth error grows with range: "quadratic" for structured-light and stereo
+    cameras (Kinect v1, RealSense D4xx, Structure sensor), "constant", "none" (rendered), or
+    "unknown" (default). With "quadratic" tracking weights far depth less
+    (gsffkit.engine.config.adapt_to_sequence)."""
 
 
 def _images(folder: Path, exts: tuple[str, ...]) -> list[Path]:
@@ -205,7 +211,7 @@ class FolderReader(SequenceReader):
                                source_index=k) for k, (t, (c, d)) in enumerate(zip(ts, pairs, strict=True))]
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
                          crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth),
-                         rgb_depth_registered=bool(opts.registered))
+                         rgb_depth_registered=bool(opts.registered), depth_noise=opts.depth_noise)
         self._setup(root=root, name=root.name, records=records, intrinsics=intr, spec=spec, options=opts,
                     calibration_files=calib,
                     extra={"intrinsics_file": None if ipath is None else str(ipath), "poses": pose_src,

@@ -149,7 +149,7 @@ class ReplicaReader(SequenceReader):
         records = [FrameRecord(timestamp=n / opts.fps, color=c, depth=d, cam_to_world=poses[n][0],
                                source_index=n) for n, c, d in pairs]
         spec = ImageSpec(depth_scale=scale, depth_size=intr.size, color_size=intr.size,
-                         crop_edge=opts.crop_edge)
+                         crop_edge=opts.crop_edge, depth_noise="none")  # rendered depth
         self._setup(root=root, name=root.name, records=records, intrinsics=intr, spec=spec, options=opts,
                     calibration_files=[traj_path] + ([cp] if cp else []),
                     extra={"cam_params": None if cp is None else str(cp), "depth_scale": scale,

@@ -268,7 +268,7 @@ class ReplicaSemanticReader(SequenceReader):
             records.append(FrameRecord(timestamp=n / opts.fps, color=c, depth=d, labels=lab_of[n],
                                        cam_to_world=T, source_index=n))
         spec = ImageSpec(depth_scale=scale, depth_size=intr.size, color_size=intr.size, crop_edge=opts.crop_edge,
-                         label_lut=lut, num_classes=num_classes)
+                         label_lut=lut, num_classes=num_classes, depth_noise="none")  # rendered depth
         name = root.name if folder is root else f"{root.name}_{folder.name}"
         self._setup(root=root, name=name, records=records, intrinsics=intr, spec=spec, options=opts,
                     calibration_files=calib, label_mapping=opts.label_mapping,

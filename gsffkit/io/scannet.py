@@ -207,7 +207,8 @@ class ScanNetReader(SequenceReader):
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=(W, H),
                          color_size=(opts.color_width, opts.color_height),
                          resize_color=(opts.color_width, opts.color_height) != (W, H),
-                         crop_edge=opts.crop_edge, label_lut=lut, num_classes=num_classes)
+                         crop_edge=opts.crop_edge, label_lut=lut, num_classes=num_classes,
+                         depth_noise="quadratic")  # Structure sensor (structured light)
         self._setup(root=root, name=root.name, records=records, intrinsics=intr, spec=spec, options=opts,
                     calibration_files=calib, label_mapping=mode if label_of else "", class_names=names,
                     extra={"intrinsics_file": str(f), "label_tsv": None if tsv is None else str(tsv),

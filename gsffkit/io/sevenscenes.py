@@ -163,7 +163,8 @@ class SevenScenesReader(SequenceReader):
                                        source_index=n))
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
                          crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth),
-                         rgb_depth_registered=False)  # two Kinect cameras, no registration
+                         rgb_depth_registered=False,  # two Kinect cameras, no registration
+                         depth_noise="quadratic")  # Kinect v1 structured light
         name = f"{root.name}_{folder.name}" if folder is not root else (
             f"{scene.name}_{root.name}" if scene is not root else root.name)
         layout = "3dmatch" if intr_file is not None and intr_file.parent == folder else "original"

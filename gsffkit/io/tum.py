@@ -190,7 +190,7 @@ class TumReader(SequenceReader):
                                        cam_to_world=T, source_index=k))
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
                          undistort=undistort == "color" and bool(intr.distortion),
-                         crop_edge=opts.crop_edge)
+                         crop_edge=opts.crop_edge, depth_noise="quadratic")  # Kinect v1 / Xtion
         if undistort == "color" and not intr.distortion:
             log.debug("undistort='color' but the camera has no distortion; nothing to do")
         calib = [root / "rgb.txt", root / "depth.txt"] + ([gt_path] if traj is not None else [])

@@ -209,6 +209,33 @@ def test_refined_keyframe_moves_the_frames_it_references():
         assert torch.equal(state.world_to_cams[f], poses[f])
 
 
+def test_interpolated_correction_blends_between_the_neighbouring_keyframes():
+    """pose_correction="interpolate": a frame between two keyframes gets the part of the moved
+    keyframe's correction given by its position (a hand-computed fraction: 1/2 before it, 2/3
+    and 1/3 after it); the keyframe takes its refined pose and the other keyframes stay put."""
+    import torch
+
+    from gsffkit.engine.keyframes import Keyframe
+    from gsffkit.engine.lie import se3_exp, se3_log
+    from gsffkit.engine.slam import _move_keyframe, new_state
+
+    cfg = tiny_config()
+    state = new_state(cfg)
+    poses = [se3_exp(torch.tensor([0.01 * i, 0.0, 0.002 * i, 0.0, 0.01 * i, 0.0], dtype=torch.float64))
+             for i in range(7)]
+    state.world_to_cams = [p.clone() for p in poses]
+    for pos in (0, 2, 5):
+        state.keyframes.add(Keyframe(pos, pos, poses[pos].clone(), torch.zeros(0, dtype=torch.bool)), cfg.keyframes)
+    moved = se3_exp(torch.tensor([0.003, -0.002, 0.001, 0.004, 0.0, -0.002], dtype=torch.float64)) @ poses[2]
+    xi = se3_log(torch.linalg.inv(poses[2]) @ moved)
+    _move_keyframe(state, 1, moved, "interpolate")
+    torch.testing.assert_close(state.world_to_cams[2], moved, rtol=0, atol=1e-12)
+    for f, frac in ((1, 0.5), (3, 2 / 3), (4, 1 / 3)):
+        torch.testing.assert_close(state.world_to_cams[f], poses[f] @ se3_exp(frac * xi), rtol=0, atol=1e-12)
+    for f in (0, 5, 6):
+        assert torch.equal(state.world_to_cams[f], poses[f])
+
+
 def test_unregistered_colour_tracks_on_depth_alone_unless_overridden():
     import dataclasses
 
@@ -222,3 +249,23 @@ def test_unregistered_colour_tracks_on_depth_alone_unless_overridden():
     assert adapt_to_sequence(cfg, dataclasses.replace(info, rgb_depth_registered=True)) == cfg
     user = apply_overrides(cfg, ["tracking.lambda_t=0.3"])
     assert adapt_to_sequence(user, info, ["tracking.lambda_t=0.3"]).tracking.lambda_t == 0.3
+
+
+def test_quadratic_depth_noise_weights_far_depth_less_unless_overridden():
+    """Depth from a structured-light sensor (the reader says "quadratic") turns on the depth-
+    noise scale of the gn tracker (power 1); exact, constant or unknown depth leaves it off; a
+    --set of the key wins."""
+    import dataclasses
+
+    from gsffkit.engine.config import adapt_to_sequence
+    from gsffkit.structures import Intrinsics, SequenceInfo
+
+    info = SequenceInfo("tum", "fr1_rpy", 3, Intrinsics(517.3, 516.5, 318.6, 255.3, 640, 480), True, False,
+                        5000.0, depth_noise="quadratic")
+    cfg = preset("cpu")
+    assert cfg.tracking.gn_depth_noise_power == 0.0
+    assert adapt_to_sequence(cfg, info).tracking.gn_depth_noise_power == 1.0
+    for kind in ("none", "constant", "unknown"):
+        assert adapt_to_sequence(cfg, dataclasses.replace(info, depth_noise=kind)) == cfg
+    user = apply_overrides(cfg, ["tracking.gn_depth_noise_power=0"])
+    assert adapt_to_sequence(user, info, ["tracking.gn_depth_noise_power=0"]).tracking.gn_depth_noise_power == 0.0

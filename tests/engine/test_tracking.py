@@ -123,13 +123,14 @@ def test_gn_is_deterministic(scene):
     assert a.loss_history == b.loss_history
 
 
-def _gn_levels_at(scene, T_render, use_color: bool):
+def _gn_levels_at(scene, T_render, use_color: bool, noise_power: float = 0.0):
     from gsffkit.engine.losses import edge_mask
     from gsffkit.engine.render.api import Camera, render
     from gsffkit.engine.tracking import gn
 
     gmap, T, rgb, depth, _ = scene
-    cfg = TrackingConfig(solver="gn", gn_use_color=use_color, gn_min_width=8)  # all 3 levels at 64x48
+    cfg = TrackingConfig(solver="gn", gn_use_color=use_color, gn_min_width=8,  # all 3 levels at 64x48
+                         gn_depth_noise_power=noise_power)
     out = render(gmap.means, gmap.log_scales, gmap.opacity_logits, gmap.colors,
                  Camera.from_intrinsics(K, T_render), settings=SETTINGS)
     edge = edge_mask(rgb, cfg.edge_threshold, cfg.edge_mode, cfg.edge_block_grid) if cfg.use_edge_mask else None
@@ -137,17 +138,18 @@ def _gn_levels_at(scene, T_render, use_color: bool):
     return gn._build_levels(obs, out, cfg), cfg
 
 
-@pytest.mark.parametrize("use_color", [False, True])
-def test_gn_native_normal_equations_match_torch(scene, use_color):
+@pytest.mark.parametrize("use_color,noise_power", [(False, 0.0), (True, 0.0), (False, 2.0)])
+def test_gn_native_normal_equations_match_torch(scene, use_color, noise_power):
     """The compiled kernel against the torch reference on every pyramid level, at the identity
     and at a 1 cm / 0.5 deg motion: A^T A within 1e-5 of its largest entry (float32 rows in
-    both, summed in a different order; measured <= 3e-8), the same valid-row count."""
+    both, summed in a different order; measured <= 3e-8), the same valid-row count; with and
+    without the depth-noise whitening of the point-to-plane rows."""
     if not _cpu_backend():
         pytest.skip("compiled cpu extension not available")
     from gsffkit.engine.tracking import gn
 
     gmap, T, rgb, depth, _ = scene
-    levels, cfg = _gn_levels_at(scene, perturb(T, 0.01, 0.5, 5), use_color)
+    levels, cfg = _gn_levels_at(scene, perturb(T, 0.01, 0.5, 5), use_color, noise_power)
     assert len(levels) == 3
     for lv in levels:
         nl = gn._native_level(lv, cfg)
@@ -302,3 +304,16 @@ def test_synthetic_room_frame_pair():
     assert err_t < 4.5e-3 and err_r < 0.15, (err_t, err_r)
     res_c = track(f3.rgb, f3.depth, f3.intrinsics, gmap, T0, TrackingConfig(solver="gn"), SETTINGS, frame=3)
     assert pose_error(res_c.world_to_cam, T3)[0] < 0.3 * e0[0]
+
+
+def test_depth_noise_scale_follows_the_power_law():
+    """1 / (z / gn_depth_ref)^p by hand: 1 at the reference depth, 1/2 and 1/4 at twice it for
+    p = 1 and 2; no scales at all (None) for p = 0."""
+    from gsffkit.engine.tracking import gn
+
+    pts = torch.tensor([[0.0, 0.0, 1.5], [0.1, 0.0, 3.0], [0.0, 0.2, 0.75]])
+    assert gn._depth_inv_scale(pts, TrackingConfig(gn_depth_noise_power=0.0)) is None
+    for p, want in ((1.0, [1.0, 0.5, 2.0]), (2.0, [1.0, 0.25, 4.0])):
+        got = gn._depth_inv_scale(pts, TrackingConfig(gn_depth_noise_power=p, gn_depth_ref=1.5))
+        torch.testing.assert_close(got, torch.tensor(want), rtol=1e-6, atol=0)
+

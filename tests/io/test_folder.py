@@ -25,6 +25,8 @@ def test_round_trip_by_stem_with_pose_dir_and_json_intrinsics(tmp_path):
         assert f.timestamp == float(k)  # numeric stems 0000, 0001, ...
     assert r.info.rgb_depth_registered  # the default; an unregistered camera says so:
     assert FolderReader(w.root, registered=False).info.rgb_depth_registered is False
+    assert r.info.depth_noise == "unknown"  # the default; the user can name the sensor's kind
+    assert FolderReader(w.root, depth_noise="quadratic").info.depth_noise == "quadratic"
 
 
 def test_pairs_by_order_when_stems_differ(tmp_path):

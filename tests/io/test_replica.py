@@ -17,6 +17,7 @@ def test_round_trip_with_cam_params_in_parent_and_longer_traj(tmp_path):
     r = ReplicaReader(w.root)
     assert len(r) == 3 and r.info.dataset == "replica" and r.info.name == "office0"
     assert r.info.intrinsics.fx == 10.0 and r.info.depth_scale == 6553.5
+    assert r.info.depth_noise == "none"  # rendered depth
     assert r.info.extra["cam_params"] == str(w.root.parent / "cam_params.json")
     for i, f in enumerate(r):
         np.testing.assert_array_equal(f.rgb, expected_rgb(w.rgb[i]))  # JPEG: vs cv2.imread of the file

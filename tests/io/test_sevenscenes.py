@@ -26,6 +26,8 @@ def test_original_layout_round_trip_and_65535_invalid(tmp_path):
     # two unregistered Kinect cameras: flagged, and the flag survives the manifest round trip
     assert r.info.rgb_depth_registered is False
     assert SequenceInfo.from_dict(r.info.to_dict()).rgb_depth_registered is False
+    # Kinect v1 depth: its error grows with range, and the manifest keeps that too
+    assert r.info.depth_noise == "quadratic" and SequenceInfo.from_dict(r.info.to_dict()).depth_noise == "quadratic"
 
 
 def test_3dmatch_layout_reads_camera_intrinsics(tmp_path):

@@ -37,19 +37,20 @@ def _hash_frames(src, indices) -> str:
 
 
 def test_default_frames_poses_and_fingerprint_are_pinned():
-    """sha256 of frames 0, 50, 99 at 64x48, of frame 0 at the default 320x240, of the poses and
-    of the source fingerprint (which the store manifest records), all computed before the
-    variant options were added: the demo's store and trajectory cannot have changed."""
+    """sha256 of frames 0, 50, 99 at 64x48, of frame 0 at the default 320x240 and of the poses,
+    computed before the variant options were added (the demo's frames and ground truth cannot
+    have changed), and of the source fingerprint, which hashes the SequenceInfo (pinned again
+    when it gained ``depth_noise``)."""
     from gsffkit.io.sources import fingerprint
 
     small = open_synthetic("room", width=64, height=48)
     assert _hash_frames(small, (0, 50, 99)) == "65618583585c468e87288af133dacd63a50cea5261244fedeff5980a0aea404a"
     assert hashlib.sha256(small.poses.tobytes()).hexdigest() == \
         "d3a02a95bec70e1dd0ee7dcf3b49ace04c3b230633ccdc40e53b9f4adfadf535"
-    assert fingerprint(small) == "177a0e5c820197ebcbe11097926cdb1eda63e3024dc2065176b1bba1453cb536"
+    assert fingerprint(small) == "121dd89faa77387d5b7fe69a137d5032b3b06668fcaaae719eb0b10daf312062"
     full = open_synthetic("room")
     assert _hash_frames(full, (0,)) == "e99b0cef0e6f345d9c0cd23c96ab48cd2e5fc4ce912a031990d7f11ce1ed7091"
-    assert fingerprint(full) == "92f16bdf06b98b9a7928ecf0e78134fbd2e6bbc91031ee8b04eb32f2890fd1ac"
+    assert fingerprint(full) == "b14647c267ab360ddcdd52e044d7090de8031799c27f6f98c2988be6e6d5bfaf"
 
 
 def test_info_extra_lists_new_options_only_when_set():
@@ -339,3 +340,11 @@ def test_suite_presets_open_and_render():
     for name, opts in SUITE_PRESETS.items():
         src = open_synthetic("room", **{**opts, "width": 16, "height": 12, "num_frames": 2})
         assert src[1].rgb.shape == (12, 16, 3), name
+
+
+def test_depth_noise_kind_follows_the_noise_options():
+    """The generated scene reports what its depth noise is: exact by default, constant for
+    additive Gaussian noise, quadratic for the Kinect model."""
+    assert open_synthetic("room", **TINY).info.depth_noise == "none"
+    assert open_synthetic("room", depth_noise_std=0.005, **TINY).info.depth_noise == "constant"
+    assert open_synthetic("room", depth_noise="kinect", **TINY).info.depth_noise == "quadratic"

@@ -24,6 +24,7 @@ def test_round_trip_every_pixel_pose_and_stamp(tmp_path):
         assert f.rgb.dtype == np.float32 and f.depth.dtype == np.float32 and f.cam_to_world.dtype == np.float64
     assert f.depth[0, 0] == 0.0  # raw 0 stays invalid
     assert r.info.extra["options"]["fx"] == 20.0 and r.info.extra["assoc"] == "slam80ms"
+    assert r.info.depth_noise == "quadratic"  # Kinect v1 / Xtion structured light
 
 
 def test_without_groundtruth_frames_have_no_pose(tmp_path):

@@ -127,12 +127,12 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       [](const gsffcpu::GnParams& q, int64_t n, std::uintptr_t points, std::uintptr_t obs_grey,
          std::uintptr_t obs_color_ok, std::uintptr_t vert, std::uintptr_t normal,
          std::uintptr_t geo_ok, std::uintptr_t grey_grad, std::uintptr_t color_ok,
-         std::uintptr_t M, std::uintptr_t ata) {
+         std::uintptr_t depth_inv_scale, std::uintptr_t M, std::uintptr_t ata) {
         return gsffcpu::gn_normal_equations(
             q, n, ptr<const float>(points), ptr<const float>(obs_grey),
             ptr<const uint8_t>(obs_color_ok), ptr<const float>(vert), ptr<const float>(normal),
             ptr<const uint8_t>(geo_ok), ptr<const float>(grey_grad), ptr<const float>(color_ok),
-            ptr<const double>(M), ptr<double>(ata));
+            ptr<const float>(depth_inv_scale), ptr<const double>(M), ptr<double>(ata));
       },
       py::call_guard<py::gil_scoped_release>());
   m.def(

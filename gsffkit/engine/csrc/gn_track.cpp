@@ -74,7 +74,8 @@ inline void jacobian_row(const float* p, const float* d, float* J) {
 int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* points,
                             const float* obs_grey, const uint8_t* obs_color_ok, const float* vert,
                             const float* normal, const uint8_t* geo_ok, const float* grey_grad,
-                            const float* color_ok, const double* M, double* ata) {
+                            const float* color_ok, const float* depth_inv_scale, const double* M,
+                            double* ata) {
   const int w = q.width, h = q.height;
   float R[9], t[3];
   for (int i = 0; i < 3; ++i) {
@@ -109,9 +110,13 @@ int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* po
         const float* V = vert + 3 * pix;
         const float rg = (n[0] * (p[0] - V[0]) + n[1] * (p[1] - V[1])) + n[2] * (p[2] - V[2]);
         if (std::fabs(rg) < q.max_depth_residual) {
+          // Whitened by the point's depth-noise scale (1 where no scales are given).
+          const float is = depth_inv_scale != nullptr ? depth_inv_scale[i] : 1.f;
           float J[6];
           jacobian_row(p, n, J);
-          accumulate(s, J, rg, huber_weight(rg / q.sigma_depth, q.huber) * q.w_depth);
+          for (float& j : J) j *= is;
+          const float rw = rg * is;
+          accumulate(s, J, rw, huber_weight(rw / q.sigma_depth, q.huber) * q.w_depth);
           ++n_ok;
         }
       }

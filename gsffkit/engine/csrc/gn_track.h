@@ -21,7 +21,9 @@ struct GnParams {
 };
 
 // points [P,3], obs_grey [P], obs_color_ok [P] (uint8), vert/normal [h,w,3], geo_ok [h,w]
-// (uint8), grey_grad [3,h,w] (intensity, d/du, d/dv) and color_ok [h,w] or nullptr, M [4,4]
+// (uint8), grey_grad [3,h,w] (intensity, d/du, d/dv) and color_ok [h,w] or nullptr,
+// depth_inv_scale [P] (1 / the point's depth-noise scale, whitening its point-to-plane row) or
+// nullptr (all 1), M [4,4]
 // row major (double; cast to float for the projection, as the reference does). Writes the
 // symmetric 7x7 matrix A^T A (H = [:6,:6], g = [:6,6]) to ata and returns the number of
 // valid point-to-plane rows. Sums run over fixed blocks of points and then the blocks in
@@ -29,7 +31,8 @@ struct GnParams {
 int64_t gn_normal_equations(const GnParams& q, int64_t n_points, const float* points,
                             const float* obs_grey, const uint8_t* obs_color_ok, const float* vert,
                             const float* normal, const uint8_t* geo_ok, const float* grey_grad,
-                            const float* color_ok, const double* M, double* ata);
+                            const float* color_ok, const float* depth_inv_scale, const double* M,
+                            double* ata);
 
 // The geometric part of a model pyramid level from its (un-normalised, masked) depth: the
 // vertex map at pixel centres, the trusted pixels (valid, and no 4-neighbour depth jump larger

@@ -68,6 +68,16 @@ class TrackingConfig:
     textured, multi-plane view)."""
     gn_depth_sigma: float = bounded(0.01, gt=0)
     """gn: scale (m) of the point-to-plane residual (our choice, ~ depth noise at 1-2 m)."""
+    gn_depth_noise_power: float = bounded(0.0, ge=0)
+    """gn: the depth-noise scale of an observed point grows as (z / gn_depth_ref)^power: its
+    point-to-plane row is divided by that factor (residual and Jacobian, so the weight falls as
+    its square and the Huber threshold widens with it). Structured-light and stereo depth
+    (Kinect v1: Khoshelham & Elberink 2012; Nguyen et al. 2012) has noise growing as z^2.
+    Default 0 (every depth alike); the run sets 1 when the reader reports such a sensor
+    (gsffkit.engine.config.adapt_to_sequence, where the measurements are)."""
+    gn_depth_ref: float = bounded(1.5, gt=0)
+    """gn: the depth (m) at which a point's noise scale is gn_depth_sigma (our choice: the
+    middle of indoor RGB-D range, 1-2 m)."""
     gn_color_sigma: float = bounded(0.05, gt=0)
     """gn: scale of the grey-intensity residual (our choice)."""
     gn_huber: float = bounded(2.0, gt=0)
@@ -84,14 +94,15 @@ class TrackingConfig:
     term (2 passes ~ sigma 1 px), against the pixel-scale splat detail that bilinear resampling
     of a fixed render does not predict. Default 0 (off): in our measurements 2 passes helped on
     raw back-projected maps and hurt on mapped ones."""
-    gn_exposure: bool = False
+    gn_exposure: bool = True
     """gn: estimate the frame's affine exposure (gain, bias) against the map at every render
     and apply it to the observed intensities of the photometric term (MonoGS optimises a
     per-frame (a, b) in tracking; here it is matched in closed form, see
-    :func:`gsffkit.engine.tracking.gn.estimate_exposure`). No effect without colour. Default off
-    (ours, benchmarks/results/tracking_ablation.md): on a low-texture auto-exposure room ATE
-    2.05 -> 1.34 cm, on the fixed-exposure room 0.38 -> 0.42, TUM fr1/rpy 2.79 -> 2.81; turn it
-    on for cameras with auto exposure."""
+    :func:`gsffkit.engine.tracking.gn.estimate_exposure`). No effect without colour. Default on
+    (ours, benchmarks/results/tracking_ablation.md, with interpolated keyframe corrections):
+    synthetic scenes with auto exposure, low-texture office 2.05 -> 1.13 cm and clutter 0.55 ->
+    0.44; a fixed-exposure room pays 0.39 -> 0.43 and TUM fr1/rpy 2.79 -> 2.81. Most RGB-D
+    cameras expose automatically."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
     quality_depth_tol: float = bounded(0.05, gt=0)

@@ -30,6 +30,7 @@ class _Level:
     obs_pts: torch.Tensor  # [P, 3] observed points (camera of the observed frame), valid depth only
     obs_grey: torch.Tensor  # [P] observed intensity at those pixels
     obs_color_ok: torch.Tensor  # [P] bool: edge mask and rgb boundary at those pixels
+    obs_depth_inv_scale: torch.Tensor | None  # [P] 1 / depth-noise scale of each point; None: all 1
     vert: torch.Tensor  # [h, w, 3] model vertex map (camera k), 0 where invalid
     normal: torch.Tensor  # [h, w, 3] model normals (unit, facing the camera), 0 where invalid
     geo_ok: torch.Tensor  # [h, w] bool, vertex and normal valid
@@ -120,6 +121,14 @@ class _ObsLevel:
     pts: torch.Tensor  # [P, 3] observed points, valid depth only
     grey: torch.Tensor  # [P] observed intensity at those pixels
     color_ok: torch.Tensor  # [P] bool: edge mask and rgb boundary at those pixels
+    depth_inv_scale: torch.Tensor | None = None  # [P] (cfg.gn_depth_noise_power > 0), else None
+
+
+def _depth_inv_scale(pts: torch.Tensor, cfg: TrackingConfig) -> torch.Tensor | None:
+    """1 / (z / gn_depth_ref)^gn_depth_noise_power per observed point (None when the power is 0)."""
+    if cfg.gn_depth_noise_power <= 0:
+        return None
+    return (pts[:, 2].clamp_min(1e-3) / cfg.gn_depth_ref).pow(-cfg.gn_depth_noise_power)
 
 
 def _uses_color(cfg: TrackingConfig) -> bool:
@@ -147,7 +156,8 @@ def _obs_levels(obs_rgb, obs_depth, edge, K: Intrinsics, cfg: TrackingConfig) ->
             fx, fy, cx, cy = fx / 2, fy / 2, cx / 2, cy / 2
         pts = _backproject(o_stack[..., 0], fx, fy, cx, cy)[o_valid]
         grey = _blur(o_stack[..., 1], cfg.gn_blur)[o_valid] if _uses_color(cfg) else pts.new_zeros(0)
-        levels.append(_ObsLevel(fx, fy, cx, cy, pts, grey, (o_stack[..., 2] > 0.5)[o_valid]))
+        levels.append(_ObsLevel(fx, fy, cx, cy, pts, grey, (o_stack[..., 2] > 0.5)[o_valid],
+                                 _depth_inv_scale(pts, cfg)))
     return levels
 
 
@@ -229,7 +239,8 @@ def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig,
     alpha = out.alpha.detach()
     model_ok = alpha > cfg.alpha_mask
     # Un-normalised rendered depth, as in eq. 6: mapping fits exactly this quantity to the
-    # sensor depth, so it is the model's prediction of the observation.
+    # sensor depth, so it is the model's prediction of the observation (dividing by alpha
+    # measured worse: redkitchen 300-599 4.80 -> 7.59 cm).
     model_z = torch.where(model_ok, out.depth.detach(), torch.zeros_like(alpha))
     m_stack = torch.stack([model_z, out.rgb.detach().mean(-1)], -1)
     m_valid = model_ok
@@ -255,7 +266,7 @@ def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig,
         levels.append(_Level(
             fx=ol.fx, fy=ol.fy, cx=ol.cx, cy=ol.cy, obs_pts=ol.pts,
             obs_grey=ol.grey if exposure == NO_EXPOSURE else ol.grey * exposure.gain + exposure.bias,
-            obs_color_ok=ol.color_ok, vert=vert, normal=normal, geo_ok=geo_ok,
+            obs_color_ok=ol.color_ok, obs_depth_inv_scale=ol.depth_inv_scale, vert=vert, normal=normal, geo_ok=geo_ok,
             grey_grad=grey_grad, color_ok=color_ok))
     return levels[::-1]  # coarse to fine
 
@@ -294,6 +305,9 @@ def _normal_equations_torch(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) ->
     r_g = (nrm * (p - vtx)).sum(-1)
     ok_g = ok_g & (r_g.abs() < cfg.gn_max_depth_residual)
     Jg = torch.cat([nrm, torch.cross(p, nrm, dim=-1)], -1)
+    if lv.obs_depth_inv_scale is not None:  # whiten each row by its depth-noise scale
+        Jg = Jg * lv.obs_depth_inv_scale[:, None].to(dt)
+        r_g = r_g * lv.obs_depth_inv_scale.to(dt)
     wg = _huber_weight(r_g / cfg.gn_depth_sigma, cfg.gn_huber) * ok_g * wd
     # Rows [J | r] scaled by sqrt(weight): one small product A^T A gives H and g together.
     rows = [torch.cat([Jg, r_g[:, None]], -1) * wg.sqrt()[:, None]]
@@ -325,6 +339,8 @@ class _NativeLevel:
         self.pts = lv.obs_pts.to(f32).contiguous()
         self.grey = lv.obs_grey.to(f32).contiguous()
         self.cok_obs = lv.obs_color_ok.to(u8).contiguous()
+        inv = lv.obs_depth_inv_scale
+        self.depth_inv_scale = None if inv is None else inv.to(f32).contiguous()
         self.vert = lv.vert.to(f32).contiguous()
         self.normal = lv.normal.to(f32).contiguous()
         self.geo_ok = lv.geo_ok.to(u8).contiguous()
@@ -356,7 +372,8 @@ def _normal_equations_native(nl: _NativeLevel, M: torch.Tensor) -> tuple[torch.T
     ptr = (lambda t: 0 if t is None else t.data_ptr())
     n_ok = nl.ext.gn_normal_equations(
         nl.params, nl.pts.shape[0], ptr(nl.pts), ptr(nl.grey), ptr(nl.cok_obs), ptr(nl.vert),
-        ptr(nl.normal), ptr(nl.geo_ok), ptr(nl.grey_grad), ptr(nl.color_ok), ptr(Md), ptr(ata))
+        ptr(nl.normal), ptr(nl.geo_ok), ptr(nl.grey_grad), ptr(nl.color_ok), ptr(nl.depth_inv_scale), ptr(Md),
+        ptr(ata))
     return ata.to(M.device), int(n_ok)
 
 

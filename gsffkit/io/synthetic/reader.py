@@ -194,6 +194,8 @@ class SyntheticSource:
             dataset="synthetic", name=cfg.name, num_frames=cfg.num_frames, intrinsics=self.intrinsics,
             has_pose=True, has_labels=True, depth_scale=DEPTH_SCALE, source_path=f"synthetic/{cfg.name}",
             num_classes=len(CLASS_NAMES), class_names=CLASS_NAMES, label_mapping="raw", extra=extra,
+            depth_noise="quadratic" if cfg.depth_noise == "kinect" else "constant" if cfg.depth_noise_std > 0
+            else "none",
         )
         log.debug("synthetic/%s: %d triangles, %d objects, %d frames, built in %.2f s", cfg.name,
                   len(self._tri_class), len(self.objects), cfg.num_frames, time.perf_counter() - t0)
