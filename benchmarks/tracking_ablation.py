@@ -23,14 +23,17 @@ from benchmarks.tracking_suite import SEQUENCES, emit, prepare, run_gsffkit, run
 
 VARIANTS = (
     "base:",
-    "mapping-iters-100:mapping.iterations=100",
-    "rho-1/2:mapping.rho_pc=0.5",
-    "tau-0.95:keyframes.overlap_tau=0.95",
+    "previous-defaults:tracking.gn_depth_noise_power=0,mapping.pose_correction=reference,tracking.gn_exposure=false",
+    "no-depth-noise:tracking.gn_depth_noise_power=0",
+    "depth-noise-1.5:tracking.gn_depth_noise_power=1.5",
+    "depth-noise-2:tracking.gn_depth_noise_power=2",
+    "reference-correction:mapping.pose_correction=reference",
+    "no-exposure:tracking.gn_exposure=false",
     "lambda_m-0.5:mapping.lambda_m=0.5",
-    "pose-window-0:mapping.pose_window=0",
-    "depth-sigma-2cm:tracking.gn_depth_sigma=0.02",
+    "pose-window-8:mapping.pose_window=8",
+    "renders-6:tracking.gn_renders=6",
+    "mapping-iters-100:mapping.iterations=100",
     "covisibility:keyframes.window_rule=covisibility",
-    "exposure:tracking.gn_exposure=true",
     "recover:tracking.recover=true",
 )
 
