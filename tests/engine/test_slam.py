@@ -267,5 +267,6 @@ def test_quadratic_depth_noise_weights_far_depth_less_unless_overridden():
     assert adapt_to_sequence(cfg, info).tracking.gn_depth_noise_power == 1.0
     for kind in ("none", "constant", "unknown"):
         assert adapt_to_sequence(cfg, dataclasses.replace(info, depth_noise=kind)) == cfg
+    assert adapt_to_sequence(preset("paper"), info) == preset("paper")  # a gn-only knob; paper tracks with adam
     user = apply_overrides(cfg, ["tracking.gn_depth_noise_power=0"])
     assert adapt_to_sequence(user, info, ["tracking.gn_depth_noise_power=0"]).tracking.gn_depth_noise_power == 0.0
