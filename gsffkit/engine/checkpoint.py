@@ -69,6 +69,7 @@ def save(folder: str | Path, state: SlamState, cfg, observations: Sequence) -> N
         "keyframe_world_to_cams": torch.stack([k.world_to_cam.double().cpu() for k in kfs]) if kfs else torch.zeros(0, 4, 4, dtype=torch.float64),
         "keyframe_visibility": vis,
         "visibility_lengths": torch.tensor([min(k.visible.numel(), n) for k in kfs], dtype=torch.int64),
+        "keyframe_exposure": torch.tensor([list(k.exposure) for k in kfs], dtype=torch.float64).reshape(-1, 2),
         "rng_state": state.generator.get_state(),
     }
     meta = {
@@ -198,7 +199,9 @@ def load(folder: str | Path, cfg, observations: Sequence, device: torch.device |
     for i, (p, idx) in enumerate(zip(meta["keyframe_positions"], meta["keyframe_indices"], strict=True)):
         length = int(t["visibility_lengths"][i])
         vis = t["keyframe_visibility"][i, :length].bool().to(device)
-        kfs.append(Keyframe(int(p), int(idx), t["keyframe_world_to_cams"][i].clone(), vis))
+        exposure = (float(t["keyframe_exposure"][i, 0]), float(t["keyframe_exposure"][i, 1])) \
+            if "keyframe_exposure" in t else (1.0, 0.0)  # written before keyframes kept it
+        kfs.append(Keyframe(int(p), int(idx), t["keyframe_world_to_cams"][i].clone(), vis, exposure))
     return SlamState(
         position=int(meta["position"]),
         world_to_cams=[T.clone() for T in t["world_to_cams"]],

@@ -145,6 +145,9 @@ class Keyframe:
     index: int
     world_to_cam: torch.Tensor  # [4, 4]
     visible: torch.Tensor  # [N_at_selection] bool, kept aligned with the map
+    exposure: tuple[float, float] = (1.0, 0.0)
+    """(gain, bias) tracking matched its colour to the map with (the map's colour is
+    gain * observed + bias; (1, 0): none)."""
 
 
 @dataclass

@@ -107,6 +107,12 @@ class MappingConfig:
     benchmarks/results/tracking_ablation.md): per-frame RPE on redkitchen 300-599 3.24 -> 2.66
     mm and 0.146 -> 0.108 deg, 0-299 3.07 -> 2.54 mm and 0.167 -> 0.123 deg, ATE unchanged
     (4.17 -> 4.21, 1.73 -> 1.72 cm)."""
+    exposure_compensation: bool = True
+    """Map a keyframe's colours through the exposure tracking matched it with (gain * rgb +
+    bias, clipped to [0, 1]) before growth and the colour loss, so that keyframes taken at
+    different exposures agree on the map's colours (MonoGS optimises a per-keyframe (a, b) in
+    mapping; here it comes from tracking, gn_exposure). No effect where tracking matched no
+    exposure (no colour term, or gn_exposure off)."""
     lr_pose_rot: float = bounded(0.003 * 0.5, ge=0)
     """Adam lr of a keyframe's rotation delta (MonoGS cam_rot_delta 0.003 x 0.5 in mapping)."""
     lr_pose_trans: float = bounded(0.001 * 0.5, ge=0)
@@ -230,6 +236,14 @@ def grow(gmap: GaussianMap, rgb: torch.Tensor, depth: torch.Tensor, intr: Intrin
         created_at=torch.full((pts.shape[0],), keyframe_id, dtype=torch.int64, device=dev),
     )
     return gmap.cat(new), int(pts.shape[0])
+
+
+def compensate_exposure(rgb: torch.Tensor, exposure: tuple[float, float]) -> torch.Tensor:
+    """``rgb`` in the map's exposure: gain * rgb + bias, clipped to [0, 1] (unchanged for (1, 0))."""
+    gain, bias = exposure
+    if gain == 1.0 and bias == 0.0:
+        return rgb
+    return (rgb * gain + bias).clamp(0.0, 1.0)
 
 
 # ----------------------------------------------------------------------------- losses

@@ -112,6 +112,7 @@ class _NewKeyframe:
     world_to_cam_dev: torch.Tensor  # the same on the device, in the map's dtype
     rendered: RenderOutput | None  # the render at the tracked pose (tracking resolution)
     decision: KeyframeDecision
+    exposure: tuple[float, float] = (1.0, 0.0)  # tracking's (gain, bias) for this frame
 
 
 def _add_time(state: SlamState, stage: str, t0: float) -> float:
@@ -164,6 +165,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         t0 = time.perf_counter()
         trgb, tdepth, tintr = downscale_images(rgb, depth, obs.intrinsics, cfg.tracking_downscale)
         iters, residual, converged = 0, float("nan"), True
+        exposure = (1.0, 0.0)
         rendered = None  # a render at the tracked pose, at the tracking resolution
         if pos == 0:
             w2c = torch.eye(4, dtype=torch.float64)
@@ -175,6 +177,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
                 w2c = res.world_to_cam.detach().to("cpu", torch.float64)
                 iters = int(res.iterations)
                 residual, converged = float(res.final_loss), bool(res.converged)
+                exposure = tuple(float(v) for v in res.exposure)
                 if cfg.reuse_tracking_render and res.render is not None:
                     rendered = res.render
             except EngineError as exc:
@@ -206,7 +209,8 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         t0 = _add_time(state, "keyframes", t0)
 
         if decision.is_keyframe:
-            _keyframe(state, _NewKeyframe(pos, obs, rgb, depth, tintr, w2c, w2c_dev, rendered, decision), run)
+            _keyframe(state, _NewKeyframe(pos, obs, rgb, depth, tintr, w2c, w2c_dev, rendered, decision, exposure),
+                      run)
             state.frames_since_keyframe = 0
         else:
             state.frames_since_keyframe += 1
@@ -327,12 +331,16 @@ def _images(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch
     return rgb, depth
 
 
-def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, run: _Run) -> mapping.View:
-    """The cached mapping view of the keyframe at ``position`` (re-read if not cached)."""
+def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, run: _Run,
+                  exposure: tuple[float, float] = (1.0, 0.0)) -> mapping.View:
+    """The cached mapping view of the keyframe at ``position`` (re-read if not cached), its
+    colour in the map's exposure (``MappingConfig.exposure_compensation``)."""
     v = state.views.get(position)
     if v is None:
         obs = run.observations[position]
         rgb, depth = _images(obs, run.device)
+        if run.cfg.mapping.exposure_compensation:
+            rgb = mapping.compensate_exposure(rgb, exposure)
         labels = None
         if run.num_classes and run.priors is not None:
             pf = run.priors.get(obs.index)
@@ -364,20 +372,22 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         max_depth = float(valid.max()) if valid.numel() else 0.0
         state.scene_radius = max_depth / cfg.mapping.scene_radius_depth_ratio
     rho = cfg.mapping.first_rho_pc if (first and cfg.mapping.first_rho_pc is not None) else cfg.mapping.rho_pc
-    state.gmap, added = mapping.grow(state.gmap, new.rgb, depth, obs.intrinsics, w2c_dev, full, cfg.mapping,
+    exposure = new.exposure if cfg.mapping.exposure_compensation else (1.0, 0.0)
+    state.gmap, added = mapping.grow(state.gmap, mapping.compensate_exposure(new.rgb, exposure), depth, obs.intrinsics, w2c_dev, full, cfg.mapping,
                                      state.generator, kid, rho)
     _count(state, "added", added)
     t0 = _add_time(state, "growth", t0)
 
     # window cutoff with the visibility seen before growth (refreshed after mapping below)
     seen = rendered.visible.clone() if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
-    state.keyframes.add(Keyframe(pos, int(obs.index), new.world_to_cam, seen), cfg.keyframes)
+    state.keyframes.add(Keyframe(pos, int(obs.index), new.world_to_cam, seen, new.exposure), cfg.keyframes)
     if callback is not None:
         callback(KeyframeAdded(pos, int(obs.index), kid, new.decision.reason, new.decision.iou, added))
 
     ids = list(state.keyframes.window) + state.keyframes.replay(cfg.keyframes.replay, state.generator)
     views = [keyframe_view(state, state.keyframes.keyframes[i].position,
-                           state.keyframes.keyframes[i].world_to_cam.to(device, torch.float32), run)
+                           state.keyframes.keyframes[i].world_to_cam.to(device, torch.float32), run,
+                           state.keyframes.keyframes[i].exposure)
              for i in ids]
     iters = cfg.mapping.first_iterations if first else cfg.mapping.iterations
     # the newest pose_window window keyframes (ids[0] is the new one) get their poses refined;

@@ -26,7 +26,8 @@ def room12():
 
 def test_resume_after_kill_equals_uninterrupted(room12, tmp_path):
     src, obs = room12
-    cfg = tiny_config(**{"keyframes.max_interval": 3})
+    # the gn solver (the cpu preset's) matches exposure, which keyframes then keep
+    cfg = tiny_config(**{"keyframes.max_interval": 3, "tracking.solver": "gn"})
     full = run_slam(obs, build_priors("gt", src), cfg, checkpoint_dir=tmp_path / "a")
 
     def killer(ev):
@@ -47,6 +48,9 @@ def test_resume_after_kill_equals_uninterrupted(room12, tmp_path):
 
     saved = GaussianMap.load(tmp_path / "b" / "map.safetensors")
     assert np.array_equal(saved.means.numpy(), full.gmap.means.numpy())
+    # keyframes keep the exposure their colours were mapped with (resume re-reads their views)
+    kfs = ckpt.load(tmp_path / "a", cfg, obs, "cpu").keyframes.keyframes
+    assert kfs[0].exposure == (1.0, 0.0) and any(k.exposure != (1.0, 0.0) for k in kfs)
 
 
 def test_resume_with_another_config_is_refused(room12, tmp_path):

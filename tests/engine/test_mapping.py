@@ -177,3 +177,12 @@ def test_optimise_rejects_mismatched_free_poses():
     with pytest.raises(EngineError, match="free_poses"):
         mapping.optimise(gmap, [View(rgb, depth, INTR, torch.eye(4))], MappingConfig(), SETTINGS, gen(),
                          iterations=1, free_poses=[True, False])
+
+
+def test_exposure_compensation_maps_colour_into_the_map_exposure():
+    """gain * rgb + bias, clipped to [0, 1], by hand; (1, 0) returns the very tensor."""
+    from gsffkit.engine.mapping import compensate_exposure
+
+    rgb = torch.tensor([[[0.2, 0.5, 0.9]]])
+    assert compensate_exposure(rgb, (1.0, 0.0)) is rgb
+    torch.testing.assert_close(compensate_exposure(rgb, (1.25, -0.05)), torch.tensor([[[0.2, 0.575, 1.0]]]))
