@@ -29,6 +29,7 @@ VARIANTS = (
     "depth-noise-2:tracking.gn_depth_noise_power=2",
     "reference-correction:mapping.pose_correction=reference",
     "no-exposure:tracking.gn_exposure=false",
+    "exposure-compensation:mapping.exposure_compensation=true",
     "lambda_m-0.5:mapping.lambda_m=0.5",
     "pose-window-8:mapping.pose_window=8",
     "renders-6:tracking.gn_renders=6",
