@@ -373,8 +373,8 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         state.scene_radius = max_depth / cfg.mapping.scene_radius_depth_ratio
     rho = cfg.mapping.first_rho_pc if (first and cfg.mapping.first_rho_pc is not None) else cfg.mapping.rho_pc
     exposure = new.exposure if cfg.mapping.exposure_compensation else (1.0, 0.0)
-    state.gmap, added = mapping.grow(state.gmap, mapping.compensate_exposure(new.rgb, exposure), depth, obs.intrinsics, w2c_dev, full, cfg.mapping,
-                                     state.generator, kid, rho)
+    state.gmap, added = mapping.grow(state.gmap, mapping.compensate_exposure(new.rgb, exposure), depth,
+                                     obs.intrinsics, w2c_dev, full, cfg.mapping, state.generator, kid, rho)
     _count(state, "added", added)
     t0 = _add_time(state, "growth", t0)
 
