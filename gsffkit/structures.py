@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Protocol, runtime_checkable
+from typing import Any, Iterator, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -122,8 +122,10 @@ class DroppedFrame:
     reason: str
 
 
-DEPTH_NOISE = ("quadratic", "constant", "none", "unknown")
-"""Depth-noise kinds a reader can report in :attr:`SequenceInfo.depth_noise`."""
+DepthNoise = Literal["quadratic", "constant", "none", "unknown"]
+"""How a sensor's depth error grows with range (:attr:`SequenceInfo.depth_noise`):
+"quadratic" (structured light / stereo: Kinect v1, Structure sensor, RealSense), "constant",
+"none" (rendered depth), "unknown"."""
 
 
 @dataclass(frozen=True)
@@ -146,9 +148,7 @@ class SequenceInfo:
     extra: dict[str, Any] = field(default_factory=dict)  # reader options and constants used
     rgb_depth_registered: bool = True  # False: colour pixels do not line up with depth pixels
     # (two unregistered cameras, e.g. 7-Scenes); the engine then tracks on depth alone
-    depth_noise: str = "unknown"  # how depth error grows with range, from the sensor (DEPTH_NOISE):
-    # "quadratic" (structured light / stereo: Kinect v1, Structure sensor, RealSense), "constant",
-    # "none" (rendered depth), "unknown"; the engine weights far depth less when quadratic
+    depth_noise: DepthNoise = "unknown"  # from the sensor; the engine weights far depth less when quadratic
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

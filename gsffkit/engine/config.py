@@ -125,7 +125,7 @@ def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[s
         log.info("%s: colour is not registered to depth; tracking on depth alone (tracking.lambda_t=0; "
                  "--set tracking.lambda_t=... to override)", info.name)
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, lambda_t=0.0))
-    if (getattr(info, "depth_noise", "unknown") == "quadratic" and cfg.tracking.solver == "gn"
+    if (info.depth_noise == "quadratic" and cfg.tracking.solver == "gn"
             and "tracking.gn_depth_noise_power" not in keys and cfg.tracking.gn_depth_noise_power == 0.0):
         log.info("%s: depth noise grows with range; tracking weights far depth less "
                  "(tracking.gn_depth_noise_power=1; --set tracking.gn_depth_noise_power=0 to override)", info.name)

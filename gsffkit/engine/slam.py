@@ -331,6 +331,12 @@ def _images(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch
     return rgb, depth
 
 
+def _mapping_colour(rgb: torch.Tensor, exposure: tuple[float, float], cfg: SlamConfig) -> torch.Tensor:
+    """A keyframe's colour as growth and mapping see it: in the map's exposure when
+    ``mapping.exposure_compensation`` is on, else as observed."""
+    return mapping.compensate_exposure(rgb, exposure) if cfg.mapping.exposure_compensation else rgb
+
+
 def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, run: _Run,
                   exposure: tuple[float, float] = (1.0, 0.0)) -> mapping.View:
     """The cached mapping view of the keyframe at ``position`` (re-read if not cached), its
@@ -339,8 +345,7 @@ def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, r
     if v is None:
         obs = run.observations[position]
         rgb, depth = _images(obs, run.device)
-        if run.cfg.mapping.exposure_compensation:
-            rgb = mapping.compensate_exposure(rgb, exposure)
+        rgb = _mapping_colour(rgb, exposure, run.cfg)
         labels = None
         if run.num_classes and run.priors is not None:
             pf = run.priors.get(obs.index)
@@ -372,8 +377,7 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         max_depth = float(valid.max()) if valid.numel() else 0.0
         state.scene_radius = max_depth / cfg.mapping.scene_radius_depth_ratio
     rho = cfg.mapping.first_rho_pc if (first and cfg.mapping.first_rho_pc is not None) else cfg.mapping.rho_pc
-    exposure = new.exposure if cfg.mapping.exposure_compensation else (1.0, 0.0)
-    state.gmap, added = mapping.grow(state.gmap, mapping.compensate_exposure(new.rgb, exposure), depth,
+    state.gmap, added = mapping.grow(state.gmap, _mapping_colour(new.rgb, new.exposure, cfg), depth,
                                      obs.intrinsics, w2c_dev, full, cfg.mapping, state.generator, kid, rho)
     _count(state, "added", added)
     t0 = _add_time(state, "growth", t0)
@@ -494,13 +498,11 @@ def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor,
         return
     xi = se3_log(correction)
     start = kfs[kf_id - 1].position if kf_id > 0 else kf.position
-    for f in range(start + 1, end):
-        if f == kf.position:
-            continue
-        if f < kf.position:
-            frac = (f - start) / (kf.position - start)
-        else:
-            frac = 1.0 if kf_id + 1 == len(kfs) else (end - f) / (end - kf.position)
+    newest = kf_id + 1 == len(kfs)
+    for f in range(start + 1, kf.position):  # after the previous keyframe: 0 -> 1
+        state.world_to_cams[f] = state.world_to_cams[f] @ se3_exp((f - start) / (kf.position - start) * xi)
+    for f in range(kf.position + 1, end):  # before the next keyframe: 1 -> 0
+        frac = 1.0 if newest else (end - f) / (end - kf.position)
         state.world_to_cams[f] = state.world_to_cams[f] @ se3_exp(frac * xi)
 
 

@@ -29,7 +29,7 @@ import numpy as np
 import gsffkit.io.images as images
 from gsffkit.config import FieldError, from_dict, to_dict
 from gsffkit.errors import ConfigError, DatasetError, where
-from gsffkit.structures import DroppedFrame, Frame, Intrinsics, SequenceInfo
+from gsffkit.structures import DepthNoise, DroppedFrame, Frame, Intrinsics, SequenceInfo
 from gsffkit.trajectory import check_pose
 
 log = logging.getLogger(__name__)
@@ -65,7 +65,7 @@ class ImageSpec:
     label_lut: np.ndarray | None = None  # raw id -> class id (ids past the end -> 0)
     num_classes: int = 0  # > 0: mapped ids must be < num_classes
     rgb_depth_registered: bool = True  # False: colour comes from a second camera not registered to depth
-    depth_noise: str = "unknown"  # the sensor's depth-noise kind (gsffkit.structures.DEPTH_NOISE)
+    depth_noise: DepthNoise = "unknown"  # the sensor's depth-noise kind
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -27,7 +27,6 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -48,7 +47,7 @@ from gsffkit.io.base import (
     require_file,
 )
 from gsffkit.io.camera import LensOverrides, PinholeOverrides, apply_overrides, intrinsics_from_K
-from gsffkit.structures import Intrinsics
+from gsffkit.structures import DepthNoise, Intrinsics
 from gsffkit.trajectory import read_tum
 
 log = logging.getLogger(__name__)
@@ -101,7 +100,7 @@ class FolderOptions(LensOverrides):
     """Colour is registered to depth (pixel (u, v) of both shows the same point; what RealSense
     ``align`` / Azure Kinect transformation give); default True. False: tracking uses depth
     alone."""
-    depth_noise: Literal["quadratic", "constant", "none", "unknown"] = "unknown"
+    depth_noise: DepthNoise = "unknown"
     """How the depth error grows with range: "quadratic" for structured-light and stereo
     cameras (Kinect v1, RealSense D4xx, Structure sensor), "constant", "none" (rendered), or
     "unknown" (default). With "quadratic" tracking weights far depth less
