@@ -50,6 +50,9 @@ def run(ctx, sequence, priors, prior_options, preset, overrides, frames, resolut
     if q.get("degraded_frames"):
         echo(f"tracking: {q['degraded_frames']} of {q['frames']} frames degraded (first at frame "
              f"{q['first_degraded_index']}); run.json tracking_quality lists them")
+    closures = info.extra.get("loop_closures") or []
+    if closures:
+        echo(f"loops: {len(closures)} closed (run.json loop_closures lists them)")
     for line in _metric_lines(out.metrics):
         echo(line)
     echo(f"written to {out.run_dir}")

@@ -339,7 +339,8 @@ def _write_run(partial: Path, final: Path, options: RunOptions, cfg, result, obs
         extra={"resolution": list(seq_info.intrinsics.size), "intrinsics": seq_info.intrinsics.to_dict(), "run_id": options.run_id, "counts": result.counts,
                "keyframe_positions": list(result.keyframe_positions), "frames": options.frames,
                "downscale": options.downscale, "resumed": bool(options.resume),
-               "tracking_quality": quality_summary(result.quality), **_feature_prior_extra(result)},
+               "tracking_quality": quality_summary(result.quality),
+               "loop_closures": [c.to_dict() for c in result.loops], **_feature_prior_extra(result)},
     )
     config = {"version": __version__, "engine": to_dict(cfg), "run": options.to_dict(), "sequence": sequence,
               "store_path": store_path, "device": str(device), "backend": backend}

@@ -31,6 +31,7 @@ from gsffkit.config import to_dict
 from gsffkit.engine.features import FeatureDecoder
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.keyframes import Keyframe, KeyframeSet
+from gsffkit.engine.loops import LoopClosure
 from gsffkit.engine.quality import FrameQuality
 from gsffkit.engine.state import SlamState
 from gsffkit.errors import EngineError, where
@@ -84,6 +85,7 @@ def save(folder: str | Path, state: SlamState, cfg, observations: Sequence) -> N
         "timings": state.timings,
         "counts": state.counts,
         "quality": [q.to_dict() for q in state.quality],
+        "loops": [c.to_dict() for c in state.loops],
         "config": to_dict(cfg),
         "observations": _fingerprint(observations),
     }
@@ -214,6 +216,7 @@ def load(folder: str | Path, cfg, observations: Sequence, device: torch.device |
         timings={k: float(v) for k, v in meta["timings"].items()},
         counts={k: int(v) for k, v in meta["counts"].items()},
         quality=[FrameQuality.from_dict(q) for q in meta.get("quality", [])],
+        loops=[LoopClosure(**c) for c in meta.get("loops", [])],
         decoder=_read_decoder(folder, meta, device),
     )
 

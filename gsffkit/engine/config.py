@@ -26,6 +26,7 @@ from typing import Sequence
 from gsffkit.config import bounded, check_fields, split_override
 from gsffkit.engine.features import FeatureConfig
 from gsffkit.engine.keyframes import KeyframeConfig
+from gsffkit.engine.loops import LoopConfig
 from gsffkit.engine.mapping import MappingConfig
 from gsffkit.engine.render.api import RenderSettings
 from gsffkit.engine.tracking import TrackingConfig
@@ -49,6 +50,8 @@ class SlamConfig:
     """Growth, window optimisation, pruning (gsffkit.engine.mapping)."""
     features: FeatureConfig = field(default_factory=FeatureConfig)
     """Feature-field optimisation (gsffkit.engine.features)."""
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    """Loop detection and pose-graph correction (gsffkit.engine.loops)."""
     render: RenderSettings = field(default_factory=RenderSettings)
     """Rasterization constants and backend (auto: gsplat on CUDA, compiled cpu, else torch)."""
     seed: int = 0

@@ -33,10 +33,10 @@ import torch
 
 from gsffkit.engine import checkpoint as ckpt
 from gsffkit.engine import features as feat
-from gsffkit.engine import mapping, quality, tracking
+from gsffkit.engine import loops, mapping, quality, tracking
 from gsffkit.engine.config import SlamConfig
 from gsffkit.engine.keyframes import Keyframe, KeyframeDecision, decide
-from gsffkit.engine.lie import se3_exp, se3_log
+from gsffkit.engine.lie import invert_se3, se3_exp, se3_log
 from gsffkit.engine.render import RenderOutput
 from gsffkit.engine.state import SlamResult, SlamState, new_state
 from gsffkit.errors import EngineError, where
@@ -245,6 +245,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         counts=dict(state.counts),
         num_classes=num_classes,
         quality=tuple(state.quality),
+        loops=tuple(state.loops),
         decoder=state.decoder,
     )
 
@@ -361,6 +362,10 @@ def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, r
 
 def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
     """Grow, map, prune and (with a label prior) train features for keyframe ``new``."""
+    if run.cfg.loops.enabled:
+        t0 = time.perf_counter()
+        new = _close_loop(state, new, run)
+        _add_time(state, "loops", t0)
     cfg, callback, device, num_classes = run.cfg, run.callback, run.device, run.num_classes
     pos, obs, depth, rendered = new.position, new.obs, new.depth, new.rendered
     w2c_dev = new.world_to_cam_dev
@@ -441,6 +446,101 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         state.feature_views = {p: v for p, v in state.feature_views.items() if p in window_pos}
     if callback is not None:
         callback(MapUpdated(pos, int(obs.index), len(state.gmap), pruned, mstats.final_loss, fstats_loss))
+
+
+def _register_keyframe(state: SlamState, new: _NewKeyframe, k: int, run: _Run) -> loops.Registration | None:
+    """ICP of the new keyframe's depth onto keyframe k's, from their current poses."""
+    kf = state.keyframes.keyframes[k]
+    view = keyframe_view(state, kf.position, kf.world_to_cam.to(run.device, torch.float32), run, kf.exposure)
+    reg = loops.register_depth(new.depth, new.obs.intrinsics, view.depth, view.intrinsics,
+                               kf.world_to_cam @ invert_se3(new.world_to_cam), run.cfg.loops)
+    if reg is None:
+        log.debug("frame %d: loop check: no registration onto keyframe %d", new.obs.index, k)
+    return reg
+
+
+def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
+    """Check keyframe ``new`` for a loop and apply the pose-graph correction
+    (gsffkit.engine.loops); returns ``new`` at its corrected pose (unchanged without a loop)."""
+    lc = run.cfg.loops
+    kfs = state.keyframes.keyframes
+    kid = len(kfs)
+    if new.rendered is None or kid <= lc.min_gap:
+        return new
+    found = loops.find_candidates(new.rendered.visible, [k.visible for k in kfs], kid, lc)
+    if not found:
+        return new
+    _count(state, "loop_checks")
+    recent = _register_keyframe(state, new, kid - 1, run)
+    if recent is None:
+        return new
+    for cand in found:
+        reg = _register_keyframe(state, new, cand.anchor, run)
+        if reg is not None:
+            break
+    else:
+        return new
+    regs = [reg, recent]
+    t_loop = invert_se3(kfs[cand.anchor].world_to_cam) @ regs[0].relative
+    t_recent = invert_se3(kfs[kid - 1].world_to_cam) @ regs[1].relative
+    diff = invert_se3(t_recent) @ t_loop
+    size = loops.motion_size(diff, lc.rotation_scale)
+    if not lc.min_correction <= size <= lc.max_correction:
+        log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m, not corrected",
+                  new.obs.index, cand.anchor, size)
+        return new
+    nodes = torch.stack([invert_se3(kfs[k].world_to_cam) for k in range(cand.anchor, kid)] + [t_recent])
+    edges = []
+    for j in range(len(nodes) - 1):
+        rel = invert_se3(nodes[j]) @ nodes[j + 1]
+        edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
+    stiffest = max(e.weight for e in edges)
+    edges.append(loops.Edge(0, len(nodes) - 1, invert_se3(nodes[0]) @ t_loop, lc.loop_weight * stiffest))
+    out = loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges, lc.graph_iterations,
+                                    lc.rotation_scale)
+    # world corrections C = T' T^-1 at each node; the new frame's is against its tracked pose
+    moved = range(cand.anchor + 1, kid)
+    corrections = {k: out[j] @ invert_se3(nodes[j]) for j, k in enumerate(moved, start=1)}
+    _move_gaussians(state, corrections)
+    for k in moved:
+        kf = kfs[k]
+        kf.world_to_cam = kf.world_to_cam @ invert_se3(corrections[k])
+        view = state.views.get(kf.position)
+        if view is not None:
+            state.views[kf.position] = dataclasses.replace(view, world_to_cam=kf.world_to_cam.to(
+                view.world_to_cam.device, view.world_to_cam.dtype))
+    anchors = [(kfs[cand.anchor].position, torch.eye(4, dtype=torch.float64))]
+    anchors += [(kfs[k].position, corrections[k]) for k in moved]
+    anchors.append((new.position, out[-1] @ new.world_to_cam))  # C = T' T^-1 with T^-1 = world_to_cam
+    for (p0, c0), (p1, c1) in zip(anchors[:-1], anchors[1:]):
+        for f in range(p0 + 1, p1 + 1):
+            state.world_to_cams[f] = state.world_to_cams[f] @ invert_se3(loops.blend(c0, c1, (f - p0) / (p1 - p0)))
+    w2c = state.world_to_cams[new.position]
+    w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
+    with torch.no_grad():
+        rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
+    _count(state, "renders")
+    _count(state, "loop_closures")
+    closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, len(moved),
+                                float(diff[:3, 3].norm()), math.degrees(float(se3_log(diff)[3:].norm())),
+                                regs[0].fitness)
+    state.loops.append(closure)
+    log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
+             closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
+             closure.keyframes_moved)
+    return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
+
+
+def _move_gaussians(state: SlamState, corrections: dict[int, torch.Tensor]) -> None:
+    """Move the Gaussians created by keyframe k by the world transform ``corrections[k]``."""
+    g = state.gmap
+    means = g.means.clone()
+    for k, c in corrections.items():
+        sel = g.created_at == k
+        if bool(sel.any()):
+            c = c.to(means.device, means.dtype)
+            means[sel] = means[sel] @ c[:3, :3].T + c[:3, 3]
+    state.gmap = dataclasses.replace(g, means=means)
 
 
 def _decoder(state: SlamState, run: _Run) -> feat.FeatureDecoder:

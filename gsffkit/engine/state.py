@@ -12,6 +12,7 @@ from gsffkit.engine.config import SlamConfig
 from gsffkit.engine.features import FeatureDecoder, FeatureView
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.keyframes import KeyframeSet
+from gsffkit.engine.loops import LoopClosure
 from gsffkit.engine.mapping import View
 from gsffkit.engine.quality import FrameQuality
 
@@ -31,6 +32,7 @@ class SlamState:
     timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
     counts: dict[str, int] = field(default_factory=dict)
     quality: list[FrameQuality] = field(default_factory=list)  # one per processed frame
+    loops: list[LoopClosure] = field(default_factory=list)  # applied loop closures, in order
     views: dict[int, View] = field(default_factory=dict)  # keyframe position -> cached view (not saved)
     decoder: FeatureDecoder | None = None  # eq. 11's o(.) with its Adam moments (feature priors only; saved)
     feature_views: dict[int, FeatureView | None] = field(default_factory=dict)  # keyframe position -> prior (not saved)
@@ -48,6 +50,7 @@ class SlamResult:
     counts: dict[str, int]
     num_classes: int  # decoded label channels (0 without a label prior)
     quality: tuple[FrameQuality, ...] = ()  # tracking quality per processed frame (gsffkit.engine.quality)
+    loops: tuple[LoopClosure, ...] = ()  # applied loop closures (gsffkit.engine.loops)
     decoder: FeatureDecoder | None = None  # the feature prior's decoder + vocabulary (None otherwise)
 
 

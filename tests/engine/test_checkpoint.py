@@ -66,3 +66,16 @@ def test_resume_without_checkpoint_is_refused(room12, tmp_path):
     _, obs = room12
     with pytest.raises(EngineError, match="nothing to resume"):
         run_slam(obs[:2], None, tiny_config(), checkpoint_dir=tmp_path / "none", resume=True)
+
+
+def test_loop_closures_survive_a_checkpoint(room12, tmp_path):
+    from gsffkit.engine.loops import LoopClosure
+
+    src, obs = room12
+    cfg = tiny_config()
+    run_slam(obs[:3], None, cfg, checkpoint_dir=tmp_path)
+    state = ckpt.load(tmp_path, cfg, obs[:3], "cpu")
+    closure = LoopClosure(2, 2, 0, 1, 0.031, 0.75, 0.93)
+    state.loops.append(closure)
+    ckpt.save(tmp_path, state, cfg, obs[:3])
+    assert ckpt.load(tmp_path, cfg, obs[:3], "cpu").loops == [closure]

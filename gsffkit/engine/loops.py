@@ -1,0 +1,257 @@
+"""Loop closure: when a new keyframe sees again what keyframes saw long ago, measure how far
+the trajectory drifted since and spread the correction over the keyframes in between (a pose
+graph), moving their Gaussians with them.
+
+At a new keyframe ``n`` (after tracking, before growth):
+
+1. **Candidates** (:func:`find_candidates`). An old keyframe ``a`` (at least ``min_gap``
+   keyframes back) whose visible Gaussians make up ``min_overlap`` of what ``n`` sees, and
+   whose view the camera has left since: some keyframe between them saw at most
+   ``return_fraction`` of those shared Gaussians. Without that test every keyframe still in
+   view would count as a loop, and the corrections would only add registration noise.
+2. **Two registrations** (:func:`register_depth`). Point-to-plane ICP of ``n``'s depth onto
+   ``a``'s depth (the loop edge) and onto the previous keyframe's (the newest chain edge),
+   from the current estimates, each accepted at an inlier share of ``min_fitness``. Raw depth,
+   not the map: tracking against the map cannot tell old from drifted Gaussians where both are
+   in view (it lands in between, and once the old ones dominate it snaps to them, leaving the
+   keyframes before the snap drifted), and a sub-map of a few keyframes' Gaussians covers too
+   little of the view (each keyframe only adds what was new to it).
+3. **Pose graph** (:func:`optimise_pose_graph`). Nodes are keyframes ``a .. n`` (``a``
+   fixed); chain edges are their current relative poses, the new keyframe joined to its
+   predecessor by the second registration; the loop edge joins ``a`` to ``n``. Chain edges
+   are weighted by the inverse square of their motion (drift grows with distance travelled),
+   the loop edge ``loop_weight`` times the stiffest chain edge.
+4. **Apply** (gsffkit.engine.slam). Each moved keyframe's world correction
+   ``C_k = T_k' T_k^-1`` (camera-to-world) moves the Gaussians it created and its own pose;
+   the frames between two keyframes get the geodesic blend of their corrections.
+
+A disagreement between the two registrations under ``min_correction`` is left to mapping; one
+over ``max_correction`` is taken for a false match. Needs Open3D (the ICP).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from gsffkit.config import bounded, check_fields
+from gsffkit.engine.lie import invert_se3, se3_exp, se3_log
+from gsffkit.structures import Intrinsics
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop detection and correction (ours; MonoGS, SplaTAM and the paper have none)."""
+
+    enabled: bool = False
+    """Check every new keyframe for a loop."""
+    min_gap: int = bounded(10, ge=1)
+    """Keyframes between a candidate and the new keyframe, at least."""
+    min_overlap: float = bounded(0.15, ge=0, le=1)
+    """Share of the new keyframe's visible Gaussians a candidate must have seen."""
+    return_fraction: float = bounded(0.5, ge=0, le=1)
+    """The camera must have left the candidate's view: some keyframe between them saw at most
+    this share of the Gaussians the two share (1: no such test)."""
+    max_candidates: int = bounded(3, ge=1)
+    """Candidates tried (largest overlap first) until one registers."""
+    icp_voxel: float = bounded(0.02, gt=0)
+    """Metres: voxel size the depth clouds are thinned to before ICP."""
+    icp_max_distance: float = bounded(0.1, gt=0)
+    """Metres: correspondence distance of the first ICP scale; each of the three scales halves it."""
+    min_fitness: float = bounded(0.5, ge=0, le=1)
+    """Share of the new keyframe's points with a correspondence at the last ICP scale."""
+    min_correction: float = bounded(0.02, ge=0)
+    """Metres (rotation counted as ``rotation_scale`` metres per radian) under which the two
+    registrations are taken to agree."""
+    max_correction: float = bounded(0.3, gt=0)
+    """Metres over which the disagreement is taken for a false match."""
+    rotation_scale: float = bounded(1.0, gt=0)
+    """Metres per radian when rotation and translation are compared or weighted."""
+    edge_floor: float = bounded(0.01, gt=0)
+    """Metres added to every chain edge's motion before it is inverted into a weight (so a
+    standing camera's edge is not infinitely stiff)."""
+    loop_weight: float = bounded(100.0, gt=0)
+    """Weight of the loop edge as a multiple of the stiffest chain edge."""
+    graph_iterations: int = bounded(5, ge=1)
+    """Gauss-Newton iterations of the pose graph."""
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+
+
+@dataclass(frozen=True)
+class LoopCandidate:
+    anchor: int  # the old keyframe: the fixed node of the graph
+    overlap: float  # share of the new keyframe's visible Gaussians it saw
+    stayed: float  # the least share of the shared Gaussians a keyframe in between saw
+
+
+@dataclass(frozen=True)
+class Edge:
+    """A relative pose between nodes ``i`` and ``k``: ``measured = T_i^-1 T_k`` (camera-to-world)."""
+
+    i: int
+    k: int
+    measured: torch.Tensor  # [4, 4] float64
+    weight: float
+
+
+@dataclass(frozen=True)
+class Registration:
+    relative: torch.Tensor  # [4, 4] float64: target camera <- source camera (T_target^-1 T_source)
+    fitness: float  # share of source points with a correspondence at the last scale
+    rmse: float  # metres, over those correspondences
+
+
+@dataclass(frozen=True)
+class LoopClosure:
+    """One applied closure (recorded in run.json)."""
+
+    position: int  # position of the new keyframe in the processed sequence
+    index: int  # its frame index
+    anchor_index: int  # frame index of the anchor keyframe
+    keyframes_moved: int
+    correction_m: float  # translation between the two registrations
+    correction_deg: float
+    fitness: float  # of the loop registration
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def find_candidates(visible: torch.Tensor, history: Sequence[torch.Tensor], new_id: int,
+                    cfg: LoopConfig) -> list[LoopCandidate]:
+    """The old keyframes the new keyframe ``new_id`` may close a loop with (step 1), the
+    largest overlap first, at most ``cfg.max_candidates``.
+
+    ``visible`` is the visibility at the tracked pose, ``history[k]`` keyframe k's visibility
+    (vectors of different lengths are cut or False-padded to ``visible``'s)."""
+    n = visible.numel()
+    now = visible.to(torch.bool)
+    total = int(now.sum())
+    if total == 0:
+        return []
+    found = []
+    for a in range(0, new_id - cfg.min_gap):
+        shared = now & _fit(history[a], n)
+        count = int(shared.sum())
+        overlap = count / total
+        if overlap < cfg.min_overlap:
+            continue
+        stayed = min(int((shared & _fit(history[k], n)).sum()) for k in range(a + 1, new_id)) / count
+        if stayed <= cfg.return_fraction:
+            found.append(LoopCandidate(a, overlap, stayed))
+    found.sort(key=lambda c: -c.overlap)
+    if found:
+        log.debug("keyframe %d: loop candidates %s", new_id,
+                  ", ".join(f"{c.anchor} ({c.overlap:.2f} of the view, {c.stayed:.2f} stayed)" for c in found[:5]))
+    return found[: cfg.max_candidates]
+
+
+def _fit(v: torch.Tensor, n: int) -> torch.Tensor:
+    """A visibility vector cut or False-padded to length n."""
+    v = v.to(torch.bool)[:n]
+    return torch.cat([v, v.new_zeros(n - v.numel())]) if v.numel() < n else v
+
+
+def _cloud(depth: torch.Tensor, intr: Intrinsics, voxel: float, normals: bool):
+    import open3d as o3d
+
+    z = depth.detach().to("cpu", torch.float64).numpy()
+    v, u = np.nonzero(z > 0)
+    zz = z[v, u]
+    pts = np.stack([(u + 0.5 - intr.cx) / intr.fx * zz, (v + 0.5 - intr.cy) / intr.fy * zz, zz], 1)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(voxel)
+    if normals:
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+    return pc
+
+
+def register_depth(source_depth: torch.Tensor, source_intr: Intrinsics, target_depth: torch.Tensor,
+                   target_intr: Intrinsics, init: torch.Tensor, cfg: LoopConfig) -> Registration | None:
+    """Point-to-plane ICP (Open3D) of one depth image's points onto another's, from ``init``
+    (target camera <- source camera), over three scales of correspondence distance; None
+    when the final inlier share is under ``cfg.min_fitness``."""
+    try:
+        import open3d as o3d
+    except ImportError as exc:  # pragma: no cover - open3d is a dependency on x86_64
+        from gsffkit.errors import ConfigError
+
+        raise ConfigError("loops.enabled needs open3d (pip install open3d-cpu) (param=loops.enabled)") from exc
+    src = _cloud(source_depth, source_intr, cfg.icp_voxel, normals=False)
+    dst = _cloud(target_depth, target_intr, cfg.icp_voxel, normals=True)
+    if len(src.points) < 100 or len(dst.points) < 100:
+        return None
+    T = init.detach().to("cpu", torch.float64).numpy()
+    est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
+    result = None
+    for scale in range(3):
+        dist = cfg.icp_max_distance / 2**scale
+        crit = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=30)
+        result = o3d.pipelines.registration.registration_icp(src, dst, dist, T, est, crit)
+        T = result.transformation
+    if result is None or result.fitness < cfg.min_fitness:
+        return None
+    return Registration(torch.from_numpy(np.array(T)), float(result.fitness), float(result.inlier_rmse))
+
+
+def motion_size(T: torch.Tensor, rotation_scale: float) -> float:
+    """Translation norm + rotation_scale * rotation angle of a rigid transform."""
+    xi = se3_log(T.to(torch.float64))
+    return float(T[:3, 3].norm()) + rotation_scale * float(xi[3:].norm())
+
+
+def chain_weight(T: torch.Tensor, cfg: LoopConfig) -> float:
+    """Weight of a chain edge of relative motion ``T`` (the inverse square of its size)."""
+    return 1.0 / (cfg.edge_floor + motion_size(T, cfg.rotation_scale)) ** 2
+
+
+def _residuals(poses: torch.Tensor, edges: list[Edge], scale: torch.Tensor) -> torch.Tensor:
+    out = []
+    for e in edges:
+        rel = invert_se3(poses[e.i]) @ poses[e.k]
+        out.append(math.sqrt(e.weight) * scale * se3_log(invert_se3(e.measured) @ rel))
+    return torch.cat(out)
+
+
+def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge], iterations: int = 5,
+                        rotation_scale: float = 1.0) -> torch.Tensor:
+    """Least-squares poses [n, 4, 4] (camera-to-world, float64) for a graph of relative-pose
+    ``edges``; nodes with ``fixed[i]`` stay. Each residual is ``sqrt(w) * log(Z^-1 T_i^-1 T_k)``
+    with the rotation part scaled by ``rotation_scale``; Gauss-Newton on left increments
+    ``T_i <- exp(d_i) T_i`` with the Jacobian from autograd."""
+    poses = poses.detach().to(torch.float64).clone()
+    free = [i for i, f in enumerate(fixed) if not f]
+    if not free or not edges:
+        return poses
+    scale = torch.tensor([1.0, 1.0, 1.0, rotation_scale, rotation_scale, rotation_scale], dtype=torch.float64)
+    index = torch.tensor(free)
+
+    def residual(delta: torch.Tensor) -> torch.Tensor:
+        upd = se3_exp(delta.reshape(-1, 6)) @ poses[index]
+        cur = poses.clone()
+        cur[index] = upd
+        return _residuals(cur, edges, scale)
+
+    zero = torch.zeros(6 * len(free), dtype=torch.float64)
+    for _ in range(iterations):
+        r = residual(zero)
+        J = torch.autograd.functional.jacobian(residual, zero, vectorize=True)
+        H = J.T @ J + 1e-9 * torch.eye(J.shape[1], dtype=torch.float64)
+        step = torch.linalg.solve(H, -J.T @ r)
+        poses[index] = se3_exp(step.reshape(-1, 6)) @ poses[index]
+        if float(step.abs().max()) < 1e-10:
+            break
+    return poses
+
+
+def blend(a: torch.Tensor, b: torch.Tensor, s: float) -> torch.Tensor:
+    """The geodesic blend of two rigid transforms: a at s = 0, b at s = 1."""
+    return a @ se3_exp(s * se3_log(invert_se3(a) @ b))

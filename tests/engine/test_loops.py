@@ -1,0 +1,262 @@
+"""Loop closure (gsffkit.engine.loops): the anchor-set rule on hand-built visibility, the pose
+graph against hand-solved least squares and against ground truth, and the geodesic blend."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from gsffkit.engine import loops
+from gsffkit.engine.lie import invert_se3, se3_exp, se3_log
+
+
+def translation(x: float, y: float = 0.0, z: float = 0.0) -> torch.Tensor:
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, 3] = torch.tensor([x, y, z], dtype=torch.float64)
+    return T
+
+
+def twist(*v: float) -> torch.Tensor:
+    return se3_exp(torch.tensor(v, dtype=torch.float64))
+
+
+# ----------------------------------------------------------------------------- candidates
+def vis(n: int, on) -> torch.Tensor:
+    v = torch.zeros(n, dtype=torch.bool)
+    v[list(on)] = True
+    return v
+
+
+def test_candidate_is_an_old_keyframe_whose_view_was_left_and_is_seen_again():
+    cfg = loops.LoopConfig(min_gap=2, min_overlap=0.3, return_fraction=0.2)
+    now = vis(10, range(0, 6))  # the new keyframe (id 5) sees Gaussians 0-5
+    history = [vis(10, range(0, 5)),  # 0: saw 0-4 (4 of 5 seen now: overlap 5/6)
+               vis(10, range(0, 3)),  # 1: still saw 0-2
+               vis(10, range(6, 9)),  # 2: looked away (none of the shared ones)
+               vis(10, range(5, 9)),  # 3
+               vis(10, range(4, 9))]  # 4
+    cand = loops.find_candidates(now, history, 5, cfg)[0]
+    assert cand is not None and cand.anchor == 0
+    assert cand.overlap == pytest.approx(5 / 6) and cand.stayed == 0.0
+
+
+def test_no_candidate_while_the_old_view_never_left_the_camera():
+    cfg = loops.LoopConfig(min_gap=2, min_overlap=0.3, return_fraction=0.2)
+    now = vis(10, range(0, 6))
+    history = [vis(10, range(0, 5)), vis(10, range(0, 4)), vis(10, range(1, 6)), vis(10, range(0, 6)),
+               vis(10, range(0, 6))]
+    assert loops.find_candidates(now, history, 5, cfg) == []
+    # without the return test the same keyframe is a candidate
+    relaxed = loops.LoopConfig(min_gap=2, min_overlap=0.3, return_fraction=1.0)
+    assert loops.find_candidates(now, history, 5, relaxed)[0].anchor == 0
+
+
+def test_no_candidate_within_the_gap_or_under_the_overlap():
+    now = vis(10, range(0, 6))
+    history = [vis(10, range(0, 6)), vis(10, []), vis(10, []), vis(10, [])]
+    assert loops.find_candidates(now, history, 4, loops.LoopConfig(min_gap=4)) == []
+    assert loops.find_candidates(now, history, 4, loops.LoopConfig(min_gap=3))[0].anchor == 0
+    small = [vis(10, [0]), vis(10, []), vis(10, []), vis(10, [])]  # 1 of 6 seen: under 0.3
+    assert loops.find_candidates(now, small, 4, loops.LoopConfig(min_gap=3, min_overlap=0.3)) == []
+
+
+def test_candidate_pads_visibility_recorded_before_later_gaussians_existed():
+    cfg = loops.LoopConfig(min_gap=1, min_overlap=0.3, return_fraction=0.2)
+    now = vis(8, range(0, 8))
+    history = [vis(3, range(0, 3)), vis(2, []), vis(12, range(5, 12))]  # shorter and longer vectors
+    cand = loops.find_candidates(now, history, 3, cfg)[0]
+    assert cand is not None and cand.anchor == 0 and cand.overlap == pytest.approx(3 / 8)
+
+
+# ----------------------------------------------------------------------------- ICP
+def _plane_depth(intr, w2c_of_camera: torch.Tensor) -> torch.Tensor:
+    """Depth of a room corner (three planes) seen from a camera (world_to_cam), by ray casting."""
+    v, u = torch.meshgrid(torch.arange(intr.height, dtype=torch.float64) + 0.5,
+                          torch.arange(intr.width, dtype=torch.float64) + 0.5, indexing="ij")
+    rays = torch.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, torch.ones_like(u)], -1)
+    c2w = invert_se3(w2c_of_camera)
+    d_world = rays @ c2w[:3, :3].T
+    o = c2w[:3, 3]
+    best = torch.full(u.shape, float("inf"), dtype=torch.float64)
+    for axis, value in ((2, 1.5), (0, -0.5), (1, 0.4)):  # back wall, left wall, floor
+        t = (value - o[axis]) / d_world[..., axis]
+        best = torch.where((t > 0) & (t < best), t, best)
+    return torch.where(torch.isfinite(best), best, torch.zeros_like(best)).float()
+
+
+def test_register_depth_recovers_a_known_relative_pose():
+    pytest.importorskip("open3d")
+    from gsffkit.structures import Intrinsics
+
+    intr = Intrinsics(fx=80.0, fy=80.0, cx=40.0, cy=30.0, width=80, height=60)
+    target = torch.eye(4, dtype=torch.float64)
+    target[:3, 3] = torch.tensor([-0.1, 0.0, 0.0])  # world_to_cam of a camera at x = 0.1
+    source = twist(0.03, -0.02, 0.01, 0.01, 0.03, -0.02) @ target
+    truth = target @ invert_se3(source)  # target camera <- source camera
+    cfg = loops.LoopConfig()
+    reg = loops.register_depth(_plane_depth(intr, source), intr, _plane_depth(intr, target), intr,
+                               torch.eye(4, dtype=torch.float64), cfg)
+    assert reg is not None and reg.fitness > 0.9
+    err = invert_se3(truth) @ reg.relative
+    assert float(err[:3, 3].norm()) < 4e-3  # the 2 cm voxel grid limits it (5 cm of motion in)
+    assert math.degrees(float(se3_log(err)[3:].norm())) < 0.25
+
+
+def test_register_depth_refuses_a_poor_overlap():
+    pytest.importorskip("open3d")
+    from gsffkit.structures import Intrinsics
+
+    intr = Intrinsics(fx=80.0, fy=80.0, cx=40.0, cy=30.0, width=80, height=60)
+    depth = _plane_depth(intr, translation(0, 0, 0.5))
+    far = torch.eye(4, dtype=torch.float64)
+    far[:3, 3] = torch.tensor([3.0, 0.0, 0.0])  # 3 m off: nothing corresponds
+    assert loops.register_depth(depth, intr, depth, intr, far, loops.LoopConfig()) is None
+
+
+# ----------------------------------------------------------------------------- pose graph
+def test_pose_graph_matches_hand_solved_least_squares():
+    """Pure translations along x: chain edges measure 1.0 each (weight 1), the loop edge 1.8
+    (weight 4). Minimising (x1 - 1)^2 + (x2 - x1 - 1)^2 + 4 (x2 - 1.8)^2 by hand: the normal
+    equations 2 x1 - x2 = 0 and -x1 + 5 x2 = 8.2 give x1 = 8.2 / 9, x2 = 16.4 / 9."""
+    nodes = torch.stack([translation(0), translation(1), translation(2)])
+    edges = [loops.Edge(0, 1, translation(1.0), 1.0), loops.Edge(1, 2, translation(1.0), 1.0),
+             loops.Edge(0, 2, translation(1.8), 4.0)]
+    out = loops.optimise_pose_graph(nodes, [True, False, False], edges, iterations=3)
+    assert out[0].equal(nodes[0])
+    assert float(out[1, 0, 3]) == pytest.approx(8.2 / 9, abs=1e-9)
+    assert float(out[2, 0, 3]) == pytest.approx(16.4 / 9, abs=1e-9)
+    assert torch.allclose(out[:, :3, :3], torch.eye(3, dtype=torch.float64).expand(3, 3, 3), atol=1e-12)
+    assert torch.allclose(out[:, 1:3, 3], torch.zeros(3, 2, dtype=torch.float64), atol=1e-12)
+
+
+def test_pose_graph_removes_most_of_a_drift_around_a_closed_loop():
+    """A 40-node arc (5 cm and ~3 deg per step) whose odometry carries a small bias per step;
+    one exact loop edge from the first to the last node pulls the whole chain back."""
+    step = twist(0.05, 0, 0, 0, 0.05, 0)
+    bias = twist(0.001, 0.002, 0, 0.001, 0, 0.002)
+    true, est = [torch.eye(4, dtype=torch.float64)], [torch.eye(4, dtype=torch.float64)]
+    for _ in range(39):
+        true.append(true[-1] @ step)
+        est.append(est[-1] @ step @ bias)
+    true, est = torch.stack(true), torch.stack(est)
+    cfg = loops.LoopConfig()
+    edges = []
+    for j in range(39):
+        rel = invert_se3(est[j]) @ est[j + 1]
+        edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, cfg)))
+    edges.append(loops.Edge(0, 39, invert_se3(true[0]) @ true[-1], 100 * max(e.weight for e in edges)))
+    out = loops.optimise_pose_graph(est, [True] + [False] * 39, edges, iterations=5)
+    before = (est[:, :3, 3] - true[:, :3, 3]).norm(dim=1)
+    after = (out[:, :3, 3] - true[:, :3, 3]).norm(dim=1)
+    assert float(before.max()) > 0.15
+    assert float(after.max()) < 0.1 * float(before.max())
+    assert float((out[-1, :3, 3] - true[-1, :3, 3]).norm()) < 1e-3  # the loop edge holds
+
+
+def test_pose_graph_without_free_nodes_returns_the_input():
+    nodes = torch.stack([translation(0), translation(1)])
+    out = loops.optimise_pose_graph(nodes, [True, True], [loops.Edge(0, 1, translation(2.0), 1.0)])
+    assert out.equal(nodes)
+
+
+def test_chain_weight_falls_with_motion():
+    cfg = loops.LoopConfig(edge_floor=0.01, rotation_scale=1.0)
+    assert loops.chain_weight(translation(0.0), cfg) == pytest.approx(1e4)
+    assert loops.chain_weight(translation(0.09), cfg) == pytest.approx(100.0)
+    assert loops.chain_weight(twist(0, 0, 0, 0, 0.09, 0), cfg) == pytest.approx(100.0)
+    assert loops.motion_size(twist(0, 0, 0, 0, math.radians(10), 0), 2.0) == pytest.approx(2 * math.radians(10))
+
+
+def test_blend_is_the_geodesic_between_two_transforms():
+    a, b = twist(0.1, 0, 0, 0, 0, 0.2), twist(0.3, 0.1, 0, 0.1, 0, 0.2)
+    assert torch.allclose(loops.blend(a, b, 0.0), a, atol=1e-12)
+    assert torch.allclose(loops.blend(a, b, 1.0), b, atol=1e-12)
+    mid = loops.blend(a, b, 0.5)
+    half = se3_log(invert_se3(a) @ mid)
+    assert torch.allclose(2 * half, se3_log(invert_se3(a) @ b), atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- the engine's closure
+def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back():
+    """Twelve keyframes out and back along a room corner (depth ray-cast from the true poses),
+    their estimates drifting by up to 4.6 cm and 1.1 deg; the thirteenth sees keyframe 0's view
+    again. The closure must put it at its true pose, leave keyframe 0 and its Gaussians alone,
+    move every drifted keyframe towards the truth and its Gaussians by the same correction."""
+    pytest.importorskip("open3d")
+    import dataclasses
+    from types import SimpleNamespace
+
+    from gsffkit.engine import slam
+    from gsffkit.engine.config import SlamConfig
+    from gsffkit.engine.keyframes import Keyframe, KeyframeDecision
+    from gsffkit.engine.mapping import View
+    from gsffkit.engine.state import new_state
+    from gsffkit.structures import Intrinsics
+    from tests.helpers.tracking_scene import corner_scene
+
+    intr = Intrinsics(fx=80.0, fy=80.0, cx=40.0, cy=30.0, width=80, height=60)
+    cfg = dataclasses.replace(SlamConfig(), loops=loops.LoopConfig(enabled=True, min_gap=10))
+    drift = torch.tensor([0.04, -0.02, 0.01, 0.0, 0.02, 0.0], dtype=torch.float64)
+
+    def true_c2w(k: int) -> torch.Tensor:  # out along x and back, yawing a little
+        s = math.sin(math.pi * k / 12)
+        return twist(0.0, 0.0, 0.0, 0.0, 0.05 * s, 0.0) @ translation(0.1 + 0.12 * s, 0.0, 0.0)
+
+    def est_c2w(k: int) -> torch.Tensor:  # the world-frame drift grows along the path
+        return se3_exp(min(k, 12) / 12 * drift) @ true_c2w(k)
+
+    state = new_state(cfg)
+    gmap = corner_scene(spacing=0.08)
+    n = len(gmap)
+    created = torch.zeros(n, dtype=torch.int64)
+    created[n // 2:] = 11  # the second half was made by keyframe 11 (in its drifted frame)
+    gmap = dataclasses.replace(gmap, created_at=created)
+    state.gmap = gmap
+    before_means = gmap.means.clone()
+    first_half = torch.zeros(n, dtype=torch.bool)
+    first_half[: n // 2] = True
+    for k in range(12):  # keyframe k at position 2k; frames in between carry the drifted estimate
+        for p in (2 * k - 1, 2 * k):
+            if p >= 0:
+                state.world_to_cams.append(invert_se3(est_c2w(p / 2)))
+                state.frame_indices.append(p)
+        w2c = invert_se3(est_c2w(k))
+        state.keyframes.keyframes.append(Keyframe(2 * k, 2 * k, w2c, first_half if k == 0 else ~first_half))
+        state.views[2 * k] = View(torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(true_c2w(k))), intr,
+                                  w2c.float())
+    for p in (23, 24):  # the new keyframe at position 24: tracked with the full drift
+        state.world_to_cams.append(invert_se3(est_c2w(p / 2)))
+        state.frame_indices.append(p)
+    w2c_new = invert_se3(est_c2w(12))
+    obs = SimpleNamespace(index=24, intrinsics=intr)
+    new = slam._NewKeyframe(24, obs, torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(true_c2w(12))), intr,
+                            w2c_new, w2c_new.float(), SimpleNamespace(visible=first_half.clone()),
+                            KeyframeDecision(True, 0.5, 0.0, 0.0, "overlap"))
+    run = slam._Run([], None, 0, cfg, None, torch.device("cpu"))
+    before = [invert_se3(k.world_to_cam) for k in state.keyframes.keyframes]
+
+    out = slam._close_loop(state, new, run)
+
+    assert len(state.loops) == 1 and state.counts["loop_closures"] == 1
+    closure = state.loops[0]
+    assert closure.anchor_index == 0 and closure.keyframes_moved == 11
+    assert 0.03 < closure.correction_m < 0.06
+    err = invert_se3(true_c2w(12)) @ invert_se3(out.world_to_cam)
+    assert float(err[:3, 3].norm()) < 5e-3 and math.degrees(float(se3_log(err)[3:].norm())) < 0.3
+    assert out.world_to_cam.equal(state.world_to_cams[24])
+    kfs = state.keyframes.keyframes
+    assert kfs[0].world_to_cam.equal(invert_se3(est_c2w(0)))  # the anchor stays
+    assert state.gmap.means[: n // 2].equal(before_means[: n // 2])  # and so do its Gaussians
+    c11 = invert_se3(kfs[11].world_to_cam) @ invert_se3(before[11])  # keyframe 11's correction
+    moved = before_means[n // 2:].double() @ c11[:3, :3].T + c11[:3, 3]
+    assert torch.allclose(state.gmap.means[n // 2:].double(), moved, atol=1e-5)
+    err_before = torch.tensor([float((before[k][:3, 3] - true_c2w(k)[:3, 3]).norm()) for k in range(1, 12)])
+    err_after = torch.tensor([float((invert_se3(kfs[k].world_to_cam)[:3, 3] - true_c2w(k)[:3, 3]).norm())
+                              for k in range(1, 12)])
+    assert float(err_after.mean()) < 0.5 * float(err_before.mean())
+    assert float(err_after.max()) < 0.5 * float(err_before.max())
+    for k in range(1, 12):
+        assert torch.allclose(kfs[k].world_to_cam, state.world_to_cams[2 * k], atol=1e-9)  # the trajectory follows
+        assert state.views[2 * k].world_to_cam.double().sub(kfs[k].world_to_cam).abs().max() < 1e-6
