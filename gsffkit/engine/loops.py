@@ -54,6 +54,10 @@ class LoopConfig:
     """Check every new keyframe for a loop."""
     min_gap: int = bounded(10, ge=1)
     """Keyframes between a candidate and the new keyframe, at least."""
+    min_gap_frames: int = bounded(75, ge=0)
+    """Frames between a candidate and the new keyframe, at least (2.5 s at 30 Hz). Fast
+    rotation makes a keyframe of nearly every frame: on TUM fr1/rpy the closures 26-61 frames
+    back added error (2.77 -> 3.40 cm); the synthetic corridor's loop, 83 frames back, helped."""
     min_overlap: float = bounded(0.15, ge=0, le=1)
     """Share of the new keyframe's visible Gaussians a candidate must have seen."""
     return_fraction: float = bounded(0.5, ge=0, le=1)
@@ -127,12 +131,13 @@ class LoopClosure:
 
 
 def find_candidates(visible: torch.Tensor, history: Sequence[torch.Tensor], new_id: int,
-                    cfg: LoopConfig) -> list[LoopCandidate]:
+                    cfg: LoopConfig, gaps: Sequence[int] | None = None) -> list[LoopCandidate]:
     """The old keyframes the new keyframe ``new_id`` may close a loop with (step 1), the
     largest overlap first, at most ``cfg.max_candidates``.
 
     ``visible`` is the visibility at the tracked pose, ``history[k]`` keyframe k's visibility
-    (vectors of different lengths are cut or False-padded to ``visible``'s)."""
+    (vectors of different lengths are cut or False-padded to ``visible``'s), ``gaps[k]`` the
+    frames between keyframe k and the new one (None: not tested)."""
     n = visible.numel()
     now = visible.to(torch.bool)
     total = int(now.sum())
@@ -140,6 +145,8 @@ def find_candidates(visible: torch.Tensor, history: Sequence[torch.Tensor], new_
         return []
     found = []
     for a in range(0, new_id - cfg.min_gap):
+        if gaps is not None and gaps[a] < cfg.min_gap_frames:
+            continue
         shared = now & _fit(history[a], n)
         count = int(shared.sum())
         overlap = count / total

@@ -467,7 +467,8 @@ def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
     kid = len(kfs)
     if new.rendered is None or kid <= lc.min_gap:
         return new
-    found = loops.find_candidates(new.rendered.visible, [k.visible for k in kfs], kid, lc)
+    found = loops.find_candidates(new.rendered.visible, [k.visible for k in kfs], kid, lc,
+                                  [new.position - k.position for k in kfs])
     if not found:
         return new
     _count(state, "loop_checks")

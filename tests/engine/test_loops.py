@@ -197,7 +197,7 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
     from tests.helpers.tracking_scene import corner_scene
 
     intr = Intrinsics(fx=80.0, fy=80.0, cx=40.0, cy=30.0, width=80, height=60)
-    cfg = dataclasses.replace(SlamConfig(), loops=loops.LoopConfig(enabled=True, min_gap=10))
+    cfg = dataclasses.replace(SlamConfig(), loops=loops.LoopConfig(enabled=True, min_gap=10, min_gap_frames=20))
     drift = torch.tensor([0.04, -0.02, 0.01, 0.0, 0.02, 0.0], dtype=torch.float64)
 
     def true_c2w(k: int) -> torch.Tensor:  # out along x and back, yawing a little
@@ -260,3 +260,11 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
     for k in range(1, 12):
         assert torch.allclose(kfs[k].world_to_cam, state.world_to_cams[2 * k], atol=1e-9)  # the trajectory follows
         assert state.views[2 * k].world_to_cam.double().sub(kfs[k].world_to_cam).abs().max() < 1e-6
+
+
+def test_no_candidate_fewer_frames_back_than_min_gap_frames():
+    now = vis(10, range(0, 6))
+    history = [vis(10, range(0, 6)), vis(10, []), vis(10, []), vis(10, [])]
+    cfg = loops.LoopConfig(min_gap=3, min_gap_frames=100)
+    assert loops.find_candidates(now, history, 4, cfg, gaps=[99, 70, 40, 10]) == []
+    assert loops.find_candidates(now, history, 4, cfg, gaps=[100, 70, 40, 10])[0].anchor == 0
