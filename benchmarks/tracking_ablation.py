@@ -23,7 +23,9 @@ from benchmarks.tracking_suite import SEQUENCES, emit, prepare, run_gsffkit, run
 
 VARIANTS = (
     "base:",
-    "previous-defaults:tracking.gn_depth_noise_power=0,mapping.pose_correction=reference,tracking.gn_exposure=false",
+    "previous-defaults:tracking.gn_depth_noise_power=0,mapping.pose_correction=reference,tracking.gn_exposure=false,"
+    "loops.enabled=false",
+    "no-loops:loops.enabled=false",
     "no-depth-noise:tracking.gn_depth_noise_power=0",
     "depth-noise-1.5:tracking.gn_depth_noise_power=1.5",
     "depth-noise-2:tracking.gn_depth_noise_power=2",

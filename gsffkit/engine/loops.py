@@ -26,11 +26,13 @@ At a new keyframe ``n`` (after tracking, before growth):
    the frames between two keyframes get the geodesic blend of their corrections.
 
 A disagreement between the two registrations under ``min_correction`` is left to mapping; one
-over ``max_correction`` is taken for a false match. Needs Open3D (the ICP).
+over ``max_correction`` is taken for a false match. The ICP is Open3D's; where it does not
+import, the engine warns once and runs without loop closure.
 """
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -40,7 +42,7 @@ import numpy as np
 import torch
 
 from gsffkit.config import bounded, check_fields
-from gsffkit.engine.lie import invert_se3, se3_exp, se3_log
+from gsffkit.engine.lie import invert_se3, se3_exp, se3_log, skew
 from gsffkit.structures import Intrinsics
 
 log = logging.getLogger(__name__)
@@ -50,8 +52,10 @@ log = logging.getLogger(__name__)
 class LoopConfig:
     """Loop detection and correction (ours; MonoGS, SplaTAM and the paper have none)."""
 
-    enabled: bool = False
-    """Check every new keyframe for a loop."""
+    enabled: bool = True
+    """Check every new keyframe for a loop (ours, measured on the suite of
+    benchmarks/tracking_suite.py: redkitchen 300-599 4.21 -> 3.88 cm, 0-599 4.67 -> 3.82,
+    the synthetic corridor 0.43 -> 0.38; no closure, and no change, on the other sequences)."""
     min_gap: int = bounded(10, ge=1)
     """Keyframes between a candidate and the new keyframe, at least."""
     min_gap_frames: int = bounded(75, ge=0)
@@ -181,17 +185,23 @@ def _cloud(depth: torch.Tensor, intr: Intrinsics, voxel: float, normals: bool):
     return pc
 
 
+@functools.lru_cache(maxsize=1)
+def icp_available() -> bool:
+    """Whether Open3D (the ICP) imports here; without it the engine skips loop closure."""
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def register_depth(source_depth: torch.Tensor, source_intr: Intrinsics, target_depth: torch.Tensor,
                    target_intr: Intrinsics, init: torch.Tensor, cfg: LoopConfig) -> Registration | None:
     """Point-to-plane ICP (Open3D) of one depth image's points onto another's, from ``init``
     (target camera <- source camera), over three scales of correspondence distance; None
     when the final inlier share is under ``cfg.min_fitness``."""
-    try:
-        import open3d as o3d
-    except ImportError as exc:  # pragma: no cover - open3d is a dependency on x86_64
-        from gsffkit.errors import ConfigError
+    import open3d as o3d
 
-        raise ConfigError("loops.enabled needs open3d (pip install open3d-cpu) (param=loops.enabled)") from exc
     src = _cloud(source_depth, source_intr, cfg.icp_voxel, normals=False)
     dst = _cloud(target_depth, target_intr, cfg.icp_voxel, normals=True)
     if len(src.points) < 100 or len(dst.points) < 100:
@@ -205,6 +215,8 @@ def register_depth(source_depth: torch.Tensor, source_intr: Intrinsics, target_d
         result = o3d.pipelines.registration.registration_icp(src, dst, dist, T, est, crit)
         T = result.transformation
     if result is None or result.fitness < cfg.min_fitness:
+        log.debug("ICP: %.2f of the points correspond (rmse %.4f m), under loops.min_fitness",
+                  0.0 if result is None else result.fitness, 0.0 if result is None else result.inlier_rmse)
         return None
     return Registration(torch.from_numpy(np.array(T)), float(result.fitness), float(result.inlier_rmse))
 
@@ -228,18 +240,34 @@ def _residuals(poses: torch.Tensor, edges: list[Edge], scale: torch.Tensor) -> t
     return torch.cat(out)
 
 
+def adjoint(T: torch.Tensor) -> torch.Tensor:
+    """[6, 6] adjoint of a rigid transform for twists [rho, theta]: exp(Ad(T) xi) = T exp(xi) T^-1."""
+    R, t = T[:3, :3], T[:3, 3]
+    out = torch.zeros(6, 6, dtype=T.dtype, device=T.device)
+    out[:3, :3] = R
+    out[:3, 3:] = skew(t) @ R
+    out[3:, 3:] = R
+    return out
+
+
 def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge], iterations: int = 5,
-                        rotation_scale: float = 1.0) -> torch.Tensor:
+                        rotation_scale: float = 1.0, jacobian: str = "analytic") -> torch.Tensor:
     """Least-squares poses [n, 4, 4] (camera-to-world, float64) for a graph of relative-pose
     ``edges``; nodes with ``fixed[i]`` stay. Each residual is ``sqrt(w) * log(Z^-1 T_i^-1 T_k)``
     with the rotation part scaled by ``rotation_scale``; Gauss-Newton on left increments
-    ``T_i <- exp(d_i) T_i`` with the Jacobian from autograd."""
+    ``T_i <- exp(d_i) T_i``.
+
+    ``jacobian="analytic"``: d r / d d_k = -d r / d d_i = sqrt(w) S Ad(Z^-1 T_i^-1), the
+    first-order form (it drops the inverse left Jacobian of the residual, whose effect on the
+    optimum is second order in the remaining residuals); "autograd": the exact Jacobian from
+    autograd (the reference it is tested against, ~100x slower at 50 nodes)."""
     poses = poses.detach().to(torch.float64).clone()
     free = [i for i, f in enumerate(fixed) if not f]
     if not free or not edges:
         return poses
     scale = torch.tensor([1.0, 1.0, 1.0, rotation_scale, rotation_scale, rotation_scale], dtype=torch.float64)
     index = torch.tensor(free)
+    column = {node: j for j, node in enumerate(free)}
 
     def residual(delta: torch.Tensor) -> torch.Tensor:
         upd = se3_exp(delta.reshape(-1, 6)) @ poses[index]
@@ -247,10 +275,23 @@ def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge
         cur[index] = upd
         return _residuals(cur, edges, scale)
 
+    def analytic() -> torch.Tensor:
+        J = torch.zeros(6 * len(edges), 6 * len(free), dtype=torch.float64)
+        for row, e in enumerate(edges):
+            block = math.sqrt(e.weight) * scale[:, None] * adjoint(invert_se3(e.measured) @ invert_se3(poses[e.i]))
+            for node, sign in ((e.k, 1.0), (e.i, -1.0)):
+                if node in column:
+                    c = column[node]
+                    J[6 * row:6 * row + 6, 6 * c:6 * c + 6] += sign * block
+        return J
+
     zero = torch.zeros(6 * len(free), dtype=torch.float64)
     for _ in range(iterations):
         r = residual(zero)
-        J = torch.autograd.functional.jacobian(residual, zero, vectorize=True)
+        if jacobian == "autograd":
+            J = torch.autograd.functional.jacobian(residual, zero, vectorize=True)
+        else:
+            J = analytic()
         H = J.T @ J + 1e-9 * torch.eye(J.shape[1], dtype=torch.float64)
         step = torch.linalg.solve(H, -J.T @ r)
         poses[index] = se3_exp(step.reshape(-1, 6)) @ poses[index]

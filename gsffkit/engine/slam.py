@@ -467,6 +467,12 @@ def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
     kid = len(kfs)
     if new.rendered is None or kid <= lc.min_gap:
         return new
+    if not loops.icp_available():
+        if not state.counts.get("loop_unavailable"):
+            log.warning("loop closure needs open3d (pip install open3d-cpu); running without it "
+                        "(--set loops.enabled=false silences this)")
+        _count(state, "loop_unavailable")
+        return new
     found = loops.find_candidates(new.rendered.visible, [k.visible for k in kfs], kid, lc,
                                   [new.position - k.position for k in kfs])
     if not found:

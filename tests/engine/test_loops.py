@@ -70,6 +70,14 @@ def test_candidate_pads_visibility_recorded_before_later_gaussians_existed():
     assert cand is not None and cand.anchor == 0 and cand.overlap == pytest.approx(3 / 8)
 
 
+def test_no_candidate_fewer_frames_back_than_min_gap_frames():
+    now = vis(10, range(0, 6))
+    history = [vis(10, range(0, 6)), vis(10, []), vis(10, []), vis(10, [])]
+    cfg = loops.LoopConfig(min_gap=3, min_gap_frames=100)
+    assert loops.find_candidates(now, history, 4, cfg, gaps=[99, 70, 40, 10]) == []
+    assert loops.find_candidates(now, history, 4, cfg, gaps=[100, 70, 40, 10])[0].anchor == 0
+
+
 # ----------------------------------------------------------------------------- ICP
 def _plane_depth(intr, w2c_of_camera: torch.Tensor) -> torch.Tensor:
     """Depth of a room corner (three planes) seen from a camera (world_to_cam), by ray casting."""
@@ -179,12 +187,24 @@ def test_blend_is_the_geodesic_between_two_transforms():
 
 
 # ----------------------------------------------------------------------------- the engine's closure
-def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back():
-    """Twelve keyframes out and back along a room corner (depth ray-cast from the true poses),
-    their estimates drifting by up to 4.6 cm and 1.1 deg; the thirteenth sees keyframe 0's view
-    again. The closure must put it at its true pose, leave keyframe 0 and its Gaussians alone,
-    move every drifted keyframe towards the truth and its Gaussians by the same correction."""
-    pytest.importorskip("open3d")
+def _true_c2w(k: float) -> torch.Tensor:
+    """Out along x and back, yawing a little (keyframe 12 is back at keyframe 0's view)."""
+    s = math.sin(math.pi * k / 12)
+    return twist(0.0, 0.0, 0.0, 0.0, 0.05 * s, 0.0) @ translation(0.1 + 0.12 * s, 0.0, 0.0)
+
+
+_DRIFT = torch.tensor([0.04, -0.02, 0.01, 0.0, 0.02, 0.0], dtype=torch.float64)
+
+
+def _est_c2w(k: float) -> torch.Tensor:
+    """The estimate: a world-frame drift growing along the path (4.6 cm, 1.1 deg at the end)."""
+    return se3_exp(min(k, 12) / 12 * _DRIFT) @ _true_c2w(k)
+
+
+def _drifted_state():
+    """Twelve keyframes (positions 0, 2, ..., 22) with ray-cast depth from their true poses and
+    drifted estimates; half the map made by keyframe 0, half by keyframe 11; the new keyframe
+    at position 24 sees keyframe 0's Gaussians again."""
     import dataclasses
     from types import SimpleNamespace
 
@@ -198,43 +218,44 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
 
     intr = Intrinsics(fx=80.0, fy=80.0, cx=40.0, cy=30.0, width=80, height=60)
     cfg = dataclasses.replace(SlamConfig(), loops=loops.LoopConfig(enabled=True, min_gap=10, min_gap_frames=20))
-    drift = torch.tensor([0.04, -0.02, 0.01, 0.0, 0.02, 0.0], dtype=torch.float64)
-
-    def true_c2w(k: int) -> torch.Tensor:  # out along x and back, yawing a little
-        s = math.sin(math.pi * k / 12)
-        return twist(0.0, 0.0, 0.0, 0.0, 0.05 * s, 0.0) @ translation(0.1 + 0.12 * s, 0.0, 0.0)
-
-    def est_c2w(k: int) -> torch.Tensor:  # the world-frame drift grows along the path
-        return se3_exp(min(k, 12) / 12 * drift) @ true_c2w(k)
-
     state = new_state(cfg)
     gmap = corner_scene(spacing=0.08)
     n = len(gmap)
     created = torch.zeros(n, dtype=torch.int64)
-    created[n // 2:] = 11  # the second half was made by keyframe 11 (in its drifted frame)
-    gmap = dataclasses.replace(gmap, created_at=created)
-    state.gmap = gmap
-    before_means = gmap.means.clone()
+    created[n // 2:] = 11
+    state.gmap = dataclasses.replace(gmap, created_at=created)
     first_half = torch.zeros(n, dtype=torch.bool)
     first_half[: n // 2] = True
-    for k in range(12):  # keyframe k at position 2k; frames in between carry the drifted estimate
+    for k in range(12):  # frames between keyframes carry the drifted estimate too
         for p in (2 * k - 1, 2 * k):
             if p >= 0:
-                state.world_to_cams.append(invert_se3(est_c2w(p / 2)))
+                state.world_to_cams.append(invert_se3(_est_c2w(p / 2)))
                 state.frame_indices.append(p)
-        w2c = invert_se3(est_c2w(k))
+        w2c = invert_se3(_est_c2w(k))
         state.keyframes.keyframes.append(Keyframe(2 * k, 2 * k, w2c, first_half if k == 0 else ~first_half))
-        state.views[2 * k] = View(torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(true_c2w(k))), intr,
+        state.views[2 * k] = View(torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(_true_c2w(k))), intr,
                                   w2c.float())
-    for p in (23, 24):  # the new keyframe at position 24: tracked with the full drift
-        state.world_to_cams.append(invert_se3(est_c2w(p / 2)))
+    for p in (23, 24):
+        state.world_to_cams.append(invert_se3(_est_c2w(p / 2)))
         state.frame_indices.append(p)
-    w2c_new = invert_se3(est_c2w(12))
+    w2c_new = invert_se3(_est_c2w(12))
     obs = SimpleNamespace(index=24, intrinsics=intr)
-    new = slam._NewKeyframe(24, obs, torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(true_c2w(12))), intr,
+    new = slam._NewKeyframe(24, obs, torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(_true_c2w(12))), intr,
                             w2c_new, w2c_new.float(), SimpleNamespace(visible=first_half.clone()),
                             KeyframeDecision(True, 0.5, 0.0, 0.0, "overlap"))
-    run = slam._Run([], None, 0, cfg, None, torch.device("cpu"))
+    return state, new, slam._Run([], None, 0, cfg, None, torch.device("cpu"))
+
+
+def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back():
+    """The closure must put the new keyframe at its true pose, leave keyframe 0 and its
+    Gaussians alone, move every drifted keyframe towards the truth and its Gaussians by the
+    same correction, and the frames with them."""
+    pytest.importorskip("open3d")
+    from gsffkit.engine import slam
+
+    state, new, run = _drifted_state()
+    n = len(state.gmap)
+    before_means = state.gmap.means.clone()
     before = [invert_se3(k.world_to_cam) for k in state.keyframes.keyframes]
 
     out = slam._close_loop(state, new, run)
@@ -243,17 +264,17 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
     closure = state.loops[0]
     assert closure.anchor_index == 0 and closure.keyframes_moved == 11
     assert 0.03 < closure.correction_m < 0.06
-    err = invert_se3(true_c2w(12)) @ invert_se3(out.world_to_cam)
+    err = invert_se3(_true_c2w(12)) @ invert_se3(out.world_to_cam)
     assert float(err[:3, 3].norm()) < 5e-3 and math.degrees(float(se3_log(err)[3:].norm())) < 0.3
     assert out.world_to_cam.equal(state.world_to_cams[24])
     kfs = state.keyframes.keyframes
-    assert kfs[0].world_to_cam.equal(invert_se3(est_c2w(0)))  # the anchor stays
+    assert kfs[0].world_to_cam.equal(invert_se3(_est_c2w(0)))  # the anchor stays
     assert state.gmap.means[: n // 2].equal(before_means[: n // 2])  # and so do its Gaussians
     c11 = invert_se3(kfs[11].world_to_cam) @ invert_se3(before[11])  # keyframe 11's correction
     moved = before_means[n // 2:].double() @ c11[:3, :3].T + c11[:3, 3]
     assert torch.allclose(state.gmap.means[n // 2:].double(), moved, atol=1e-5)
-    err_before = torch.tensor([float((before[k][:3, 3] - true_c2w(k)[:3, 3]).norm()) for k in range(1, 12)])
-    err_after = torch.tensor([float((invert_se3(kfs[k].world_to_cam)[:3, 3] - true_c2w(k)[:3, 3]).norm())
+    err_before = torch.tensor([float((before[k][:3, 3] - _true_c2w(k)[:3, 3]).norm()) for k in range(1, 12)])
+    err_after = torch.tensor([float((invert_se3(kfs[k].world_to_cam)[:3, 3] - _true_c2w(k)[:3, 3]).norm())
                               for k in range(1, 12)])
     assert float(err_after.mean()) < 0.5 * float(err_before.mean())
     assert float(err_after.max()) < 0.5 * float(err_before.max())
@@ -262,9 +283,51 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
         assert state.views[2 * k].world_to_cam.double().sub(kfs[k].world_to_cam).abs().max() < 1e-6
 
 
-def test_no_candidate_fewer_frames_back_than_min_gap_frames():
-    now = vis(10, range(0, 6))
-    history = [vis(10, range(0, 6)), vis(10, []), vis(10, []), vis(10, [])]
-    cfg = loops.LoopConfig(min_gap=3, min_gap_frames=100)
-    assert loops.find_candidates(now, history, 4, cfg, gaps=[99, 70, 40, 10]) == []
-    assert loops.find_candidates(now, history, 4, cfg, gaps=[100, 70, 40, 10])[0].anchor == 0
+def test_close_loop_without_open3d_warns_and_changes_nothing(monkeypatch, caplog):
+    from gsffkit.engine import slam
+
+    state, new, run = _drifted_state()
+    means = state.gmap.means.clone()
+    poses = [T.clone() for T in state.world_to_cams]
+    monkeypatch.setattr(loops, "icp_available", lambda: False)
+    with caplog.at_level("WARNING", logger="gsffkit.engine.slam"):
+        assert slam._close_loop(state, new, run) is new
+        slam._close_loop(state, new, run)
+    assert [r.getMessage() for r in caplog.records].count(caplog.records[0].getMessage()) == 1  # warned once
+    assert "open3d" in caplog.records[0].getMessage()
+    assert state.counts["loop_unavailable"] == 2 and not state.loops
+    assert state.gmap.means.equal(means) and all(a.equal(b) for a, b in zip(state.world_to_cams, poses))
+
+
+def _drifting_arc(n: int = 40):
+    step = twist(0.05, 0.01, 0, 0.02, 0.05, 0.01)
+    bias = twist(0.001, 0.002, 0, 0.001, 0, 0.002)
+    true, est = [torch.eye(4, dtype=torch.float64)], [torch.eye(4, dtype=torch.float64)]
+    for _ in range(n - 1):
+        true.append(true[-1] @ step)
+        est.append(est[-1] @ step @ bias)
+    true, est = torch.stack(true), torch.stack(est)
+    cfg = loops.LoopConfig()
+    edges = []
+    for j in range(n - 1):
+        rel = invert_se3(est[j]) @ est[j + 1]
+        edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, cfg)))
+    edges.append(loops.Edge(0, n - 1, invert_se3(true[0]) @ true[-1], 100 * max(e.weight for e in edges)))
+    return true, est, edges
+
+
+def test_adjoint_moves_a_twist_through_a_transform():
+    T = twist(0.3, -0.2, 0.1, 0.2, -0.4, 0.3)
+    xi = torch.tensor([0.01, 0.02, -0.03, 0.02, 0.01, -0.01], dtype=torch.float64)
+    assert torch.allclose(se3_exp(loops.adjoint(T) @ xi), T @ se3_exp(xi) @ invert_se3(T), atol=1e-12)
+
+
+def test_analytic_pose_graph_matches_the_autograd_reference():
+    """The fast Jacobian's optimum against the exact (autograd) one, on a drifting 3D arc
+    whose loop leaves residuals of millimetres on every edge. The first-order Jacobian moves
+    the optimum by a second-order amount: under 20 micrometres here (measured 4.9)."""
+    _, est, edges = _drifting_arc(25)
+    fixed = [True] + [False] * 24
+    fast = loops.optimise_pose_graph(est, fixed, edges, iterations=10, jacobian="analytic")
+    exact = loops.optimise_pose_graph(est, fixed, edges, iterations=10, jacobian="autograd")
+    assert float((fast - exact).abs().max()) < 2e-5
