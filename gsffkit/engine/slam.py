@@ -487,27 +487,57 @@ def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
             break
     else:
         return new
-    regs = [reg, recent]
-    t_loop = invert_se3(kfs[cand.anchor].world_to_cam) @ regs[0].relative
-    t_recent = invert_se3(kfs[kid - 1].world_to_cam) @ regs[1].relative
+    t_loop = invert_se3(kfs[cand.anchor].world_to_cam) @ reg.relative
+    t_recent = invert_se3(kfs[kid - 1].world_to_cam) @ recent.relative
     diff = invert_se3(t_recent) @ t_loop
     size = loops.motion_size(diff, lc.rotation_scale)
     if not lc.min_correction <= size <= lc.max_correction:
         log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m, not corrected",
                   new.obs.index, cand.anchor, size)
         return new
-    nodes = torch.stack([invert_se3(kfs[k].world_to_cam) for k in range(cand.anchor, kid)] + [t_recent])
+    out = _loop_graph(state, cand.anchor, t_recent, t_loop, lc)
+    w2c = _apply_loop(state, cand.anchor, new.position, out, new.world_to_cam)
+    w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
+    with torch.no_grad():
+        rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
+    _count(state, "renders")
+    _count(state, "loop_closures")
+    closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - cand.anchor - 1,
+                                float(diff[:3, 3].norm()), math.degrees(float(se3_log(diff)[3:].norm())),
+                                reg.fitness)
+    state.loops.append(closure)
+    log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
+             closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
+             closure.keyframes_moved)
+    return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
+
+
+def _loop_graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
+                lc: loops.LoopConfig) -> torch.Tensor:
+    """The pose graph of a closure (gsffkit.engine.loops step 3): nodes are keyframes
+    ``anchor`` (fixed) .. the newest, then the new keyframe at ``t_recent``; returns the
+    optimised camera-to-world poses of all nodes."""
+    kfs = state.keyframes.keyframes
+    nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in kfs[anchor:]] + [t_recent])
     edges = []
     for j in range(len(nodes) - 1):
         rel = invert_se3(nodes[j]) @ nodes[j + 1]
         edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
     stiffest = max(e.weight for e in edges)
     edges.append(loops.Edge(0, len(nodes) - 1, invert_se3(nodes[0]) @ t_loop, lc.loop_weight * stiffest))
-    out = loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges, lc.graph_iterations,
-                                    lc.rotation_scale)
-    # world corrections C = T' T^-1 at each node; the new frame's is against its tracked pose
-    moved = range(cand.anchor + 1, kid)
-    corrections = {k: out[j] @ invert_se3(nodes[j]) for j, k in enumerate(moved, start=1)}
+    return loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges, lc.graph_iterations,
+                                     lc.rotation_scale)
+
+
+def _apply_loop(state: SlamState, anchor: int, position: int, poses: torch.Tensor,
+                tracked: torch.Tensor) -> torch.Tensor:
+    """Move keyframes ``anchor+1 ..`` to ``poses`` (camera-to-world, the new keyframe last),
+    their Gaussians and cached views with them, and every frame after the anchor by the blend
+    of its neighbouring keyframes' world corrections ``C = T' T^-1``; returns the new
+    keyframe's world_to_cam (``tracked`` is the one it was tracked at)."""
+    kfs = state.keyframes.keyframes
+    moved = range(anchor + 1, len(kfs))
+    corrections = {k: poses[k - anchor] @ kfs[k].world_to_cam for k in moved}  # T^-1 = world_to_cam
     _move_gaussians(state, corrections)
     for k in moved:
         kf = kfs[k]
@@ -516,26 +546,13 @@ def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
         if view is not None:
             state.views[kf.position] = dataclasses.replace(view, world_to_cam=kf.world_to_cam.to(
                 view.world_to_cam.device, view.world_to_cam.dtype))
-    anchors = [(kfs[cand.anchor].position, torch.eye(4, dtype=torch.float64))]
+    anchors = [(kfs[anchor].position, torch.eye(4, dtype=torch.float64))]
     anchors += [(kfs[k].position, corrections[k]) for k in moved]
-    anchors.append((new.position, out[-1] @ new.world_to_cam))  # C = T' T^-1 with T^-1 = world_to_cam
+    anchors.append((position, poses[-1] @ tracked))
     for (p0, c0), (p1, c1) in zip(anchors[:-1], anchors[1:]):
         for f in range(p0 + 1, p1 + 1):
             state.world_to_cams[f] = state.world_to_cams[f] @ invert_se3(loops.blend(c0, c1, (f - p0) / (p1 - p0)))
-    w2c = state.world_to_cams[new.position]
-    w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
-    with torch.no_grad():
-        rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
-    _count(state, "renders")
-    _count(state, "loop_closures")
-    closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, len(moved),
-                                float(diff[:3, 3].norm()), math.degrees(float(se3_log(diff)[3:].norm())),
-                                regs[0].fitness)
-    state.loops.append(closure)
-    log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
-             closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
-             closure.keyframes_moved)
-    return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
+    return state.world_to_cams[position]
 
 
 def _move_gaussians(state: SlamState, corrections: dict[int, torch.Tensor]) -> None:
