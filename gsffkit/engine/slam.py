@@ -495,8 +495,8 @@ def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
         log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m, not corrected",
                   new.obs.index, cand.anchor, size)
         return new
-    out = _loop_graph(state, cand.anchor, t_recent, t_loop, lc)
-    w2c = _apply_loop(state, cand.anchor, new.position, out, new.world_to_cam)
+    nodes, out = _loop_graph(state, cand.anchor, t_recent, t_loop, lc)
+    w2c = _apply_loop(state, cand.anchor, new.position, nodes, out, new.world_to_cam)
     w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
     with torch.no_grad():
         rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
@@ -513,10 +513,10 @@ def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
 
 
 def _loop_graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
-                lc: loops.LoopConfig) -> torch.Tensor:
+                lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The pose graph of a closure (gsffkit.engine.loops step 3): nodes are keyframes
     ``anchor`` (fixed) .. the newest, then the new keyframe at ``t_recent``; returns the
-    optimised camera-to-world poses of all nodes."""
+    nodes' camera-to-world poses before and after optimisation."""
     kfs = state.keyframes.keyframes
     nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in kfs[anchor:]] + [t_recent])
     edges = []
@@ -525,19 +525,19 @@ def _loop_graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: t
         edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
     stiffest = max(e.weight for e in edges)
     edges.append(loops.Edge(0, len(nodes) - 1, invert_se3(nodes[0]) @ t_loop, lc.loop_weight * stiffest))
-    return loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges, lc.graph_iterations,
-                                     lc.rotation_scale)
+    return nodes, loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges,
+                                            lc.graph_iterations, lc.rotation_scale)
 
 
-def _apply_loop(state: SlamState, anchor: int, position: int, poses: torch.Tensor,
+def _apply_loop(state: SlamState, anchor: int, position: int, nodes: torch.Tensor, poses: torch.Tensor,
                 tracked: torch.Tensor) -> torch.Tensor:
-    """Move keyframes ``anchor+1 ..`` to ``poses`` (camera-to-world, the new keyframe last),
-    their Gaussians and cached views with them, and every frame after the anchor by the blend
-    of its neighbouring keyframes' world corrections ``C = T' T^-1``; returns the new
-    keyframe's world_to_cam (``tracked`` is the one it was tracked at)."""
+    """Move keyframes ``anchor+1 ..`` from ``nodes`` to ``poses`` (camera-to-world, the new
+    keyframe last), their Gaussians and cached views with them, and every frame after the
+    anchor by the blend of its neighbouring keyframes' world corrections ``C = T' T^-1``;
+    returns the new keyframe's world_to_cam (``tracked`` is the one it was tracked at)."""
     kfs = state.keyframes.keyframes
     moved = range(anchor + 1, len(kfs))
-    corrections = {k: poses[k - anchor] @ kfs[k].world_to_cam for k in moved}  # T^-1 = world_to_cam
+    corrections = {k: poses[k - anchor] @ invert_se3(nodes[k - anchor]) for k in moved}
     _move_gaussians(state, corrections)
     for k in moved:
         kf = kfs[k]
