@@ -82,11 +82,14 @@ def overlap_coefficient(a: torch.Tensor, b: torch.Tensor) -> float:
 
 def _pad_pair(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     n = max(a.numel(), b.numel())
-    return _pad(a.reshape(-1).bool(), n), _pad(b.reshape(-1).bool(), n)
+    return fit_visibility(a, n), fit_visibility(b, n)
 
 
-def _pad(v: torch.Tensor, n: int) -> torch.Tensor:
-    if v.numel() >= n:
+def fit_visibility(v: torch.Tensor, n: int) -> torch.Tensor:
+    """A visibility vector as bool of length n: cut, or padded with False (Gaussians added
+    after it was recorded were not visible then)."""
+    v = v.reshape(-1).bool()[:n]
+    if v.numel() == n:
         return v
     return torch.cat([v, torch.zeros(n - v.numel(), dtype=torch.bool, device=v.device)])
 
@@ -192,7 +195,7 @@ class KeyframeSet:
         """Pruning removed Gaussians: keep each visibility vector aligned with the map."""
         n = keep.numel()
         for kf in self.keyframes:
-            v = _pad(kf.visible, n)[:n]
+            v = fit_visibility(kf.visible, n)
             kf.visible = v[keep]
 
     def replay(self, count: int, generator: torch.Generator) -> list[int]:

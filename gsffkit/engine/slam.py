@@ -448,12 +448,13 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         callback(MapUpdated(pos, int(obs.index), len(state.gmap), pruned, mstats.final_loss, fstats_loss))
 
 
-def _register_keyframe(state: SlamState, new: _NewKeyframe, k: int, run: _Run) -> loops.Registration | None:
-    """ICP of the new keyframe's depth onto keyframe k's, from their current poses."""
+def _register_keyframe(state: SlamState, new: _NewKeyframe, source, k: int, run: _Run) -> loops.Registration | None:
+    """ICP of the new keyframe's depth cloud ``source`` onto keyframe k's depth, from their
+    current poses."""
     kf = state.keyframes.keyframes[k]
     view = keyframe_view(state, kf.position, kf.world_to_cam.to(run.device, torch.float32), run, kf.exposure)
-    reg = loops.register_depth(new.depth, new.obs.intrinsics, view.depth, view.intrinsics,
-                               kf.world_to_cam @ invert_se3(new.world_to_cam), run.cfg.loops)
+    target = loops.depth_cloud(view.depth, view.intrinsics, run.cfg.loops, normals=True)
+    reg = loops.register_clouds(source, target, kf.world_to_cam @ invert_se3(new.world_to_cam), run.cfg.loops)
     if reg is None:
         log.debug("frame %d: loop check: no registration onto keyframe %d", new.obs.index, k)
     return reg
@@ -478,14 +479,15 @@ def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
     if not found:
         return new
     _count(state, "loop_checks")
-    recent = _register_keyframe(state, new, kid - 1, run)
-    if recent is None:
-        return new
+    source = loops.depth_cloud(new.depth, new.obs.intrinsics, lc, normals=False)
     for cand in found:
-        reg = _register_keyframe(state, new, cand.anchor, run)
+        reg = _register_keyframe(state, new, source, cand.anchor, run)
         if reg is not None:
             break
     else:
+        return new
+    recent = _register_keyframe(state, new, source, kid - 1, run)
+    if recent is None:
         return new
     t_loop = invert_se3(kfs[cand.anchor].world_to_cam) @ reg.relative
     t_recent = invert_se3(kfs[kid - 1].world_to_cam) @ recent.relative

@@ -142,19 +142,7 @@ def test_pose_graph_matches_hand_solved_least_squares():
 def test_pose_graph_removes_most_of_a_drift_around_a_closed_loop():
     """A 40-node arc (5 cm and ~3 deg per step) whose odometry carries a small bias per step;
     one exact loop edge from the first to the last node pulls the whole chain back."""
-    step = twist(0.05, 0, 0, 0, 0.05, 0)
-    bias = twist(0.001, 0.002, 0, 0.001, 0, 0.002)
-    true, est = [torch.eye(4, dtype=torch.float64)], [torch.eye(4, dtype=torch.float64)]
-    for _ in range(39):
-        true.append(true[-1] @ step)
-        est.append(est[-1] @ step @ bias)
-    true, est = torch.stack(true), torch.stack(est)
-    cfg = loops.LoopConfig()
-    edges = []
-    for j in range(39):
-        rel = invert_se3(est[j]) @ est[j + 1]
-        edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, cfg)))
-    edges.append(loops.Edge(0, 39, invert_se3(true[0]) @ true[-1], 100 * max(e.weight for e in edges)))
+    true, est, edges = _drifting_arc(40, step=twist(0.05, 0, 0, 0, 0.05, 0))
     out = loops.optimise_pose_graph(est, [True] + [False] * 39, edges, iterations=5)
     before = (est[:, :3, 3] - true[:, :3, 3]).norm(dim=1)
     after = (out[:, :3, 3] - true[:, :3, 3]).norm(dim=1)
@@ -299,8 +287,10 @@ def test_close_loop_without_open3d_warns_and_changes_nothing(monkeypatch, caplog
     assert state.gmap.means.equal(means) and all(a.equal(b) for a, b in zip(state.world_to_cams, poses))
 
 
-def _drifting_arc(n: int = 40):
-    step = twist(0.05, 0.01, 0, 0.02, 0.05, 0.01)
+def _drifting_arc(n: int = 40, step: torch.Tensor | None = None):
+    """n nodes along a constant step (default a 3D arc) whose odometry carries a small bias
+    per step, with chain edges from the biased estimate and one exact loop edge 0 -> n-1."""
+    step = twist(0.05, 0.01, 0, 0.02, 0.05, 0.01) if step is None else step
     bias = twist(0.001, 0.002, 0, 0.001, 0, 0.002)
     true, est = [torch.eye(4, dtype=torch.float64)], [torch.eye(4, dtype=torch.float64)]
     for _ in range(n - 1):
