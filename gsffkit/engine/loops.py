@@ -76,9 +76,12 @@ class LoopConfig:
     """Metres: correspondence distance of the first ICP scale; each of the three scales halves it."""
     min_fitness: float = bounded(0.5, ge=0, le=1)
     """Share of the new keyframe's points with a correspondence at the last ICP scale."""
-    min_correction: float = bounded(0.02, ge=0)
+    min_correction: float = bounded(0.03, ge=0)
     """Metres (rotation counted as ``rotation_scale`` metres per radian) under which the two
-    registrations are taken to agree."""
+    registrations are taken to agree: ICP between distant Kinect keyframes is itself off by
+    2-6 cm against 7-Scenes' ground truth. Ours (benchmarks/results/tracking_ablation.md):
+    3 cm against 2 cm, redkitchen 0-599 3.77 -> 3.50 cm, 300-599 3.98 -> 4.03 (seed 1: 3.93
+    -> 3.94), 0-299 1.72 (no closure either way)."""
     max_correction: float = bounded(0.3, gt=0)
     """Metres over which the disagreement is taken for a false match."""
     rotation_scale: float = bounded(1.0, gt=0)

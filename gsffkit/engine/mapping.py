@@ -107,16 +107,18 @@ class MappingConfig:
     benchmarks/results/tracking_ablation.md): per-frame RPE on redkitchen 300-599 3.24 -> 2.66
     mm and 0.146 -> 0.108 deg, 0-299 3.07 -> 2.54 mm and 0.167 -> 0.123 deg, ATE unchanged
     (4.17 -> 4.21, 1.73 -> 1.72 cm)."""
-    exposure_compensation: bool = False
+    exposure_compensation: bool = True
     """Map a keyframe's colours through the exposure tracking matched it with (gain * rgb +
     bias, clipped to [0, 1]) before growth and the colour loss, so that keyframes taken at
     different exposures agree on the map's colours (MonoGS optimises a per-keyframe (a, b) in
     mapping; here it comes from tracking, gn_exposure). No effect where tracking matched no
-    exposure (no colour term, or gn_exposure off). Default off (ours,
-    benchmarks/results/tracking_ablation.md): on the synthetic auto-exposure scenes it wins
-    (office 1.13 -> 0.71 cm, clutter 0.44 -> 0.31), on fixed exposure it costs (corridor 0.43 ->
-    0.55, fast rotation 0.15 -> 0.20), and on TUM fr1/rpy it is 2.77 -> 2.70 with the affine
-    match but 7.75 with a gain-only one: the map's exposure can drift with its own estimates."""
+    exposure (no colour term, e.g. 7-Scenes, or gn_exposure off). Default on (ours,
+    benchmarks/results/tracking_ablation.md, with ``tracking.gn_exposure_block`` 4): the
+    synthetic auto-exposure scenes office 1.13 -> 0.66 cm and clutter 0.45 -> 0.30, TUM
+    fr1/rpy 2.74 -> 2.78; on fixed exposure it costs a little (corridor 0.39 -> 0.46, handheld
+    0.24 -> 0.28), within the 0.5 cm goal. Switching it on only once the exposure is seen to
+    change (a brightness-ratio test) was tried: TUM fr1/rpy 5.0-16 cm, whichever way the
+    earlier keyframes were treated."""
     lr_pose_rot: float = bounded(0.003 * 0.5, ge=0)
     """Adam lr of a keyframe's rotation delta (MonoGS cam_rot_delta 0.003 x 0.5 in mapping)."""
     lr_pose_trans: float = bounded(0.001 * 0.5, ge=0)

@@ -60,8 +60,24 @@ def test_exposure_falls_back_when_too_few_pixels_are_shared():
 
 def test_exposure_gain_is_clamped_to_a_plausible_range():
     model = _scene()
-    est = estimate_exposure(model * 0.01, torch.ones(48, 64), _render(model, torch.ones(48, 64)), CFG)
-    assert est.gain == 2.0
+    est = estimate_exposure(model * 0.3, torch.ones(48, 64), _render(model, torch.ones(48, 64)), CFG)
+    assert est.gain == 2.0  # 3.3 matched
+
+
+def test_exposure_on_blocks_is_less_fooled_by_detail_the_map_lacks():
+    """The camera image has pixel-scale detail that the map's splats do not render: on single
+    pixels that reads as the render having lower contrast, a gain well under 1 at equal
+    exposure; 4-pixel block means average the detail away and bring the gain near 1."""
+    g = torch.Generator().manual_seed(3)
+    coarse = torch.rand(1, 3, 6, 8, generator=g)
+    scene = 0.2 + 0.6 * torch.nn.functional.interpolate(coarse, size=(48, 64), mode="bilinear", align_corners=False)
+    detail = 0.4 * (torch.rand(1, 3, 48, 64, generator=g) - 0.5)
+    observed, rendered = (scene + detail)[0].permute(1, 2, 0), scene[0].permute(1, 2, 0)
+    ones = torch.ones(48, 64)
+    per_pixel = estimate_exposure(observed, ones, _render(rendered, ones), dataclasses.replace(CFG, gn_exposure_block=1))
+    blocks = estimate_exposure(observed, ones, _render(rendered, ones), CFG)
+    assert CFG.gn_exposure_block == 4
+    assert per_pixel.gain < 0.8 and blocks.gain > 0.9  # measured 0.76 and 0.91
 
 
 def _kf(pos: int, visible: list[int], n: int = 10) -> Keyframe:

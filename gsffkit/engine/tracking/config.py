@@ -103,6 +103,15 @@ class TrackingConfig:
     synthetic scenes with auto exposure, low-texture office 2.05 -> 1.13 cm and clutter 0.55 ->
     0.44; a fixed-exposure room pays 0.39 -> 0.43 and TUM fr1/rpy 2.79 -> 2.81. Most RGB-D
     cameras expose automatically."""
+    gn_exposure_block: int = bounded(4, ge=1)
+    """gn_exposure: match the exposure on the means of square blocks of this many pixels (at
+    the tracking resolution), blocks at least 90 % shared; 1 = single pixels. Block means of
+    the image are as smooth as the render's, so the render's own smoothness no longer reads as
+    lower contrast: on fixed-exposure synthetic scenes the matched gain's 90th-percentile error
+    |gain - 1| falls from 0.031 to 0.010 (room) and from 0.167 to 0.088 (Kinect-like depth
+    holes). Default 4 (ours, benchmarks/results/tracking_ablation.md): room 0.43 -> 0.38 cm,
+    the other scenes within their spread; with ``mapping.exposure_compensation`` it is what
+    keeps the fixed-exposure scenes under 0.5 cm."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
     quality_depth_tol: float = bounded(0.05, gt=0)

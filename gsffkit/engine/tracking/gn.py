@@ -215,12 +215,23 @@ def estimate_exposure(obs_rgb: torch.Tensor, obs_depth: torch.Tensor, out: Rende
     both see (rendered alpha above ``alpha_mask``, valid observed depth and colour), by
     matching medians and inter-quartile ranges: robust to the few-pixel misalignment of the
     current pose estimate (which blurs a least-squares fit's slope towards 0) and to new
-    surfaces the map shows wrongly. Fewer than 1 % of the pixels in common: no change."""
+    surfaces the map shows wrongly. Matched on the means of ``cfg.gn_exposure_block`` pixel
+    blocks (single pixels where the image is under four blocks across), so that the render's
+    smoothness does not shrink its spread. Fewer than 1 % of the pixels in common: no change."""
     ok = (out.alpha.detach() > cfg.alpha_mask) & (obs_depth > 0) & (obs_rgb.sum(-1) > cfg.rgb_boundary_threshold)
     if int(ok.sum()) < max(64, ok.numel() // 100):
         return NO_EXPOSURE
-    o = obs_rgb.mean(-1)[ok].double()
-    m = out.rgb.detach().mean(-1)[ok].double()
+    o, m = obs_rgb.mean(-1).double(), out.rgb.detach().mean(-1).double()
+    k = cfg.gn_exposure_block
+    if k > 1 and min(ok.shape) >= 4 * k:
+        # blocks at least 90 % in common; the few pixels outside barely move a block's mean
+        w = torch.nn.functional.avg_pool2d(ok.double()[None, None], k, k)[0, 0]
+        o = torch.nn.functional.avg_pool2d((o * ok)[None, None], k, k)[0, 0] / w.clamp_min(1e-12)
+        m = torch.nn.functional.avg_pool2d((m * ok)[None, None], k, k)[0, 0] / w.clamp_min(1e-12)
+        ok = w > 0.9
+        if int(ok.sum()) < 16:
+            return NO_EXPOSURE
+    o, m = o[ok], m[ok]
     q = torch.tensor([0.25, 0.5, 0.75], dtype=o.dtype, device=o.device)
     qo, qm = torch.quantile(o, q), torch.quantile(m, q)
     spread = float(qo[2] - qo[0])
