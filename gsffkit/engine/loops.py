@@ -21,7 +21,7 @@ At a new keyframe ``n`` (after tracking, before growth):
    predecessor by the second registration; the loop edge joins ``a`` to ``n``. Chain edges
    are weighted by the inverse square of their motion (drift grows with distance travelled),
    the loop edge ``loop_weight`` times the stiffest chain edge.
-4. **Apply** (gsffkit.engine.slam). Each moved keyframe's world correction
+4. **Apply** (gsffkit.engine.closure). Each moved keyframe's world correction
    ``C_k = T_k' T_k^-1`` (camera-to-world) moves the Gaussians it created and its own pose;
    the frames between two keyframes get the geodesic blend of their corrections.
 

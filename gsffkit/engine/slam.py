@@ -32,12 +32,12 @@ import numpy as np
 import torch
 
 from gsffkit.engine import checkpoint as ckpt
+from gsffkit.engine import closure, mapping, quality, tracking
 from gsffkit.engine import features as feat
-from gsffkit.engine import loops, mapping, quality, tracking
 from gsffkit.engine.config import SlamConfig
-from gsffkit.engine.keyframes import Keyframe, KeyframeDecision, decide
-from gsffkit.engine.lie import invert_se3, se3_exp, se3_log
-from gsffkit.engine.render import RenderOutput
+from gsffkit.engine.context import NewKeyframe, RunContext, add_time, count, keyframe_view, load_images, mapping_colour
+from gsffkit.engine.keyframes import Keyframe, decide
+from gsffkit.engine.lie import se3_exp, se3_log
 from gsffkit.engine.state import SlamResult, SlamState, new_state
 from gsffkit.errors import EngineError, where
 from gsffkit.structures import Intrinsics, Observation, PriorSource
@@ -86,45 +86,6 @@ SlamEvent = Union[FrameTracked, KeyframeAdded, MapUpdated]
 EventFn = Callable[[SlamEvent], None]
 
 
-@dataclass(frozen=True)
-class _Run:
-    """What stays fixed over one run of the loop."""
-
-    observations: Sequence[Observation]
-    priors: PriorSource | None
-    num_classes: int  # label channels the feature pass trains (0: no feature pass)
-    cfg: SlamConfig
-    callback: EventFn | None
-    device: torch.device
-    prior_dim: int = 0  # M of a feature prior (0: none; gsffkit.engine.features eq. 11)
-
-
-@dataclass(frozen=True)
-class _NewKeyframe:
-    """The frame that was just tracked and chosen as a keyframe."""
-
-    position: int
-    obs: Observation
-    rgb: torch.Tensor  # [H, W, 3] on the run's device
-    depth: torch.Tensor  # [H, W]
-    tracking_intrinsics: Intrinsics  # of the tracking resolution (cfg.tracking_downscale)
-    world_to_cam: torch.Tensor  # [4, 4] float64, CPU
-    world_to_cam_dev: torch.Tensor  # the same on the device, in the map's dtype
-    rendered: RenderOutput | None  # the render at the tracked pose (tracking resolution)
-    decision: KeyframeDecision
-    exposure: tuple[float, float] = (1.0, 0.0)  # tracking's (gain, bias) for this frame
-
-
-def _add_time(state: SlamState, stage: str, t0: float) -> float:
-    t = time.perf_counter()
-    state.timings[stage] = state.timings.get(stage, 0.0) + (t - t0)
-    return t
-
-
-def _count(state: SlamState, key: str, n: int = 1) -> None:
-    state.counts[key] = state.counts.get(key, 0) + int(n)
-
-
 # ----------------------------------------------------------------------------- the loop
 def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cfg: SlamConfig, *,
              callback: EventFn | None = None, checkpoint_dir: str | Path | None = None, resume: bool = False,
@@ -145,7 +106,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
     device = torch.device(device)
     num_classes = _check_priors(priors, cfg)
     prior_dim = int(priors.feature_dim) if priors is not None and priors.kind == "features" and cfg.features.enabled else 0
-    run = _Run(observations, priors, num_classes, cfg, callback, device, prior_dim)
+    run = RunContext(observations, priors, num_classes, cfg, callback, device, prior_dim)
     total = len(observations)
     if total == 0:
         raise EngineError("no observations to process" + where(param="frames"))
@@ -161,7 +122,7 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
     start_pos = state.position
     for pos in range(state.position, total):
         obs = observations[pos]
-        rgb, depth = _images(obs, device)
+        rgb, depth = load_images(obs, device)
         t0 = time.perf_counter()
         trgb, tdepth, tintr = downscale_images(rgb, depth, obs.intrinsics, cfg.tracking_downscale)
         iters, residual, converged = 0, float("nan"), True
@@ -182,21 +143,21 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
                     rendered = res.render
             except EngineError as exc:
                 log.warning("tracking failed at frame %d (%s); keeping the initial pose", obs.index, exc)
-                _count(state, "tracking_failures")
+                count(state, "tracking_failures")
                 w2c = init.detach().to("cpu", torch.float64)
                 converged = False
             if not bool(torch.isfinite(w2c).all()):
                 raise EngineError("tracking produced a non-finite pose" + where(frame=obs.index))
         state.world_to_cams.append(w2c)
         state.frame_indices.append(int(obs.index))
-        t0 = _add_time(state, "tracking", t0)
+        t0 = add_time(state, "tracking", t0)
 
         # keyframe rule on the visibility at the tracked pose
         w2c_dev = w2c.to(device, state.gmap.means.dtype)
         if rendered is None and len(state.gmap):
             with torch.no_grad():
                 rendered = mapping.render_map(state.gmap, tintr, w2c_dev, cfg.render)
-            _count(state, "renders")
+            count(state, "renders")
         visible = rendered.visible if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
         _record_quality(state, pos, int(obs.index), residual,
                         quality.inlier_ratio(rendered, tdepth, cfg.tracking.quality_depth_tol) if pos else float("nan"),
@@ -206,20 +167,20 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         median_depth = float(valid.median()) if valid.numel() else 1.0
         decision = decide(visible, w2c, last.visible if last else None, last.world_to_cam if last else None,
                           state.frames_since_keyframe + 1, median_depth, cfg.keyframes)
-        t0 = _add_time(state, "keyframes", t0)
+        t0 = add_time(state, "keyframes", t0)
 
         if decision.is_keyframe:
-            _keyframe(state, _NewKeyframe(pos, obs, rgb, depth, tintr, w2c, w2c_dev, rendered, decision, exposure),
+            _keyframe(state, NewKeyframe(pos, obs, rgb, depth, tintr, w2c, w2c_dev, rendered, decision, exposure),
                       run)
             state.frames_since_keyframe = 0
         else:
             state.frames_since_keyframe += 1
         state.position = pos + 1
-        _count(state, "frames")
+        count(state, "frames")
         if decision.is_keyframe and checkpoint_dir is not None:
             t0 = time.perf_counter()
             ckpt.save(checkpoint_dir, state, cfg, observations)
-            _add_time(state, "checkpoint", t0)
+            add_time(state, "checkpoint", t0)
         elapsed = time.perf_counter() - t_start
         if callback is not None:
             callback(FrameTracked(pos, obs.index, total, w2c.numpy().copy(), decision.is_keyframe,
@@ -275,9 +236,9 @@ def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, c
         ratio = quality.inlier_ratio(cand.render, depth, tc.quality_depth_tol)
         if math.isfinite(ratio) and ratio > best:
             res, best, recovered = cand, ratio, True
-    _count(state, "tracking_retries")
+    count(state, "tracking_retries")
     if recovered:
-        _count(state, "tracking_recoveries")
+        count(state, "tracking_recoveries")
         log.info("frame %d: tracking retried with a wider search; depth inlier ratio now %.2f", index, best)
     return res
 
@@ -291,7 +252,7 @@ def _record_quality(state: SlamState, pos: int, index: int, residual: float, inl
     q = quality.assess(state.quality, pos, index, residual, inliers, iterations, converged, cfg.tracking)
     state.quality.append(q)
     if q.degraded:
-        _count(state, "tracking_degraded")
+        count(state, "tracking_degraded")
         if state.counts["tracking_degraded"] <= WARN_FRAMES:
             log.warning("tracking degraded at frame %d (%s): depth inlier ratio %.2f, residual %.4g%s", index,
                         q.degraded, inliers, residual, "" if converged else ", not converged")
@@ -320,52 +281,12 @@ def downscale_images(rgb: torch.Tensor, depth: torch.Tensor, intr, factor: int):
     return r, d, cropped.resized(w, h)
 
 
-def _images(obs: Observation, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    rgb = torch.as_tensor(np.ascontiguousarray(obs.rgb), dtype=torch.float32, device=device)
-    depth = torch.as_tensor(np.ascontiguousarray(obs.depth), dtype=torch.float32, device=device)
-    if rgb.dim() != 3 or rgb.shape[-1] != 3 or depth.shape != rgb.shape[:2]:
-        raise EngineError(f"observation rgb {tuple(rgb.shape)} / depth {tuple(depth.shape)} are not HxWx3 / HxW"
-                          + where(frame=obs.index, param="rgb"))
-    if (obs.intrinsics.width, obs.intrinsics.height) != (rgb.shape[1], rgb.shape[0]):
-        raise EngineError(f"intrinsics are {obs.intrinsics.width}x{obs.intrinsics.height} but the image is "
-                          f"{rgb.shape[1]}x{rgb.shape[0]}" + where(frame=obs.index, param="intrinsics"))
-    return rgb, depth
-
-
-def _mapping_colour(rgb: torch.Tensor, exposure: tuple[float, float], cfg: SlamConfig) -> torch.Tensor:
-    """A keyframe's colour as growth and mapping see it: in the map's exposure when
-    ``mapping.exposure_compensation`` is on, else as observed."""
-    return mapping.compensate_exposure(rgb, exposure) if cfg.mapping.exposure_compensation else rgb
-
-
-def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, run: _Run,
-                  exposure: tuple[float, float] = (1.0, 0.0)) -> mapping.View:
-    """The cached mapping view of the keyframe at ``position`` (re-read if not cached), its
-    colour in the map's exposure (``MappingConfig.exposure_compensation``)."""
-    v = state.views.get(position)
-    if v is None:
-        obs = run.observations[position]
-        rgb, depth = _images(obs, run.device)
-        rgb = _mapping_colour(rgb, exposure, run.cfg)
-        labels = None
-        if run.num_classes and run.priors is not None:
-            pf = run.priors.get(obs.index)
-            if pf is not None and pf.labels is not None:
-                labels = torch.as_tensor(np.asarray(pf.labels), dtype=torch.int64, device=run.device)
-                if labels.shape != depth.shape:
-                    raise EngineError(f"prior labels {tuple(labels.shape)} do not match the image "
-                                      f"{tuple(depth.shape)}" + where(frame=obs.index, param="priors"))
-        v = mapping.View(rgb, depth, obs.intrinsics, world_to_cam, labels)
-        state.views[position] = v
-    return v
-
-
-def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
+def _keyframe(state: SlamState, new: NewKeyframe, run: RunContext) -> None:
     """Grow, map, prune and (with a label prior) train features for keyframe ``new``."""
     if run.cfg.loops.enabled:
         t0 = time.perf_counter()
-        new = _close_loop(state, new, run)
-        _add_time(state, "loops", t0)
+        new = closure.close_loop(state, new, run)
+        add_time(state, "loops", t0)
     cfg, callback, device, num_classes = run.cfg, run.callback, run.device, run.num_classes
     pos, obs, depth, rendered = new.position, new.obs, new.depth, new.rendered
     w2c_dev = new.world_to_cam_dev
@@ -374,7 +295,7 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
     if full is None and len(state.gmap):
         with torch.no_grad():
             full = mapping.render_map(state.gmap, obs.intrinsics, w2c_dev, cfg.render)
-        _count(state, "renders")
+        count(state, "renders")
     first = len(state.keyframes) == 0
     kid = len(state.keyframes)
     if first:
@@ -382,10 +303,10 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         max_depth = float(valid.max()) if valid.numel() else 0.0
         state.scene_radius = max_depth / cfg.mapping.scene_radius_depth_ratio
     rho = cfg.mapping.first_rho_pc if (first and cfg.mapping.first_rho_pc is not None) else cfg.mapping.rho_pc
-    state.gmap, added = mapping.grow(state.gmap, _mapping_colour(new.rgb, new.exposure, cfg), depth,
+    state.gmap, added = mapping.grow(state.gmap, mapping_colour(new.rgb, new.exposure, cfg), depth,
                                      obs.intrinsics, w2c_dev, full, cfg.mapping, state.generator, kid, rho)
-    _count(state, "added", added)
-    t0 = _add_time(state, "growth", t0)
+    count(state, "added", added)
+    t0 = add_time(state, "growth", t0)
 
     # window cutoff with the visibility seen before growth (refreshed after mapping below)
     seen = rendered.visible.clone() if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
@@ -404,7 +325,7 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
     free = [j < cfg.mapping.pose_window and ids[j] != 0 for j in range(len(ids))]
     state.gmap, mstats = mapping.optimise(state.gmap, views, cfg.mapping, cfg.render, state.generator, iters,
                                           free_poses=free)
-    _count(state, "mapping_renders", mstats.renders)
+    count(state, "mapping_renders", mstats.renders)
     for j, kf_id in enumerate(ids):
         if free[j]:
             _move_keyframe(state, kf_id, mstats.world_to_cams[j], cfg.mapping.pose_correction)
@@ -414,14 +335,14 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
     pruned = before - len(state.gmap)
     if pruned:
         state.keyframes.apply_keep(keep)
-    _count(state, "pruned", pruned)
+    count(state, "pruned", pruned)
     # refresh the new keyframe's visibility now that its own Gaussians exist (MonoGS updates
     # keyframe visibility during mapping)
     with torch.no_grad():
         out = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, cfg.render)  # as frames
     state.keyframes.keyframes[kid].visible = out.visible.clone()
-    _count(state, "renders")
-    t0 = _add_time(state, "mapping", t0)
+    count(state, "renders")
+    t0 = add_time(state, "mapping", t0)
 
     fstats_loss = float("nan")
     if num_classes:
@@ -429,15 +350,15 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         state.gmap, fstats = feat.optimise_features(state.gmap, lviews, num_classes, cfg.features, cfg.render,
                                                     state.generator)
         fstats_loss = fstats.final_loss
-        _count(state, "feature_renders", fstats.renders)
-        _add_time(state, "features", t0)
+        count(state, "feature_renders", fstats.renders)
+        add_time(state, "features", t0)
     elif run.prior_dim:  # a feature prior (eq. 11)
         state.gmap, state.decoder, fstats = feat.optimise_feature_priors(
             state.gmap, _decoder(state, run), _feature_views(state, ids, views, run), cfg.features, cfg.render,
             state.generator)
         fstats_loss = fstats.final_loss
-        _count(state, "feature_renders", fstats.renders)
-        _add_time(state, "features", t0)
+        count(state, "feature_renders", fstats.renders)
+        add_time(state, "features", t0)
     if not cfg.cache_keyframes:  # keep only the window's views; replay views are re-read
         keep_pos = {state.keyframes.keyframes[i].position for i in state.keyframes.window}
         state.views = {p: v for p, v in state.views.items() if p in keep_pos}
@@ -448,128 +369,7 @@ def _keyframe(state: SlamState, new: _NewKeyframe, run: _Run) -> None:
         callback(MapUpdated(pos, int(obs.index), len(state.gmap), pruned, mstats.final_loss, fstats_loss))
 
 
-def _register_keyframe(state: SlamState, new: _NewKeyframe, source, k: int, run: _Run) -> loops.Registration | None:
-    """ICP of the new keyframe's depth cloud ``source`` onto keyframe k's depth, from their
-    current poses."""
-    kf = state.keyframes.keyframes[k]
-    view = keyframe_view(state, kf.position, kf.world_to_cam.to(run.device, torch.float32), run, kf.exposure)
-    target = loops.depth_cloud(view.depth, view.intrinsics, run.cfg.loops, normals=True)
-    reg = loops.register_clouds(source, target, kf.world_to_cam @ invert_se3(new.world_to_cam), run.cfg.loops)
-    if reg is None:
-        log.debug("frame %d: loop check: no registration onto keyframe %d", new.obs.index, k)
-    return reg
-
-
-def _close_loop(state: SlamState, new: _NewKeyframe, run: _Run) -> _NewKeyframe:
-    """Check keyframe ``new`` for a loop and apply the pose-graph correction
-    (gsffkit.engine.loops); returns ``new`` at its corrected pose (unchanged without a loop)."""
-    lc = run.cfg.loops
-    kfs = state.keyframes.keyframes
-    kid = len(kfs)
-    if new.rendered is None or kid <= lc.min_gap:
-        return new
-    if not loops.icp_available():
-        if not state.counts.get("loop_unavailable"):
-            log.warning("loop closure needs open3d (pip install open3d-cpu); running without it "
-                        "(--set loops.enabled=false silences this)")
-        _count(state, "loop_unavailable")
-        return new
-    found = loops.find_candidates(new.rendered.visible, [k.visible for k in kfs], kid, lc,
-                                  [new.position - k.position for k in kfs])
-    if not found:
-        return new
-    _count(state, "loop_checks")
-    source = loops.depth_cloud(new.depth, new.obs.intrinsics, lc, normals=False)
-    for cand in found:
-        reg = _register_keyframe(state, new, source, cand.anchor, run)
-        if reg is not None:
-            break
-    else:
-        return new
-    recent = _register_keyframe(state, new, source, kid - 1, run)
-    if recent is None:
-        return new
-    t_loop = invert_se3(kfs[cand.anchor].world_to_cam) @ reg.relative
-    t_recent = invert_se3(kfs[kid - 1].world_to_cam) @ recent.relative
-    diff = invert_se3(t_recent) @ t_loop
-    size = loops.motion_size(diff, lc.rotation_scale)
-    if not lc.min_correction <= size <= lc.max_correction:
-        log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m, not corrected",
-                  new.obs.index, cand.anchor, size)
-        return new
-    nodes, out = _loop_graph(state, cand.anchor, t_recent, t_loop, lc)
-    w2c = _apply_loop(state, cand.anchor, new.position, nodes, out, new.world_to_cam)
-    w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
-    with torch.no_grad():
-        rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
-    _count(state, "renders")
-    _count(state, "loop_closures")
-    closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - cand.anchor - 1,
-                                float(diff[:3, 3].norm()), math.degrees(float(se3_log(diff)[3:].norm())),
-                                reg.fitness)
-    state.loops.append(closure)
-    log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
-             closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
-             closure.keyframes_moved)
-    return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
-
-
-def _loop_graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
-                lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """The pose graph of a closure (gsffkit.engine.loops step 3): nodes are keyframes
-    ``anchor`` (fixed) .. the newest, then the new keyframe at ``t_recent``; returns the
-    nodes' camera-to-world poses before and after optimisation."""
-    kfs = state.keyframes.keyframes
-    nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in kfs[anchor:]] + [t_recent])
-    edges = []
-    for j in range(len(nodes) - 1):
-        rel = invert_se3(nodes[j]) @ nodes[j + 1]
-        edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
-    stiffest = max(e.weight for e in edges)
-    edges.append(loops.Edge(0, len(nodes) - 1, invert_se3(nodes[0]) @ t_loop, lc.loop_weight * stiffest))
-    return nodes, loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges,
-                                            lc.graph_iterations, lc.rotation_scale)
-
-
-def _apply_loop(state: SlamState, anchor: int, position: int, nodes: torch.Tensor, poses: torch.Tensor,
-                tracked: torch.Tensor) -> torch.Tensor:
-    """Move keyframes ``anchor+1 ..`` from ``nodes`` to ``poses`` (camera-to-world, the new
-    keyframe last), their Gaussians and cached views with them, and every frame after the
-    anchor by the blend of its neighbouring keyframes' world corrections ``C = T' T^-1``;
-    returns the new keyframe's world_to_cam (``tracked`` is the one it was tracked at)."""
-    kfs = state.keyframes.keyframes
-    moved = range(anchor + 1, len(kfs))
-    corrections = {k: poses[k - anchor] @ invert_se3(nodes[k - anchor]) for k in moved}
-    _move_gaussians(state, corrections)
-    for k in moved:
-        kf = kfs[k]
-        kf.world_to_cam = kf.world_to_cam @ invert_se3(corrections[k])
-        view = state.views.get(kf.position)
-        if view is not None:
-            state.views[kf.position] = dataclasses.replace(view, world_to_cam=kf.world_to_cam.to(
-                view.world_to_cam.device, view.world_to_cam.dtype))
-    anchors = [(kfs[anchor].position, torch.eye(4, dtype=torch.float64))]
-    anchors += [(kfs[k].position, corrections[k]) for k in moved]
-    anchors.append((position, poses[-1] @ tracked))
-    for (p0, c0), (p1, c1) in zip(anchors[:-1], anchors[1:]):
-        for f in range(p0 + 1, p1 + 1):
-            state.world_to_cams[f] = state.world_to_cams[f] @ invert_se3(loops.blend(c0, c1, (f - p0) / (p1 - p0)))
-    return state.world_to_cams[position]
-
-
-def _move_gaussians(state: SlamState, corrections: dict[int, torch.Tensor]) -> None:
-    """Move the Gaussians created by keyframe k by the world transform ``corrections[k]``."""
-    g = state.gmap
-    means = g.means.clone()
-    for k, c in corrections.items():
-        sel = g.created_at == k
-        if bool(sel.any()):
-            c = c.to(means.device, means.dtype)
-            means[sel] = means[sel] @ c[:3, :3].T + c[:3, 3]
-    state.gmap = dataclasses.replace(g, means=means)
-
-
-def _decoder(state: SlamState, run: _Run) -> feat.FeatureDecoder:
+def _decoder(state: SlamState, run: RunContext) -> feat.FeatureDecoder:
     """The run's eq. 11 decoder, created at the first feature pass (seeded by cfg.seed)."""
     if state.decoder is None:
         vocab = getattr(run.priors, "vocabulary", None)
@@ -581,7 +381,7 @@ def _decoder(state: SlamState, run: _Run) -> feat.FeatureDecoder:
     return state.decoder
 
 
-def _feature_views(state: SlamState, ids: list[int], views: list[mapping.View], run: _Run) -> list[feat.FeatureView]:
+def _feature_views(state: SlamState, ids: list[int], views: list[mapping.View], run: RunContext) -> list[feat.FeatureView]:
     """The feature-prior views of keyframes ``ids`` (mapping ``views``, same order), at their
     current poses; keyframes whose frame has no prior (sparse priors) are left out."""
     out = []

@@ -196,8 +196,8 @@ def _drifted_state():
     import dataclasses
     from types import SimpleNamespace
 
-    from gsffkit.engine import slam
     from gsffkit.engine.config import SlamConfig
+    from gsffkit.engine.context import NewKeyframe, RunContext
     from gsffkit.engine.keyframes import Keyframe, KeyframeDecision
     from gsffkit.engine.mapping import View
     from gsffkit.engine.state import new_state
@@ -228,10 +228,10 @@ def _drifted_state():
         state.frame_indices.append(p)
     w2c_new = invert_se3(_est_c2w(12))
     obs = SimpleNamespace(index=24, intrinsics=intr)
-    new = slam._NewKeyframe(24, obs, torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(_true_c2w(12))), intr,
-                            w2c_new, w2c_new.float(), SimpleNamespace(visible=first_half.clone()),
-                            KeyframeDecision(True, 0.5, 0.0, 0.0, "overlap"))
-    return state, new, slam._Run([], None, 0, cfg, None, torch.device("cpu"))
+    new = NewKeyframe(24, obs, torch.zeros(60, 80, 3), _plane_depth(intr, invert_se3(_true_c2w(12))), intr,
+                      w2c_new, w2c_new.float(), SimpleNamespace(visible=first_half.clone()),
+                      KeyframeDecision(True, 0.5, 0.0, 0.0, "overlap"))
+    return state, new, RunContext([], None, 0, cfg, None, torch.device("cpu"))
 
 
 def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back():
@@ -239,14 +239,14 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
     Gaussians alone, move every drifted keyframe towards the truth and its Gaussians by the
     same correction, and the frames with them."""
     pytest.importorskip("open3d")
-    from gsffkit.engine import slam
+    from gsffkit.engine.closure import close_loop
 
     state, new, run = _drifted_state()
     n = len(state.gmap)
     before_means = state.gmap.means.clone()
     before = [invert_se3(k.world_to_cam) for k in state.keyframes.keyframes]
 
-    out = slam._close_loop(state, new, run)
+    out = close_loop(state, new, run)
 
     assert len(state.loops) == 1 and state.counts["loop_closures"] == 1
     closure = state.loops[0]
@@ -272,15 +272,15 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
 
 
 def test_close_loop_without_open3d_warns_and_changes_nothing(monkeypatch, caplog):
-    from gsffkit.engine import slam
+    from gsffkit.engine.closure import close_loop
 
     state, new, run = _drifted_state()
     means = state.gmap.means.clone()
     poses = [T.clone() for T in state.world_to_cams]
     monkeypatch.setattr(loops, "icp_available", lambda: False)
-    with caplog.at_level("WARNING", logger="gsffkit.engine.slam"):
-        assert slam._close_loop(state, new, run) is new
-        slam._close_loop(state, new, run)
+    with caplog.at_level("WARNING", logger="gsffkit.engine.closure"):
+        assert close_loop(state, new, run) is new
+        close_loop(state, new, run)
     assert [r.getMessage() for r in caplog.records].count(caplog.records[0].getMessage()) == 1  # warned once
     assert "open3d" in caplog.records[0].getMessage()
     assert state.counts["loop_unavailable"] == 2 and not state.loops

@@ -1,0 +1,141 @@
+"""Loop closure in the running engine: the glue between the method in
+:mod:`gsffkit.engine.loops` (candidates, ICP, the pose graph) and the SLAM state. A new
+keyframe is checked before it is grown (gsffkit.engine.slam); when a loop closes, the
+keyframes since the anchor, their Gaussians, cached views and the frames in between move by
+the graph's corrections, and the new keyframe continues at its corrected pose."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+
+import torch
+
+from gsffkit.engine import loops, mapping
+from gsffkit.engine.context import NewKeyframe, RunContext, count, keyframe_view
+from gsffkit.engine.lie import invert_se3, se3_log
+from gsffkit.engine.state import SlamState
+
+log = logging.getLogger(__name__)
+
+
+def _register(state: SlamState, new: NewKeyframe, source, k: int, run: RunContext) -> loops.Registration | None:
+    """ICP of the new keyframe's depth cloud ``source`` onto keyframe k's depth, from their
+    current poses."""
+    kf = state.keyframes.keyframes[k]
+    view = keyframe_view(state, kf.position, kf.world_to_cam.to(run.device, torch.float32), run, kf.exposure)
+    target = loops.depth_cloud(view.depth, view.intrinsics, run.cfg.loops, normals=True)
+    reg = loops.register_clouds(source, target, kf.world_to_cam @ invert_se3(new.world_to_cam), run.cfg.loops)
+    if reg is None:
+        log.debug("frame %d: loop check: no registration onto keyframe %d", new.obs.index, k)
+    return reg
+
+
+def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyframe:
+    """Check keyframe ``new`` for a loop and apply the pose-graph correction
+    (gsffkit.engine.loops); returns ``new`` at its corrected pose (unchanged without a loop)."""
+    lc = run.cfg.loops
+    kfs = state.keyframes.keyframes
+    kid = len(kfs)
+    if new.rendered is None or kid <= lc.min_gap:
+        return new
+    if not loops.icp_available():
+        if not state.counts.get("loop_unavailable"):
+            log.warning("loop closure needs open3d (pip install open3d-cpu); running without it "
+                        "(--set loops.enabled=false silences this)")
+        count(state, "loop_unavailable")
+        return new
+    found = loops.find_candidates(new.rendered.visible, [k.visible for k in kfs], kid, lc,
+                                  [new.position - k.position for k in kfs])
+    if not found:
+        return new
+    count(state, "loop_checks")
+    source = loops.depth_cloud(new.depth, new.obs.intrinsics, lc, normals=False)
+    for cand in found:
+        reg = _register(state, new, source, cand.anchor, run)
+        if reg is not None:
+            break
+    else:
+        return new
+    recent = _register(state, new, source, kid - 1, run)
+    if recent is None:
+        return new
+    t_loop = invert_se3(kfs[cand.anchor].world_to_cam) @ reg.relative
+    t_recent = invert_se3(kfs[kid - 1].world_to_cam) @ recent.relative
+    diff = invert_se3(t_recent) @ t_loop
+    size = loops.motion_size(diff, lc.rotation_scale)
+    if not lc.min_correction <= size <= lc.max_correction:
+        log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m, not corrected",
+                  new.obs.index, cand.anchor, size)
+        return new
+    nodes, out = _graph(state, cand.anchor, t_recent, t_loop, lc)
+    w2c = _apply(state, cand.anchor, new.position, nodes, out, new.world_to_cam)
+    w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
+    with torch.no_grad():
+        rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
+    count(state, "renders")
+    count(state, "loop_closures")
+    closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - cand.anchor - 1,
+                                float(diff[:3, 3].norm()), math.degrees(float(se3_log(diff)[3:].norm())),
+                                reg.fitness)
+    state.loops.append(closure)
+    log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
+             closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
+             closure.keyframes_moved)
+    return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
+
+
+def _graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
+                lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pose graph of a closure (gsffkit.engine.loops step 3): nodes are keyframes
+    ``anchor`` (fixed) .. the newest, then the new keyframe at ``t_recent``; returns the
+    nodes' camera-to-world poses before and after optimisation."""
+    kfs = state.keyframes.keyframes
+    nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in kfs[anchor:]] + [t_recent])
+    edges = []
+    for j in range(len(nodes) - 1):
+        rel = invert_se3(nodes[j]) @ nodes[j + 1]
+        edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
+    stiffest = max(e.weight for e in edges)
+    edges.append(loops.Edge(0, len(nodes) - 1, invert_se3(nodes[0]) @ t_loop, lc.loop_weight * stiffest))
+    return nodes, loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges,
+                                            lc.graph_iterations, lc.rotation_scale)
+
+
+def _apply(state: SlamState, anchor: int, position: int, nodes: torch.Tensor, poses: torch.Tensor,
+                tracked: torch.Tensor) -> torch.Tensor:
+    """Move keyframes ``anchor+1 ..`` from ``nodes`` to ``poses`` (camera-to-world, the new
+    keyframe last), their Gaussians and cached views with them, and every frame after the
+    anchor by the blend of its neighbouring keyframes' world corrections ``C = T' T^-1``;
+    returns the new keyframe's world_to_cam (``tracked`` is the one it was tracked at)."""
+    kfs = state.keyframes.keyframes
+    moved = range(anchor + 1, len(kfs))
+    corrections = {k: poses[k - anchor] @ invert_se3(nodes[k - anchor]) for k in moved}
+    _move_gaussians(state, corrections)
+    for k in moved:
+        kf = kfs[k]
+        kf.world_to_cam = kf.world_to_cam @ invert_se3(corrections[k])
+        view = state.views.get(kf.position)
+        if view is not None:
+            state.views[kf.position] = dataclasses.replace(view, world_to_cam=kf.world_to_cam.to(
+                view.world_to_cam.device, view.world_to_cam.dtype))
+    anchors = [(kfs[anchor].position, torch.eye(4, dtype=torch.float64))]
+    anchors += [(kfs[k].position, corrections[k]) for k in moved]
+    anchors.append((position, poses[-1] @ tracked))
+    for (p0, c0), (p1, c1) in zip(anchors[:-1], anchors[1:]):
+        for f in range(p0 + 1, p1 + 1):
+            state.world_to_cams[f] = state.world_to_cams[f] @ invert_se3(loops.blend(c0, c1, (f - p0) / (p1 - p0)))
+    return state.world_to_cams[position]
+
+
+def _move_gaussians(state: SlamState, corrections: dict[int, torch.Tensor]) -> None:
+    """Move the Gaussians created by keyframe k by the world transform ``corrections[k]``."""
+    g = state.gmap
+    means = g.means.clone()
+    for k, c in corrections.items():
+        sel = g.created_at == k
+        if bool(sel.any()):
+            c = c.to(means.device, means.dtype)
+            means[sel] = means[sel] @ c[:3, :3].T + c[:3, 3]
+    state.gmap = dataclasses.replace(g, means=means)
