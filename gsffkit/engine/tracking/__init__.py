@@ -43,7 +43,9 @@ Two solvers share one objective family (paper eq. 6, :mod:`gsffkit.engine.losses
        linearisation vanishes; each render cuts the error ~10x on a consistent map, so 3-4
        renders suffice for motions of a few cm.
 
-``final_loss`` is eq. 6 at the last rendered pose for both solvers, so they can be compared.
+``final_loss`` is eq. 6 at the last rendered pose for both solvers, so they can be compared
+(gn's with the observation in the exposure it matched, ``gn_exposure``; (1, 0) on a fixed-
+exposure camera, up to the match's noise).
 All tensors follow the map's device and dtype; nothing random is drawn (deterministic on CPU).
 
 On float32 CPU maps, gn's two inner loops (each iteration's normal equations, each model

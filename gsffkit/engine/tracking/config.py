@@ -149,7 +149,8 @@ class TrackingResult:
     renders: renderer calls made (with a backend whose per-Gaussian outputs cost an extra pass,
         gsplat, one more no-grad render gives the returned ``render`` its visibility).
     converged: the final update norm fell below ``converge_eps``.
-    final_loss: eq. 6 at the last rendered pose (``render_world_to_cam``).
+    final_loss: eq. 6 at the last rendered pose (``render_world_to_cam``); gn: with the
+        observation in its matched ``exposure``.
     seconds: wall time of the call.
     loss_history: eq. 6 at every render, in order.
     render: the last render (detached), e.g. for the keyframe rule's visibility.

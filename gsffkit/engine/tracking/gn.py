@@ -424,9 +424,12 @@ def _track_gn(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settin
         render_T = T.to(T0.dtype)
         with torch.no_grad():
             out = _render(gmap, K, render_T, settings, per_gaussian=per_gaussian)
-            history.append(float(_loss(out, obs_rgb, obs_depth, edge, cfg, frame).total))
             if cfg.gn_exposure and _uses_color(cfg):
                 exposure = estimate_exposure(obs_rgb, obs_depth, out, cfg)
+            # eq. 6 with the observation in the map's exposure: an auto-exposure camera drifting
+            # away from the map's exposure would otherwise read as a worsening fit
+            matched = obs_rgb if exposure == NO_EXPOSURE else obs_rgb * exposure.gain + exposure.bias
+            history.append(float(_loss(out, matched, obs_depth, edge, cfg, frame).total))
             levels = _build_levels(obs, out, cfg, exposure)
             M = torch.eye(4, dtype=torch.float64, device=T0.device)
             for lv in levels:
