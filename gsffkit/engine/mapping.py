@@ -116,7 +116,7 @@ class MappingConfig:
     benchmarks/results/tracking_ablation.md, with ``tracking.gn_exposure_block`` 4): the
     synthetic auto-exposure scenes office 1.13 -> 0.66 cm and clutter 0.45 -> 0.30, TUM
     fr1/rpy 2.74 -> 2.78; on fixed exposure it costs a little (corridor 0.39 -> 0.46, handheld
-    0.24 -> 0.28), within the 0.5 cm goal. Switching it on only once the exposure is seen to
+    0.24 -> 0.27), within the 0.5 cm goal. Switching it on only once the exposure is seen to
     change (a brightness-ratio test) was tried: TUM fr1/rpy 5.0-16 cm, whichever way the
     earlier keyframes were treated."""
     lr_pose_rot: float = bounded(0.003 * 0.5, ge=0)
