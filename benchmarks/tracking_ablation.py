@@ -35,6 +35,8 @@ VARIANTS = (
     "no-exposure-compensation:mapping.exposure_compensation=false",
     "per-pixel-no-compensation:tracking.gn_exposure_block=1,mapping.exposure_compensation=false",
     "loop-floor-2cm:loops.min_correction=0.02",
+    "loop-fitness-0.5:loops.min_fitness=0.5",
+    "loop-no-rotation-cap:loops.max_rotation_deg=180",
     "lambda_m-0.5:mapping.lambda_m=0.5",
     "pose-window-8:mapping.pose_window=8",
     "renders-6:tracking.gn_renders=6",

@@ -65,9 +65,10 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
     t_recent = invert_se3(kfs[kid - 1].world_to_cam) @ recent.relative
     diff = invert_se3(t_recent) @ t_loop
     size = loops.motion_size(diff, lc.rotation_scale)
-    if not lc.min_correction <= size <= lc.max_correction:
-        log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m, not corrected",
-                  new.obs.index, cand.anchor, size)
+    degrees = math.degrees(float(se3_log(diff)[3:].norm()))
+    if not lc.min_correction <= size <= lc.max_correction or degrees > lc.max_rotation_deg:
+        log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m (%.2f deg), "
+                  "not corrected", new.obs.index, cand.anchor, size, degrees)
         return new
     nodes, out = _graph(state, cand.anchor, t_recent, t_loop, lc)
     w2c = _apply(state, cand.anchor, new.position, nodes, out, new.world_to_cam)

@@ -26,8 +26,9 @@ At a new keyframe ``n`` (after tracking, before growth):
    the frames between two keyframes get the geodesic blend of their corrections.
 
 A disagreement between the two registrations under ``min_correction`` is left to mapping; one
-over ``max_correction`` is taken for a false match. The ICP is Open3D's; where it does not
-import, the engine warns once and runs without loop closure.
+over ``max_correction``, or rotating by more than ``max_rotation_deg``, is taken for a false
+match. The ICP is Open3D's; where it does not import, the engine warns once and runs without
+loop closure.
 """
 
 from __future__ import annotations
@@ -74,14 +75,23 @@ class LoopConfig:
     """Metres: voxel size the depth clouds are thinned to before ICP."""
     icp_max_distance: float = bounded(0.1, gt=0)
     """Metres: correspondence distance of the first ICP scale; each of the three scales halves it."""
-    min_fitness: float = bounded(0.5, ge=0, le=1)
-    """Share of the new keyframe's points with a correspondence at the last ICP scale."""
+    min_fitness: float = bounded(0.3, ge=0, le=1)
+    """Share of the new keyframe's points with a correspondence at the last ICP scale. Ours
+    (benchmarks/results/tracking_ablation.md): 0.3 lets redkitchen 300-599 close its loop at
+    frame 442 (fitness 0.33), before the tracker snaps onto the old map; with the rotation cap
+    (``max_rotation_deg``) 300-599 goes 4.03 -> 3.17 cm and 0-599 3.50 -> 3.00; without the cap,
+    0.3 let in the false closures of 0-299 (fitness 0.45, 3.3-3.9 deg)."""
     min_correction: float = bounded(0.03, ge=0)
     """Metres (rotation counted as ``rotation_scale`` metres per radian) under which the two
     registrations are taken to agree: ICP between distant Kinect keyframes is itself off by
     2-6 cm against 7-Scenes' ground truth. Ours (benchmarks/results/tracking_ablation.md):
     3 cm against 2 cm, redkitchen 0-599 3.77 -> 3.50 cm, 300-599 3.98 -> 4.03 (seed 1: 3.93
     -> 3.94), 0-299 1.72 (no closure either way)."""
+    max_rotation_deg: float = bounded(2.0, gt=0)
+    """Degrees of rotation over which the disagreement is taken for a false match. Ours: the
+    false closures on redkitchen 0-299 asked for 3.3-3.9 deg, consistently over ten checks
+    (an ICP bias between distant keyframes, not drift: that window's ATE without them is
+    1.72 cm); the true ones on 300-599 for 0.3-1.8 deg."""
     max_correction: float = bounded(0.3, gt=0)
     """Metres over which the disagreement is taken for a false match."""
     rotation_scale: float = bounded(1.0, gt=0)

@@ -189,7 +189,7 @@ def _est_c2w(k: float) -> torch.Tensor:
     return se3_exp(min(k, 12) / 12 * _DRIFT) @ _true_c2w(k)
 
 
-def _drifted_state():
+def _drifted_state(**loop_options):
     """Twelve keyframes (positions 0, 2, ..., 22) with ray-cast depth from their true poses and
     drifted estimates; half the map made by keyframe 0, half by keyframe 11; the new keyframe
     at position 24 sees keyframe 0's Gaussians again."""
@@ -205,7 +205,8 @@ def _drifted_state():
     from tests.helpers.tracking_scene import corner_scene
 
     intr = Intrinsics(fx=80.0, fy=80.0, cx=40.0, cy=30.0, width=80, height=60)
-    cfg = dataclasses.replace(SlamConfig(), loops=loops.LoopConfig(enabled=True, min_gap=10, min_gap_frames=20))
+    cfg = dataclasses.replace(SlamConfig(), loops=loops.LoopConfig(enabled=True, min_gap=10, min_gap_frames=20,
+                                                                    **loop_options))
     state = new_state(cfg)
     gmap = corner_scene(spacing=0.08)
     n = len(gmap)
@@ -269,6 +270,21 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
     for k in range(1, 12):
         assert torch.allclose(kfs[k].world_to_cam, state.world_to_cams[2 * k], atol=1e-9)  # the trajectory follows
         assert state.views[2 * k].world_to_cam.double().sub(kfs[k].world_to_cam).abs().max() < 1e-6
+
+
+def test_close_loop_refuses_a_rotation_over_max_rotation_deg():
+    """The same loop, 1.1 deg of drift: closed under the default cap (2 deg), refused under
+    0.5 deg with nothing moved (a long-baseline ICP that wants degrees is taken for a false match)."""
+    pytest.importorskip("open3d")
+    from gsffkit.engine.closure import close_loop
+
+    assert loops.LoopConfig().max_rotation_deg == 2.0
+    state, new, run = _drifted_state(max_rotation_deg=0.5)
+    means = state.gmap.means.clone()
+    poses = [T.clone() for T in state.world_to_cams]
+    assert close_loop(state, new, run) is new
+    assert not state.loops and state.counts["loop_checks"] == 1
+    assert state.gmap.means.equal(means) and all(a.equal(b) for a, b in zip(state.world_to_cams, poses))
 
 
 def test_close_loop_without_open3d_warns_and_changes_nothing(monkeypatch, caplog):
