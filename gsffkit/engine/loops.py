@@ -56,8 +56,9 @@ class LoopConfig:
 
     enabled: bool = True
     """Check every new keyframe for a loop (ours, measured on the suite of
-    benchmarks/tracking_suite.py: redkitchen 300-599 4.21 -> 3.98 cm, 0-599 4.67 -> 3.77,
-    the synthetic corridor 0.43 -> 0.39; no change on the other sequences)."""
+    benchmarks/tracking_suite.py with these thresholds: redkitchen 300-599 4.21 -> 3.17 cm,
+    0-599 4.67 -> 3.00; at the first thresholds the synthetic corridor 0.43 -> 0.39; no change
+    on the other sequences)."""
     min_gap: int = bounded(10, ge=1)
     """Keyframes between a candidate and the new keyframe, at least."""
     min_gap_frames: int = bounded(75, ge=0)
@@ -84,9 +85,9 @@ class LoopConfig:
     min_correction: float = bounded(0.03, ge=0)
     """Metres (rotation counted as ``rotation_scale`` metres per radian) under which the two
     registrations are taken to agree: ICP between distant Kinect keyframes is itself off by
-    2-6 cm against 7-Scenes' ground truth. Ours (benchmarks/results/tracking_ablation.md):
-    3 cm against 2 cm, redkitchen 0-599 3.77 -> 3.50 cm, 300-599 3.98 -> 4.03 (seed 1: 3.93
-    -> 3.94), 0-299 1.72 (no closure either way)."""
+    2-6 cm against 7-Scenes' ground truth. Ours (benchmarks/results/tracking_ablation.md, at
+    the former ``min_fitness`` 0.5): 3 cm against 2 cm, redkitchen 0-599 3.77 -> 3.50 cm,
+    300-599 3.98 -> 4.03 (seed 1: 3.93 -> 3.94), 0-299 1.72 (no closure either way)."""
     max_rotation_deg: float = bounded(2.0, gt=0)
     """Degrees of rotation over which the disagreement is taken for a false match. Ours: the
     false closures on redkitchen 0-299 asked for 3.3-3.9 deg, consistently over ten checks
