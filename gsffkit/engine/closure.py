@@ -13,7 +13,7 @@ import math
 import torch
 
 from gsffkit.engine import loops, mapping
-from gsffkit.engine.context import NewKeyframe, RunContext, count, keyframe_view
+from gsffkit.engine.context import NewKeyframe, RunContext, count, keyframe_view, move_view
 from gsffkit.engine.lie import invert_se3, se3_log
 from gsffkit.engine.state import SlamState
 
@@ -78,8 +78,7 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
     count(state, "renders")
     count(state, "loop_closures")
     closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - cand.anchor - 1,
-                                float(diff[:3, 3].norm()), math.degrees(float(se3_log(diff)[3:].norm())),
-                                reg.fitness)
+                                float(diff[:3, 3].norm()), degrees, reg.fitness)
     state.loops.append(closure)
     log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
              closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
@@ -88,7 +87,7 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
 
 
 def _graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
-                lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
+           lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The pose graph of a closure (gsffkit.engine.loops step 3): nodes are keyframes
     ``anchor`` (fixed) .. the newest, then the new keyframe at ``t_recent``; returns the
     nodes' camera-to-world poses before and after optimisation."""
@@ -105,7 +104,7 @@ def _graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: torch.
 
 
 def _apply(state: SlamState, anchor: int, position: int, nodes: torch.Tensor, poses: torch.Tensor,
-                tracked: torch.Tensor) -> torch.Tensor:
+           tracked: torch.Tensor) -> torch.Tensor:
     """Move keyframes ``anchor+1 ..`` from ``nodes`` to ``poses`` (camera-to-world, the new
     keyframe last), their Gaussians and cached views with them, and every frame after the
     anchor by the blend of its neighbouring keyframes' world corrections ``C = T' T^-1``;
@@ -117,10 +116,7 @@ def _apply(state: SlamState, anchor: int, position: int, nodes: torch.Tensor, po
     for k in moved:
         kf = kfs[k]
         kf.world_to_cam = kf.world_to_cam @ invert_se3(corrections[k])
-        view = state.views.get(kf.position)
-        if view is not None:
-            state.views[kf.position] = dataclasses.replace(view, world_to_cam=kf.world_to_cam.to(
-                view.world_to_cam.device, view.world_to_cam.dtype))
+        move_view(state, kf.position, kf.world_to_cam)
     anchors = [(kfs[anchor].position, torch.eye(4, dtype=torch.float64))]
     anchors += [(kfs[k].position, corrections[k]) for k in moved]
     anchors.append((position, poses[-1] @ tracked))

@@ -5,6 +5,7 @@ observations and cached in the state."""
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
@@ -102,3 +103,12 @@ def keyframe_view(state: SlamState, position: int, world_to_cam: torch.Tensor, r
         v = mapping.View(rgb, depth, obs.intrinsics, world_to_cam, labels)
         state.views[position] = v
     return v
+
+
+def move_view(state: SlamState, position: int, world_to_cam: torch.Tensor) -> None:
+    """Give the cached view of the keyframe at ``position`` (if cached) the pose ``world_to_cam``,
+    in the view's device and dtype."""
+    view = state.views.get(position)
+    if view is not None:
+        state.views[position] = dataclasses.replace(view, world_to_cam=world_to_cam.detach().to(
+            view.world_to_cam.device, view.world_to_cam.dtype))

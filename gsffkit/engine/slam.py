@@ -35,7 +35,16 @@ from gsffkit.engine import checkpoint as ckpt
 from gsffkit.engine import closure, mapping, quality, tracking
 from gsffkit.engine import features as feat
 from gsffkit.engine.config import SlamConfig
-from gsffkit.engine.context import NewKeyframe, RunContext, add_time, count, keyframe_view, load_images, mapping_colour
+from gsffkit.engine.context import (
+    NewKeyframe,
+    RunContext,
+    add_time,
+    count,
+    keyframe_view,
+    load_images,
+    mapping_colour,
+    move_view,
+)
 from gsffkit.engine.keyframes import Keyframe, decide
 from gsffkit.engine.lie import se3_exp, se3_log
 from gsffkit.engine.state import SlamResult, SlamState, new_state
@@ -411,10 +420,7 @@ def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor,
     old = kf.world_to_cam
     new = world_to_cam.detach().to("cpu", torch.float64)
     kf.world_to_cam = new
-    view = state.views.get(kf.position)
-    if view is not None:
-        state.views[kf.position] = dataclasses.replace(view, world_to_cam=world_to_cam.detach().to(
-            view.world_to_cam.device, view.world_to_cam.dtype))
+    move_view(state, kf.position, world_to_cam)
     correction = torch.linalg.inv(old) @ new  # w2c_f <- w2c_f @ old^-1 @ new keeps w2c_f @ old^-1
     end = kfs[kf_id + 1].position if kf_id + 1 < len(kfs) else len(state.world_to_cams)
     state.world_to_cams[kf.position] = new
