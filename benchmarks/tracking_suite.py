@@ -21,7 +21,9 @@ Every sequence is ingested with gsffkit's own reader into a temporary workspace,
 at 320x240 (colour INTER_AREA, depth INTER_NEAREST) and handed to all three methods: Open3D
 gets uint8 colour and depth in millimetres with the frame's intrinsics; gsffkit runs the cpu
 preset with ``--priors none`` (tracking does not use the labels). ATE: RMSE after SE(3)
-Umeyama over the frames with a valid ground-truth pose (gsffkit.eval.ate).
+Umeyama over the frames with a valid ground-truth pose (gsffkit.eval.ate). Rotation scale:
+the estimate's summed rotation over 15-frame steps over the ground truth's
+(gsffkit.eval.rotation_scale; under 1 = the trajectory turns too little).
 """
 
 from __future__ import annotations
@@ -91,6 +93,12 @@ def ate_cm(est, gt) -> float:
     return ate(est[ok], gt[ok]).value_cm
 
 
+def rotation_scale(est, gt) -> float:
+    from gsffkit.eval import rotation_scale as scale
+
+    return scale(est, gt)  # frames whose ground truth is nan are skipped
+
+
 @dataclass
 class Prepared:
     """A sequence ingested into the benchmark's workspace and read back at SIZE."""
@@ -124,7 +132,8 @@ def run_open3d(prep: Prepared) -> dict:
     for name, fn in (("open3d_dense", run_dense_slam), ("open3d_odometry", run_odometry)):
         est, times, info = fn(prep.rgbs, prep.depths, prep.K)
         lost = info.get("tracking_failures", info.get("failures", 0))
-        row[name] = {"ate_cm": ate_cm(est, prep.gt), "s_per_frame": float(np.mean(times)), "lost_frames": lost}
+        row[name] = {"ate_cm": ate_cm(est, prep.gt), "rotation_scale": rotation_scale(est, prep.gt),
+                     "s_per_frame": float(np.mean(times)), "lost_frames": lost}
     return row
 
 
@@ -145,7 +154,8 @@ def run_gsffkit(seq: Sequence, prep: Prepared, ws, threads: int, overrides: tupl
     wall = time.perf_counter() - t0
     est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
     q = out.info.extra["tracking_quality"]
-    return {"ate_cm": ate_cm(est, prep.gt), "s_per_frame": out.info.timings_s["total"] / len(est),
+    return {"ate_cm": ate_cm(est, prep.gt), "rotation_scale": rotation_scale(est, prep.gt),
+            "s_per_frame": out.info.timings_s["total"] / len(est),
             "wall_s": wall, "keyframes": len(out.info.keyframe_indices),
             "degraded_frames": q["degraded_frames"], "median_inlier_ratio": q["median_inlier_ratio"]}
 
@@ -182,13 +192,15 @@ def main(argv=None) -> int:
             print(f"{seq.name}: gsffkit {r['gsffkit']['ate_cm']:.2f} cm, Open3D dense {r['open3d_dense']['ate_cm']:.2f} "
                   f"cm, odometry {r['open3d_odometry']['ate_cm']:.2f} cm", flush=True)
     lines = ["| sequence | frames | gsffkit ATE cm | Open3D dense SLAM ATE cm | Open3D odometry ATE cm "
-             "| gsffkit / dense | gsffkit s/frame | dense s/frame | degraded frames | median inlier ratio |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| gsffkit / dense | rotation scale gsffkit / dense | gsffkit s/frame | dense s/frame "
+             "| degraded frames | median inlier ratio |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         g, d, o = r["gsffkit"], r["open3d_dense"], r["open3d_odometry"]
         lost = f" ({d['lost_frames']} lost)" if d.get("lost_frames") else ""
         lines.append(f"| {name} | {r['frames']} | {g['ate_cm']:.2f} | {d['ate_cm']:.2f}{lost} | {o['ate_cm']:.2f} "
-                     f"| {g['ate_cm'] / d['ate_cm']:.2f} | {g['s_per_frame']:.3f} | {d['s_per_frame']:.3f} "
+                     f"| {g['ate_cm'] / d['ate_cm']:.2f} | {g['rotation_scale']:.3f} / {d['rotation_scale']:.3f} "
+                     f"| {g['s_per_frame']:.3f} | {d['s_per_frame']:.3f} "
                      f"| {g['degraded_frames']} | {g['median_inlier_ratio']:.3f} |")
     ratios = [r["gsffkit"]["ate_cm"] / r["open3d_dense"]["ate_cm"] for r in rows.values()]
     cmd = " ".join(["python -m benchmarks.tracking_suite", *(sys.argv[1:] if argv is None else argv)])

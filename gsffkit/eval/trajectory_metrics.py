@@ -1,4 +1,4 @@
-"""Trajectory metrics: ATE with explicit protocol flags, and RPE.
+"""Trajectory metrics: ATE with explicit protocol flags, RPE, and the rotation scale.
 
 The anchor systems disagree on what "ATE RMSE" means (anchors.md 3.1), so every number here
 carries its protocol:
@@ -206,11 +206,49 @@ def rpe(est_cam_to_world, gt_cam_to_world, *, delta: int = 1, all_pairs: bool = 
     rel_g = invert_se3(gt[i]) @ gt[j]
     E = invert_se3(rel_g) @ rel_e
     te = np.linalg.norm(E[:, :3, 3], axis=1)
-    R = E[:, :3, :3]
-    cos = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
-    sin = 0.5 * np.linalg.norm(np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
-                                         R[:, 1, 0] - R[:, 0, 1]], -1), axis=1)
-    re = np.degrees(np.arctan2(sin, cos))  # stable near 0 and pi, unlike arccos
+    re = _angle_deg(E[:, :3, :3])
     return RpeResult(delta=delta, all_pairs=all_pairs, num_pairs=len(pairs),
                      trans_rmse_m=float(np.sqrt(np.mean(te ** 2))), trans_mean_m=float(te.mean()),
                      rot_rmse_deg=float(np.sqrt(np.mean(re ** 2))), rot_mean_deg=float(re.mean()))
+
+
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angles in degrees of [N, 3, 3] rotations (atan2: stable near 0 and pi, unlike arccos)."""
+    cos = (np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0
+    sin = 0.5 * np.linalg.norm(np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
+                                         R[:, 1, 0] - R[:, 0, 1]], -1), axis=1)
+    return np.degrees(np.arctan2(sin, cos))
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    """The nearest rotations (SVD) to [N, 3, 3] matrices; ground truth such as 7-Scenes' is
+    not exactly orthonormal (determinants 0.9998-1.0002), which would bias small angles."""
+    U, _, Vt = np.linalg.svd(R)
+    D = np.ones((len(R), 3))
+    D[:, 2] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[:, None, :]) @ Vt
+
+
+def rotation_scale(est_cam_to_world, gt_cam_to_world, *, delta: int = 15, valid=None) -> float:
+    """How much the estimate turns for each degree the camera turned: the summed rotation
+    angles of the estimate over the pairs (0, delta), (delta, 2 delta), ... divided by the
+    ground truth's over the same pairs. 1 is unbiased; under 1 the trajectory under-rotates
+    (colour read through the wrong focal length does this: 7-Scenes' colour through the depth
+    camera's 585 px gives about 0.9). Pairs touching an invalid GT pose are skipped."""
+    est = _as_poses(est_cam_to_world, "est")
+    gt = _as_poses(gt_cam_to_world, "gt")
+    if len(est) != len(gt):
+        raise EvalError(f"{len(est)} estimated poses but {len(gt)} ground-truth poses (param=frames)")
+    if delta < 1:
+        raise EvalError(f"rotation scale delta must be >= 1, got {delta} (param=delta)")
+    ok = _valid_mask(gt, valid)
+    ids = list(range(0, len(est), delta))
+    pairs = [(i, j) for i, j in zip(ids[:-1], ids[1:]) if ok[i] and ok[j]]
+    if not pairs:
+        raise EvalError(f"no frame pair (i, i+{delta}) with valid ground truth among {len(est)} frames (param=delta)")
+    i, j = np.array(pairs).T
+    turned = [float(_angle_deg(_orthonormal(T[i, :3, :3]).transpose(0, 2, 1) @ _orthonormal(T[j, :3, :3])).sum())
+              for T in (est, gt)]
+    if turned[1] <= 0.0:
+        raise EvalError("the ground truth does not rotate between the pairs; no rotation scale (param=gt)")
+    return turned[0] / turned[1]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsffkit.errors import EvalError
-from gsffkit.eval import AteProtocol, ate, rpe, umeyama
+from gsffkit.eval import AteProtocol, ate, rotation_scale, rpe, umeyama
 from gsffkit.geometry import invert_se3, pose_from_tq
 
 
@@ -134,6 +134,29 @@ def test_rpe_hand_values():
     # pair (1, 2): translation error 0.1, rotation 0.1 rad; pair (0, 1): zero
     assert r.trans_rmse_m == pytest.approx(np.sqrt(0.1**2 / 2))
     assert r.rot_mean_deg == pytest.approx(np.degrees(0.1) / 2)
+
+
+def test_rotation_scale_of_an_under_rotating_estimate():
+    # a camera yawing 1 degree a frame about a tilted axis; the estimate turns 0.9 degree a
+    # frame about the same axis, placed anywhere (its world frame is its own)
+    axis = [0.2, 1.0, 0.1]
+    gt = np.tile(np.eye(4), (46, 1, 1))
+    est = gt.copy()
+    for i in range(46):
+        gt[i, :3, :3] = _rot(axis, np.radians(1.0 * i))
+        est[i, :3, :3] = _rot([1, 0, 0], 0.3) @ _rot(axis, np.radians(0.9 * i))
+        gt[i, :3, 3] = est[i, :3, 3] = [0.01 * i, 0, 0]
+    assert rotation_scale(est, gt, delta=15) == pytest.approx(0.9, abs=1e-9)
+    assert rotation_scale(gt, gt, delta=1) == pytest.approx(1.0, abs=1e-12)
+    # ground truth that is not quite orthonormal (7-Scenes': determinants 0.9998-1.0002) is
+    # projected onto rotations first, so it does not read as extra turning
+    skewed = gt.copy()
+    skewed[:, :3, 0] *= 1.0002
+    assert rotation_scale(gt, skewed, delta=15) == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(EvalError, match="param=delta"):
+        rotation_scale(est, gt, delta=0)
+    with pytest.raises(EvalError, match="does not rotate"):
+        rotation_scale(est, np.tile(np.eye(4), (46, 1, 1)), delta=15)
 
 
 def _write_tum(path, T):
