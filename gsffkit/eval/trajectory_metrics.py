@@ -180,17 +180,16 @@ class RpeResult:
         return d
 
 
-def rpe(est_cam_to_world, gt_cam_to_world, *, delta: int = 1, all_pairs: bool = False,
-        valid=None) -> RpeResult:
-    """Relative pose error. Pairs as in evo ``filter_pairs_by_index``: ``all_pairs`` uses
-    every (i, i + delta); otherwise ids 0, delta, 2 delta, ... paired consecutively (evo's
-    default). Pairs touching a frame with an invalid GT pose are skipped."""
+def _pairs(est_cam_to_world, gt_cam_to_world, delta: int, all_pairs: bool, valid, what: str):
+    """Checked poses and the frame pairs of RPE and the rotation scale: evo's
+    ``filter_pairs_by_index`` (``all_pairs``: every (i, i + delta); else ids 0, delta,
+    2 delta, ... paired consecutively), pairs touching an invalid GT pose left out."""
     est = _as_poses(est_cam_to_world, "est")
     gt = _as_poses(gt_cam_to_world, "gt")
     if len(est) != len(gt):
         raise EvalError(f"{len(est)} estimated poses but {len(gt)} ground-truth poses (param=frames)")
     if delta < 1:
-        raise EvalError(f"RPE delta must be >= 1, got {delta} (param=delta)")
+        raise EvalError(f"{what} delta must be >= 1, got {delta} (param=delta)")
     ok = _valid_mask(gt, valid)
     n = len(est)
     if all_pairs:
@@ -202,12 +201,21 @@ def rpe(est_cam_to_world, gt_cam_to_world, *, delta: int = 1, all_pairs: bool = 
     if not pairs:
         raise EvalError(f"no frame pair (i, i+{delta}) with valid ground truth among {n} frames (param=delta)")
     i, j = np.array(pairs).T
+    return est, gt, i, j
+
+
+def rpe(est_cam_to_world, gt_cam_to_world, *, delta: int = 1, all_pairs: bool = False,
+        valid=None) -> RpeResult:
+    """Relative pose error. Pairs as in evo ``filter_pairs_by_index``: ``all_pairs`` uses
+    every (i, i + delta); otherwise ids 0, delta, 2 delta, ... paired consecutively (evo's
+    default). Pairs touching a frame with an invalid GT pose are skipped."""
+    est, gt, i, j = _pairs(est_cam_to_world, gt_cam_to_world, delta, all_pairs, valid, "RPE")
     rel_e = invert_se3(est[i]) @ est[j]
     rel_g = invert_se3(gt[i]) @ gt[j]
     E = invert_se3(rel_g) @ rel_e
     te = np.linalg.norm(E[:, :3, 3], axis=1)
     re = _angle_deg(E[:, :3, :3])
-    return RpeResult(delta=delta, all_pairs=all_pairs, num_pairs=len(pairs),
+    return RpeResult(delta=delta, all_pairs=all_pairs, num_pairs=len(i),
                      trans_rmse_m=float(np.sqrt(np.mean(te ** 2))), trans_mean_m=float(te.mean()),
                      rot_rmse_deg=float(np.sqrt(np.mean(re ** 2))), rot_mean_deg=float(re.mean()))
 
@@ -235,18 +243,7 @@ def rotation_scale(est_cam_to_world, gt_cam_to_world, *, delta: int = 15, valid=
     ground truth's over the same pairs. 1 is unbiased; under 1 the trajectory under-rotates
     (colour read through the wrong focal length does this: 7-Scenes' colour through the depth
     camera's 585 px gives about 0.9). Pairs touching an invalid GT pose are skipped."""
-    est = _as_poses(est_cam_to_world, "est")
-    gt = _as_poses(gt_cam_to_world, "gt")
-    if len(est) != len(gt):
-        raise EvalError(f"{len(est)} estimated poses but {len(gt)} ground-truth poses (param=frames)")
-    if delta < 1:
-        raise EvalError(f"rotation scale delta must be >= 1, got {delta} (param=delta)")
-    ok = _valid_mask(gt, valid)
-    ids = list(range(0, len(est), delta))
-    pairs = [(i, j) for i, j in zip(ids[:-1], ids[1:]) if ok[i] and ok[j]]
-    if not pairs:
-        raise EvalError(f"no frame pair (i, i+{delta}) with valid ground truth among {len(est)} frames (param=delta)")
-    i, j = np.array(pairs).T
+    est, gt, i, j = _pairs(est_cam_to_world, gt_cam_to_world, delta, False, valid, "rotation scale")
     turned = [float(_angle_deg(_orthonormal(T[i, :3, :3]).transpose(0, 2, 1) @ _orthonormal(T[j, :3, :3])).sum())
               for T in (est, gt)]
     if turned[1] <= 0.0:
