@@ -8,12 +8,15 @@ sequence in the same script), so every row has its baseline beside it.
     python -m benchmarks.tracking_ablation --out benchmarks/results/tracking_ablation.md
 
 Sequences are those of :mod:`benchmarks.tracking_suite` (same ingest, 320x240 read-back and
-ATE). A variant is ``NAME:key=value,key=value`` (``NAME:`` alone is the preset as it is).
+ATE). A variant is ``NAME:key=value,key=value`` (``NAME:`` alone is the preset as it is); a
+key ``reader.OPTION`` is a reader option of the ingest instead of a ``--set``
+(``reader.register_color=true``: 7-Scenes colour resampled into the depth camera).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import tempfile
 import time
@@ -35,8 +38,10 @@ VARIANTS = (
     "no-exposure-compensation:mapping.exposure_compensation=false",
     "per-pixel-no-compensation:tracking.gn_exposure_block=1,mapping.exposure_compensation=false",
     "loop-floor-2cm:loops.min_correction=0.02",
-    "loop-fitness-0.5:loops.min_fitness=0.5",
     "loop-no-rotation-cap:loops.max_rotation_deg=180",
+    "loop-fitness-0.5:loops.min_fitness=0.5",
+    "colour-registered:reader.register_color=true",
+    "colour-registered-fitness-0.5:reader.register_color=true,loops.min_fitness=0.5",
     "lambda_m-0.5:mapping.lambda_m=0.5",
     "pose-window-8:mapping.pose_window=8",
     "renders-6:tracking.gn_renders=6",
@@ -51,6 +56,18 @@ def parse_variant(text: str) -> tuple[str, tuple[str, ...]]:
     if not name:
         raise SystemExit(f"variant {text!r}: expected NAME:key=value,...")
     return name, tuple(s for s in sets.split(",") if s)
+
+
+def split_reader(sets: tuple[str, ...]) -> tuple[dict, tuple[str, ...]]:
+    """``reader.KEY=VALUE`` entries (ingest options; "true" / "false" as booleans) and the rest."""
+    opts, rest = {}, []
+    for s in sets:
+        key, _, value = s.partition("=")
+        if key.startswith("reader."):
+            opts[key[len("reader."):]] = {"true": True, "false": False}.get(value.lower(), value)
+        else:
+            rest.append(s)
+    return opts, tuple(rest)
 
 
 def main(argv=None) -> int:
@@ -80,7 +97,11 @@ def main(argv=None) -> int:
             prep = prepare(seq, ws, stores)
             row = {"frames": prep.frames, **run_open3d(prep), "variants": {}}
             for name, sets in variants:
-                r = run_gsffkit(seq, prep, ws, args.threads, sets, run_id="ablation")
+                reader, engine = split_reader(sets)
+                vseq = (dataclasses.replace(seq, name=f"{seq.name}-{name}", options={**seq.options, **reader})
+                        if reader else seq)  # a store of its own
+                vprep = prepare(vseq, ws, stores) if reader else prep
+                r = run_gsffkit(vseq, vprep, ws, args.threads, engine, run_id="ablation")
                 row["variants"][name] = {**r, "sets": list(sets)}
                 print(f"{seq.name} {name}: {r['ate_cm']:.2f} cm (Open3D dense {row['open3d_dense']['ate_cm']:.2f})",
                       flush=True)

@@ -65,6 +65,9 @@ class ImageSpec:
     label_lut: np.ndarray | None = None  # raw id -> class id (ids past the end -> 0)
     num_classes: int = 0  # > 0: mapped ids must be < num_classes
     rgb_depth_registered: bool = True  # False: colour comes from a second camera not registered to depth
+    # the colour camera's own intrinsics (at color_size) where they differ from depth's: colour
+    # is resampled into the depth camera's pixel grid (images.registration_maps); 7-Scenes
+    color_intrinsics: Intrinsics | None = None
     depth_noise: DepthNoise = "unknown"  # the sensor's depth-noise kind
 
 
@@ -214,6 +217,7 @@ class SequenceReader:
             out = out.cropped(spec.crop_edge)
         self._out_intrinsics = out
         self._maps = None
+        self._register = None
         self._calibration_files = [Path(p) for p in calibration_files]
         n_invalid = sum(1 for r in self._records if not r.pose_valid)
         has_pose = any(r.cam_to_world is not None for r in self._records)
@@ -297,6 +301,10 @@ class SequenceReader:
                                f"{where(r.color, fi, 'rgb')}")
         if s.resize_color:
             rgb = images.resize_linear(rgb, dw, dh)
+        if s.color_intrinsics is not None:
+            if self._register is None:
+                self._register = images.registration_maps(s.color_intrinsics, self._native)
+            rgb = images.remap(rgb, self._register)
         if s.undistort:
             if self._maps is None:
                 self._maps = images.undistort_maps(self._native.K, self._native.distortion, dw, dh)

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from gsffkit.errors import DatasetError, where
+from gsffkit.structures import Intrinsics
 
 log = logging.getLogger(__name__)
 
@@ -219,6 +220,20 @@ def undistort_maps(K: np.ndarray, distortion: tuple[float, ...], width: int, hei
         np.asarray(K, np.float64), np.asarray(distortion, np.float64), None,
         np.asarray(K, np.float64), (int(width), int(height)), cv2.CV_32FC1,
     )
+
+
+def registration_maps(color: Intrinsics, depth: Intrinsics):
+    """cv2 remap tables that resample a colour image taken through ``color`` into the pixel
+    grid of ``depth`` (same viewpoint and orientation, other focal length and principal
+    point): depth pixel (u, v) reads the colour at the same viewing ray. Depth-independent,
+    so a baseline between the two cameras is not undone (its parallax is a few pixels near
+    the camera); pixels centred at (u + 0.5, v + 0.5), as everywhere in gsffkit."""
+    u = np.arange(depth.width, dtype=np.float64) + 0.5
+    v = np.arange(depth.height, dtype=np.float64) + 0.5
+    mx = color.cx + color.fx * (u - depth.cx) / depth.fx - 0.5
+    my = color.cy + color.fy * (v - depth.cy) / depth.fy - 0.5
+    gx, gy = np.meshgrid(mx, my)
+    return gx.astype(np.float32), gy.astype(np.float32)
 
 
 def remap(img: np.ndarray, maps) -> np.ndarray:

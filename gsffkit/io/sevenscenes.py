@@ -11,10 +11,14 @@ Layouts::
 - Depth is uint16 millimetres; 0 and 65535 both mean "no measurement" (65535 is the
   original 7-Scenes invalid marker and also appears in the tsdf-fusion frames).
 - Intrinsics: ``camera-intrinsics.txt`` (in the folder or the scene folder above it) when
-  present, else :data:`CAMERA` (Microsoft's page: fx = fy = 585, cx 320, cy 240). In the
-  original data colour and depth come from two unregistered cameras; we use the depth
-  camera for both, as the anchors do, and mark the sequence ``rgb_depth_registered=False``
-  (the engine then tracks on depth alone: on redkitchen the photometric term doubles the ATE).
+  present, else :data:`CAMERA` (Microsoft's page: fx = fy = 585, cx 320, cy 240). These are
+  the depth camera's. Colour comes from the Kinect's second camera, which has a shorter focal
+  length and an offset principal point (:data:`COLOR_CAMERA`), and the anchors use it as if it
+  were the depth camera: its image is then about 10 % magnified against depth, and a colour
+  loss reads a rotation of the camera as about 10 % smaller than depth does. With
+  ``register_color=true`` colour is resampled into the depth camera's pixel grid; the
+  cameras' baseline (about 2.5 cm) is not undone. Either way the sequence is
+  ``rgb_depth_registered=False`` (the engine tracks on depth alone).
 - ``frame-N.pose.txt`` is a 4x4 cam_to_world; without any pose files frames have no pose.
 - No timestamps: frame number / 30 Hz (the Kinect rate).
 """
@@ -50,6 +54,12 @@ CAMERA = dict(fx=585.0, fy=585.0, cx=320.0, cy=240.0, width=640, height=480)
 DEPTH_SCALE = 1000.0  # millimetres
 INVALID_DEPTH = (0, 65535)  # 65535 = 7-Scenes "no depth"
 FPS = 30.0  # Kinect v1 frame rate, for timestamps
+COLOR_CAMERA = dict(fx=531.0, fy=531.0, cx=311.0, cy=238.5)
+"""The colour camera at 640 x 480 (ours: fitted on redkitchen frames 0-599 by matching colour
+edges to depth edges through a zoom and a shift, two sets of six frames: fx 528 / 534, cx 310
+/ 311, cy 238 / 238.5; on twelve other frames the registered colour's best further zoom is 1.00
+and shift under 1 px. Colour read as if taken by the 585 px depth camera is 0.90x too wide
+a view. Relocalisation work on 7-Scenes uses 525 for colour.)"""
 
 _COLOR = r"frame-(\d+)\.color\.(?:png|jpg)"
 _DEPTH = r"frame-(\d+)\.depth\.png"
@@ -83,6 +93,22 @@ class SevenScenesOptions(CameraOverrides, _Sequence):
     """Timestamps are frame number / fps; default 30 (Kinect v1)."""
     crop_edge: int = bounded(0, ge=0)
     """Pixels cropped from each border; default 0."""
+    register_color: bool = False
+    """Resample colour into the depth camera's pixel grid through the colour camera's
+    intrinsics (color_fx .. color_cy). Default False: the files' pixels, as the anchors read
+    them. True gives a map whose colour lines up with its geometry (redkitchen 0-299: PSNR
+    18.8 -> 20.5 dB, SSIM 0.60 -> 0.68, depth L1 6.4 -> 4.1 cm) and a trajectory that turns
+    as far as the camera did (rotation scale 0.92 -> 0.96), but its ATE is better on one
+    redkitchen window and worse on the other (benchmarks/results/tracking_ablation.md), so it
+    is not the default."""
+    color_fx: float = bounded(COLOR_CAMERA["fx"], gt=0)
+    """Colour camera focal length in px at 640 x 480; default :data:`COLOR_CAMERA` (ours)."""
+    color_fy: float = bounded(COLOR_CAMERA["fy"], gt=0)
+    """Colour camera focal length in px at 640 x 480; default :data:`COLOR_CAMERA` (ours)."""
+    color_cx: float = COLOR_CAMERA["cx"]
+    """Colour camera principal point in px at 640 x 480; default :data:`COLOR_CAMERA` (ours)."""
+    color_cy: float = COLOR_CAMERA["cy"]
+    """Colour camera principal point in px at 640 x 480; default :data:`COLOR_CAMERA` (ours)."""
 
 
 def _has_frames(folder: Path) -> bool:
@@ -161,7 +187,13 @@ class SevenScenesReader(SequenceReader):
                 calib.append(pose_of[n])
             records.append(FrameRecord(timestamp=n / opts.fps, color=c, depth=d, cam_to_world=T,
                                        source_index=n))
+        color_intr = None
+        if opts.register_color:
+            sx, sy = intr.width / CAMERA["width"], intr.height / CAMERA["height"]
+            color_intr = Intrinsics(opts.color_fx * sx, opts.color_fy * sy, opts.color_cx * sx, opts.color_cy * sy,
+                                    intr.width, intr.height)
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
+                         color_intrinsics=color_intr,
                          crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth),
                          rgb_depth_registered=False,  # two Kinect cameras, no registration
                          depth_noise="quadratic")  # Kinect v1 structured light
@@ -172,4 +204,6 @@ class SevenScenesReader(SequenceReader):
                     calibration_files=calib,
                     extra={"layout": layout, "sequence": folder.name if folder is not root else None,
                            "intrinsics_file": None if intr_file is None else str(intr_file),
-                           "timestamps": f"frame number / {opts.fps:g} Hz"})
+                           "timestamps": f"frame number / {opts.fps:g} Hz",
+                           "color_intrinsics": None if color_intr is None else
+                           [color_intr.fx, color_intr.fy, color_intr.cx, color_intr.cy]})

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
 from gsffkit.errors import DatasetError
+from gsffkit.io import images
 from gsffkit.io.sevenscenes import SevenScenesReader
-from gsffkit.structures import SequenceInfo
+from gsffkit.structures import Intrinsics, SequenceInfo
 from tests.helpers.fixtures import expected_depth, expected_rgb, write_7scenes
 
 
@@ -36,6 +38,41 @@ def test_3dmatch_layout_reads_camera_intrinsics(tmp_path):
     i = r.info.intrinsics
     assert (i.fx, i.fy, i.cx, i.cy) == (12.0, 12.0, 7.5, 5.5) and r.info.extra["layout"] == "3dmatch"
     np.testing.assert_array_equal(r[1].rgb, expected_rgb(w.rgb[1]))
+
+
+def test_colour_resampled_into_the_depth_camera(tmp_path):
+    # register_color: colour goes through the colour camera's intrinsics (COLOR_CAMERA, scaled
+    # to the image size) into the depth camera's pixel grid; depth is untouched
+    w = write_7scenes(tmp_path, n=2)
+    r = SevenScenesReader(w.root, register_color=True, **w.options)
+    s = w.options["width"] / 640
+    color = Intrinsics(531.0 * s, 531.0 * s, 311.0 * s, 238.5 * s, w.options["width"], w.options["height"])
+    assert r.info.extra["color_intrinsics"] == [color.fx, color.fy, color.cx, color.cy]
+    expected = cv2.remap(w.rgb[1], *images.registration_maps(color, r.info.intrinsics), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(r[1].rgb, expected_rgb(expected))
+    np.testing.assert_array_equal(r[1].depth, expected_depth(w.depth[1], 1000.0, invalid=(65535,)))
+    assert not np.array_equal(r[1].rgb, expected_rgb(w.rgb[1]))
+    assert SevenScenesReader(w.root, **w.options).info.extra["color_intrinsics"] is None  # the default
+
+
+def test_registration_maps():
+    depth = Intrinsics(60.0, 60.0, 40.0, 30.0, 80, 60)
+    # the same camera: every pixel reads itself
+    mx, my = images.registration_maps(depth, depth)
+    v, u = np.mgrid[0:60, 0:80]
+    np.testing.assert_allclose(mx, u, atol=1e-5)
+    np.testing.assert_allclose(my, v, atol=1e-5)
+    # a shorter focal length and a shifted principal point: a colour image that is a linear
+    # function of the viewing ray comes back as the same function of the depth camera's rays
+    # (bilinear sampling of a linear image is exact away from the border)
+    color = Intrinsics(54.0, 53.0, 37.5, 31.0, 80, 60)
+    ray = lambda intr, uu, vv: ((uu + 0.5 - intr.cx) / intr.fx, (vv + 0.5 - intr.cy) / intr.fy)  # noqa: E731
+    xc, yc = ray(color, u, v)
+    img = (100 + 60 * xc + 40 * yc).astype(np.float32)
+    out = cv2.remap(img, *images.registration_maps(color, depth), interpolation=cv2.INTER_LINEAR)
+    xd, yd = ray(depth, u, v)
+    inner = (slice(3, -3), slice(4, -4))
+    np.testing.assert_allclose(out[inner], (100 + 60 * xd + 40 * yd)[inner], atol=1e-3)
 
 
 def test_several_sequences_need_seq(tmp_path):
