@@ -32,7 +32,7 @@ _COMPARE_ONLY = ("out", "name", "overwrite")
 def evaluate(ctx: CliContext, runs: tuple[str, ...], store: Path | None, every: int, backend: str | None,
              device: str, lpips_weights: Path | None, out: Path | None, name: str | None, overwrite: bool):
     """Evaluate RUN (a run id, dataset/name/run-id or a run folder; default: the last run):
-    ATE, RPE, PSNR/SSIM/depth L1, mIoU; writes metrics.json and report/ (report.md, report.json,
+    ATE, RPE, rotation scale, PSNR/SSIM/depth L1, mIoU; writes metrics.json and report/ (report.md, report.json,
     index.html).
 
     With several RUNs, compares them instead: one row per run (ATE, PSNR, SSIM, depth L1, mIoU,

@@ -128,6 +128,7 @@ class RunMetrics:
     semantic: SemanticResult | None
     unavailable: tuple[Unavailable, ...]
     eval_seconds: float
+    rotation_scale: float | None = None  # trajectory_metrics.rotation_scale (None without GT rotation)
     extra: dict[str, Any] = field(default_factory=dict)
     details: EvalDetails | None = field(default=None, repr=False, compare=False)  # for the report only
 
@@ -146,6 +147,7 @@ class RunMetrics:
             "ate": [a.to_dict() for a in self.ate],
             "ate_rmse_cm": self.ate_rmse_cm,
             "rpe": self.rpe.to_dict() if self.rpe else None,
+            "rotation_scale": self.rotation_scale,
             "render": self.render.to_dict() if self.render else None,
             "semantic": self.semantic.to_dict() if self.semantic else None,
             "unavailable": [u.to_dict() for u in self.unavailable],

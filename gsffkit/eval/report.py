@@ -59,6 +59,10 @@ def metrics_table(m) -> list[tuple[str, str, str]]:
         r = m.rpe
         rows.append(("RPE trans RMSE", f"{100 * r.trans_rmse_m:.3f} cm", r.to_dict()["description"]))
         rows.append(("RPE rot RMSE", f"{r.rot_rmse_deg:.3f} deg", r.to_dict()["description"]))
+    if m.rotation_scale is not None:
+        rows.append(("Rotation scale", f"{m.rotation_scale:.3f}",
+                     "the estimate's summed rotation over 15-frame steps / the ground truth's; 1 = unbiased, "
+                     "under 1 = turns too little (e.g. colour read through the wrong focal length)"))
     if m.render:
         rd = m.render.to_dict()
         rows.append(("PSNR", f"{_fmt(m.render.psnr_db, 2)} dB", rd["protocols"]["psnr"] + f"; {rd['frame_set']}"))

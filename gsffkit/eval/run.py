@@ -54,7 +54,7 @@ from gsffkit.eval.records import (
 from gsffkit.eval.render_metrics import Unavailable, depth_l1_cm, psnr, ssim
 from gsffkit.eval.report import write_report
 from gsffkit.eval.semantic_metrics import ConfusionAccumulator, SemanticProtocol, decode_labels
-from gsffkit.eval.trajectory_metrics import AteProtocol, AteResult, ate, rpe
+from gsffkit.eval.trajectory_metrics import AteProtocol, AteResult, ate, rotation_scale, rpe
 from gsffkit.frames import resize_frame
 from gsffkit.geometry import invert_se3
 from gsffkit.log import report
@@ -147,6 +147,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
     kf_pos = np.array([k for k, i in enumerate(frame_idx) if i in kf_set], dtype=np.int64)
     ates: list[AteResult] = []
     rpe_res = None
+    rot_scale = None
     if np.all(np.isnan(gt)):
         unavailable.append(Unavailable("ate", "the sequence has no valid ground-truth pose"))
     else:
@@ -159,6 +160,10 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
             rpe_res = rpe(est, gt, delta=1)
         except EvalError as exc:
             unavailable.append(Unavailable("rpe", str(exc)))
+        try:  # 15-frame steps (half the run on runs under 31 frames)
+            rot_scale = rotation_scale(est, gt, delta=min(15, max(1, (len(est) - 1) // 2)))
+        except EvalError as exc:
+            unavailable.append(Unavailable("rotation_scale", str(exc)))
     traj_details = _trajectory_details(est, gt, frame_idx, kf_pos, ates)
     keep_images = set(np.unique(np.linspace(0, len(eval_pos) - 1, min(report_frames, len(eval_pos)))
                                 .round().astype(int)).tolist()) if report_frames else set()
@@ -256,7 +261,8 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
     unavailable.append(lpips_status(weights))
     metrics = RunMetrics(
         run_dir=str(run_dir), sequence=info.sequence, num_frames=len(frame_idx), num_keyframes=len(kf_pos),
-        ate=tuple(ates), rpe=rpe_res, render=render_eval, semantic=sem, unavailable=tuple(unavailable),
+        ate=tuple(ates), rpe=rpe_res, rotation_scale=rot_scale, render=render_eval, semantic=sem,
+        unavailable=tuple(unavailable),
         eval_seconds=time.perf_counter() - t_start, details=EvalDetails(traj_details, tuple(images)),
     )
     if write:

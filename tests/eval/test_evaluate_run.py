@@ -31,6 +31,9 @@ def test_exact_trajectory_and_known_image_offsets(tmp_path, gmap):
     assert m.semantic.miou == pytest.approx(1.0) and m.semantic.pixel_accuracy == pytest.approx(1.0)
     assert m.semantic.classes_used == (1, 2)
     assert any(u.name == "lpips" for u in m.unavailable)
+    # the camera only translates: no rotation scale, and the reason is listed
+    assert m.rotation_scale is None
+    assert any(u.name == "rotation_scale" and "does not rotate" in u.reason for u in m.unavailable)
     saved = json.loads((run / "metrics.json").read_text())
     assert saved["ate"][0]["protocol"] == {"frames": "all", "align": "se3", "stat": "rmse",
                                             "positions": "camera_center"}
@@ -58,6 +61,23 @@ def test_perturbed_trajectory_matches_ate_and_keyframes(tmp_path, gmap):
     assert m.rpe.num_pairs == 5  # pairs (2,3) and (3,4) skipped
     # wrong poses -> rendered images differ -> finite PSNR below the exact case
     assert 5 < m.render.psnr_db < 60
+
+
+def test_rotation_scale_of_an_under_rotating_run(tmp_path, gmap):
+    # the camera yaws 2 degrees a frame, the run's trajectory 1.8: rotation scale 0.9 in the
+    # metrics, metrics.json and the report
+    poses = fakerun.gt_poses(8)
+    est = poses.copy()
+    for i in range(8):
+        for T, deg in ((poses, 2.0), (est, 1.8)):
+            a = np.radians(deg * i)
+            T[i, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    store = fakerun.make_source(gmap, poses)
+    run = fakerun.make_run(tmp_path, gmap, est)
+    m = evaluate_run(run, store, every=5, render_settings=fakerun.settings())
+    assert m.rotation_scale == pytest.approx(0.9, abs=1e-9)
+    assert json.loads((run / "metrics.json").read_text())["rotation_scale"] == pytest.approx(0.9, abs=1e-9)
+    assert "| Rotation scale | 0.900 |" in (run / "report" / "report.md").read_text()
 
 
 def test_store_at_higher_resolution_is_resized_like_the_run(tmp_path, gmap):
