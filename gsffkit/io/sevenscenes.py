@@ -14,8 +14,8 @@ Layouts::
   present, else :data:`CAMERA` (Microsoft's page: fx = fy = 585, cx 320, cy 240). These are
   the depth camera's. Colour comes from the Kinect's second camera, which has a shorter focal
   length and an offset principal point (:data:`COLOR_CAMERA`), and the anchors use it as if it
-  were the depth camera: its image is then about 10 % magnified against depth, and a colour
-  loss reads a rotation of the camera as about 10 % smaller than depth does. With
+  were the depth camera: its pixels then span a view about 10 % wider than depth's, and a
+  colour loss reads a rotation of the camera as about 9 % smaller than depth does. With
   ``register_color=true`` colour is resampled into the depth camera's pixel grid; the
   cameras' baseline (about 2.5 cm) is not undone. Either way the sequence is
   ``rgb_depth_registered=False`` (the engine tracks on depth alone).
@@ -58,8 +58,8 @@ COLOR_CAMERA = dict(fx=531.0, fy=531.0, cx=311.0, cy=238.5)
 """The colour camera at 640 x 480 (ours: fitted on redkitchen frames 0-599 by matching colour
 edges to depth edges through a zoom and a shift, two sets of six frames: fx 528 / 534, cx 310
 / 311, cy 238 / 238.5; on twelve other frames the registered colour's best further zoom is 1.00
-and shift under 1 px. Colour read as if taken by the 585 px depth camera is 0.90x too wide
-a view. Relocalisation work on 7-Scenes uses 525 for colour.)"""
+and shift under 1 px. Read as if taken by the 585 px depth camera, every angle in the colour
+image comes out 0.91x too small. Relocalisation work on 7-Scenes uses 525 for colour.)"""
 
 _COLOR = r"frame-(\d+)\.color\.(?:png|jpg)"
 _DEPTH = r"frame-(\d+)\.depth\.png"
