@@ -90,9 +90,11 @@ class LoopConfig:
     300-599 3.98 -> 4.03 (seed 1: 3.93 -> 3.94), 0-299 1.72 (no closure either way)."""
     max_rotation_deg: float = bounded(2.0, gt=0)
     """Degrees of rotation over which the disagreement is taken for a false match. Ours: the
-    false closures on redkitchen 0-299 asked for 3.3-3.9 deg, consistently over ten checks
-    (an ICP bias between distant keyframes, not drift: that window's ATE without them is
-    1.72 cm); the true ones on 300-599 for 0.3-1.8 deg."""
+    closures it refuses on redkitchen 0-299 ask for 3.3-3.9 deg, consistently over ten checks.
+    In rotation that is the trajectory's own drift (it turns 0.92 of the camera's rotation
+    there, from 7-Scenes' colour camera: benchmarks/results/tracking_ablation.md), but ICP
+    between those keyframes lands 3-12 cm from the ground truth, and taking them costs the
+    window 1.72 -> 2.44 cm; the closures that help on 300-599 ask for 0.3-1.8 deg."""
     max_correction: float = bounded(0.3, gt=0)
     """Metres over which the disagreement is taken for a false match."""
     rotation_scale: float = bounded(1.0, gt=0)
