@@ -100,6 +100,17 @@ class FolderOptions(LensOverrides):
     """Colour is registered to depth (pixel (u, v) of both shows the same point; what RealSense
     ``align`` / Azure Kinect transformation give); default True. False: tracking uses depth
     alone."""
+    color_fx: float | None = bounded(None, gt=0)
+    """The colour camera's own focal length in px, where colour comes from a second camera
+    whose intrinsics differ from depth's (set color_fx, color_fy, color_cx, color_cy together):
+    colour is resampled into the depth camera's pixel grid through them (the two cameras
+    taken to share a viewpoint: a baseline between them is not undone); default None = none."""
+    color_fy: float | None = bounded(None, gt=0)
+    """See color_fx."""
+    color_cx: float | None = None
+    """See color_fx."""
+    color_cy: float | None = None
+    """See color_fx."""
     depth_noise: DepthNoise = "unknown"
     """How the depth error grows with range: "quadratic" for structured-light and stereo
     cameras (Kinect v1, RealSense D4xx, Structure sensor), "constant", "none" (rendered), or
@@ -208,9 +219,16 @@ class FolderReader(SequenceReader):
         poses, pose_src = self._poses(opts, root, stems, ts if use_stem else None, calib)
         records = [FrameRecord(timestamp=float(t), color=c, depth=d, cam_to_world=None if poses is None else poses[k],
                                source_index=k) for k, (t, (c, d)) in enumerate(zip(ts, pairs, strict=True))]
+        color = [opts.color_fx, opts.color_fy, opts.color_cx, opts.color_cy]
+        if any(v is not None for v in color) and None in color:
+            missing = [k for k, v in zip(("color_fx", "color_fy", "color_cx", "color_cy"), color) if v is None]
+            raise DatasetError(f"colour intrinsics need all four of color_fx, color_fy, color_cx, color_cy "
+                               f"(missing {', '.join(missing)}){where(root, param=missing[0])}")
+        color_intr = None if color[0] is None else Intrinsics(*(float(v) for v in color), intr.width, intr.height)
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
                          crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth),
-                         rgb_depth_registered=bool(opts.registered), depth_noise=opts.depth_noise)
+                         rgb_depth_registered=bool(opts.registered), depth_noise=opts.depth_noise,
+                         color_intrinsics=color_intr)
         self._setup(root=root, name=root.name, records=records, intrinsics=intr, spec=spec, options=opts,
                     calibration_files=calib,
                     extra={"intrinsics_file": None if ipath is None else str(ipath), "poses": pose_src,

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
 from gsffkit.errors import DatasetError
+from gsffkit.io import images
 from gsffkit.io.folder import FolderReader
+from gsffkit.structures import Intrinsics
 from tests.helpers.fixtures import expected_depth, expected_rgb, random_depth, rng, write_folder, write_gray
 
 
@@ -27,6 +30,21 @@ def test_round_trip_by_stem_with_pose_dir_and_json_intrinsics(tmp_path):
     assert FolderReader(w.root, registered=False).info.rgb_depth_registered is False
     assert r.info.depth_noise == "unknown"  # the default; the user can name the sensor's kind
     assert FolderReader(w.root, depth_noise="quadratic").info.depth_noise == "quadratic"
+
+
+def test_colour_camera_intrinsics_resample_colour_into_depth(tmp_path):
+    # a second colour camera with its own intrinsics: colour comes back in the depth camera's
+    # pixel grid (images.registration_maps), depth untouched
+    w = write_folder(tmp_path, n=2)
+    opts = dict(color_fx=18.0, color_fy=19.0, color_cx=7.0, color_cy=5.0)
+    r = FolderReader(w.root, **opts)
+    color = Intrinsics(18.0, 19.0, 7.0, 5.0, 16, 12)
+    expected = cv2.remap(w.rgb[1], *images.registration_maps(color, r.info.intrinsics), interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(r[1].rgb, expected_rgb(expected))
+    np.testing.assert_array_equal(r[1].depth, expected_depth(w.depth[1], 1000.0))
+    # all four or none, named
+    with pytest.raises(DatasetError, match=r"missing color_cx, color_cy.*param=color_cx"):
+        FolderReader(w.root, color_fx=18.0, color_fy=19.0)
 
 
 def test_pairs_by_order_when_stems_differ(tmp_path):
