@@ -59,12 +59,14 @@ def parse_variant(text: str) -> tuple[str, tuple[str, ...]]:
 
 
 def split_reader(sets: tuple[str, ...]) -> tuple[dict, tuple[str, ...]]:
-    """``reader.KEY=VALUE`` entries (ingest options; "true" / "false" as booleans) and the rest."""
+    """``reader.KEY=VALUE`` entries (ingest options, values parsed as ``-o`` parses them) and the rest."""
+    from gsffkit.config import parse_value, split_override
+
     opts, rest = {}, []
     for s in sets:
-        key, _, value = s.partition("=")
+        key, raw = split_override(s)
         if key.startswith("reader."):
-            opts[key[len("reader."):]] = {"true": True, "false": False}.get(value.lower(), value)
+            opts[key[len("reader."):]] = parse_value(raw)
         else:
             rest.append(s)
     return opts, tuple(rest)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
-
 import click
 
 from gsffkit.cli._common import CliContext, pass_ctx, progress
 
 
 def _parse_options(items: tuple[str, ...]) -> dict:
+    from gsffkit.config import parse_value
     from gsffkit.errors import ConfigError
 
     out = {}
@@ -17,10 +16,7 @@ def _parse_options(items: tuple[str, ...]) -> dict:
         if "=" not in item:
             raise ConfigError(f"reader option '{item}' must look like key=value (param=--option)")
         k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except json.JSONDecodeError:
-            out[k.strip()] = v
+        out[k.strip()] = parse_value(v)
     return out
 
 

@@ -125,16 +125,20 @@ def split_override(item: str) -> tuple[str, str]:
     return key.strip(), raw
 
 
+def parse_value(raw: str):
+    """The value of a ``key=value`` string: JSON when it parses (``3``, ``0.5``, ``true``,
+    ``[1,2]``), else the text itself (``--set`` overrides and ``-o`` reader options alike)."""
+    try:
+        return json.loads(raw)
+    except json.JSONDecodeError:
+        return raw
+
+
 def apply_overrides(cfg: T, overrides: list[str] | tuple[str, ...]) -> T:
-    """Apply ``a.b=value`` strings to a (nested, frozen) dataclass; values parse as JSON when
-    they can (``3``, ``0.5``, ``true``, ``[1,2]``), else as strings."""
+    """Apply ``a.b=value`` strings to a (nested, frozen) dataclass; values as :func:`parse_value`."""
     for item in overrides:
         key, raw = split_override(item)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        cfg = _set_path(cfg, key.split("."), value, "")
+        cfg = _set_path(cfg, key.split("."), parse_value(raw), "")
     return cfg
 
 

@@ -61,7 +61,8 @@ def metrics_table(m) -> list[tuple[str, str, str]]:
         rows.append(("RPE rot RMSE", f"{r.rot_rmse_deg:.3f} deg", r.to_dict()["description"]))
     if m.rotation_scale is not None:
         rows.append(("Rotation scale", f"{m.rotation_scale:.3f}",
-                     "the estimate's summed rotation over 15-frame steps / the ground truth's; 1 = unbiased, "
+                     "the estimate's summed rotation over 15-frame steps (half the run under 31 frames) / the "
+                     "ground truth's; 1 = unbiased, "
                      "under 1 = turns too little (e.g. colour read through the wrong focal length)"))
     if m.render:
         rd = m.render.to_dict()
