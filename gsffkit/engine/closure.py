@@ -70,15 +70,18 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
         log.debug("frame %d: loop check against keyframe %d: registrations differ by %.3f m (%.2f deg), "
                   "not corrected", new.obs.index, cand.anchor, size, degrees)
         return new
-    nodes, out = _graph(state, cand.anchor, t_recent, t_loop, lc)
-    w2c = _apply(state, cand.anchor, new.position, nodes, out, new.world_to_cam)
+    first = _first_node(state, cand.anchor, lc)
+    nodes, out = _graph(state, first, cand.anchor, t_recent, t_loop, lc)
+    w2c = _apply(state, first, new.position, nodes, out, new.world_to_cam)
     w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
     with torch.no_grad():
         rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
     count(state, "renders")
     count(state, "loop_closures")
-    closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - cand.anchor - 1,
-                                float(diff[:3, 3].norm()), degrees, reg.fitness)
+    measured = kfs[cand.anchor].world_to_cam @ t_loop  # anchor <- new keyframe, as ICP found it
+    closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - first - 1,
+                                float(diff[:3, 3].norm()), degrees, reg.fitness, cand.anchor, kid,
+                                tuple(measured.reshape(-1).tolist()))
     state.loops.append(closure)
     log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
              closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
@@ -86,38 +89,60 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
     return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
 
 
-def _graph(state: SlamState, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
+def _first_node(state: SlamState, anchor: int, lc: loops.LoopConfig) -> int:
+    """The graph's first (fixed) keyframe: the anchor, or, with ``lc.keep_edges``, the anchor
+    of an earlier closure whose loop spans it (and so on), so that the new correction does not
+    bend a loop already closed."""
+    first = anchor
+    if not lc.keep_edges:
+        return first
+    edges = [e for e in (c.edge() for c in state.loops) if e is not None]
+    changed = True
+    while changed:
+        changed = False
+        for a, k, _ in edges:
+            if a < first < k:
+                first, changed = a, True
+    return first
+
+
+def _graph(state: SlamState, first: int, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
            lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The pose graph of a closure (gsffkit.engine.loops step 3): nodes are keyframes
-    ``anchor`` (fixed) .. the newest, then the new keyframe at ``t_recent``; returns the
-    nodes' camera-to-world poses before and after optimisation."""
+    ``first`` (fixed) .. the newest, then the new keyframe at ``t_recent``; edges the chain, the
+    new loop edge from ``anchor`` and, with ``lc.keep_edges``, the loop edges of earlier
+    closures within the nodes. Returns the nodes' camera-to-world poses before and after."""
     kfs = state.keyframes.keyframes
-    nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in kfs[anchor:]] + [t_recent])
+    nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in kfs[first:]] + [t_recent])
     edges = []
     for j in range(len(nodes) - 1):
         rel = invert_se3(nodes[j]) @ nodes[j + 1]
         edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
-    stiffest = max(e.weight for e in edges)
-    edges.append(loops.Edge(0, len(nodes) - 1, invert_se3(nodes[0]) @ t_loop, lc.loop_weight * stiffest))
+    stiff = lc.loop_weight * max(e.weight for e in edges)
+    edges.append(loops.Edge(anchor - first, len(nodes) - 1, invert_se3(nodes[anchor - first]) @ t_loop, stiff))
+    if lc.keep_edges:
+        for a, k, measured in (e for e in (c.edge() for c in state.loops) if e is not None):
+            if a >= first:
+                edges.append(loops.Edge(a - first, k - first, measured, stiff))
     return nodes, loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges,
                                             lc.graph_iterations, lc.rotation_scale)
 
 
-def _apply(state: SlamState, anchor: int, position: int, nodes: torch.Tensor, poses: torch.Tensor,
+def _apply(state: SlamState, first: int, position: int, nodes: torch.Tensor, poses: torch.Tensor,
            tracked: torch.Tensor) -> torch.Tensor:
-    """Move keyframes ``anchor+1 ..`` from ``nodes`` to ``poses`` (camera-to-world, the new
+    """Move keyframes ``first+1 ..`` from ``nodes`` to ``poses`` (camera-to-world, the new
     keyframe last), their Gaussians and cached views with them, and every frame after the
     anchor by the blend of its neighbouring keyframes' world corrections ``C = T' T^-1``;
     returns the new keyframe's world_to_cam (``tracked`` is the one it was tracked at)."""
     kfs = state.keyframes.keyframes
-    moved = range(anchor + 1, len(kfs))
-    corrections = {k: poses[k - anchor] @ invert_se3(nodes[k - anchor]) for k in moved}
+    moved = range(first + 1, len(kfs))
+    corrections = {k: poses[k - first] @ invert_se3(nodes[k - first]) for k in moved}
     _move_gaussians(state, corrections)
     for k in moved:
         kf = kfs[k]
         kf.world_to_cam = kf.world_to_cam @ invert_se3(corrections[k])
         move_view(state, kf.position, kf.world_to_cam)
-    anchors = [(kfs[anchor].position, torch.eye(4, dtype=torch.float64))]
+    anchors = [(kfs[first].position, torch.eye(4, dtype=torch.float64))]
     anchors += [(kfs[k].position, corrections[k]) for k in moved]
     anchors.append((position, poses[-1] @ tracked))
     for (p0, c0), (p1, c1) in zip(anchors[:-1], anchors[1:]):

@@ -17,10 +17,11 @@ At a new keyframe ``n`` (after tracking, before growth):
    keyframes before the snap drifted), and a sub-map of a few keyframes' Gaussians covers too
    little of the view (each keyframe only adds what was new to it).
 3. **Pose graph** (:func:`optimise_pose_graph`). Nodes are keyframes ``a .. n`` (``a``
-   fixed); chain edges are their current relative poses, the new keyframe joined to its
-   predecessor by the second registration; the loop edge joins ``a`` to ``n``. Chain edges
-   are weighted by the inverse square of their motion (drift grows with distance travelled),
-   the loop edge ``loop_weight`` times the stiffest chain edge.
+   fixed, or the anchor of an earlier loop that spans ``a``); chain edges are their current
+   relative poses, the new keyframe joined to its predecessor by the second registration; the
+   loop edge joins ``a`` to ``n``, and the loop edges of earlier closures stay in the graph.
+   Chain edges are weighted by the inverse square of their motion (drift grows with distance
+   travelled), loop edges ``loop_weight`` times the stiffest chain edge.
 4. **Apply** (gsffkit.engine.closure). Each moved keyframe's world correction
    ``C_k = T_k' T_k^-1`` (camera-to-world) moves the Gaussians it created and its own pose;
    the frames between two keyframes get the geodesic blend of their corrections.
@@ -104,6 +105,14 @@ class LoopConfig:
     standing camera's edge is not infinitely stiff)."""
     loop_weight: float = bounded(100.0, gt=0)
     """Weight of the loop edge as a multiple of the stiffest chain edge."""
+    keep_edges: bool = True
+    """Keep the loop edge of every applied closure in the graphs of later ones (a standard
+    pose graph), so that a new correction goes into the chain since the last closure instead of
+    bending loops already closed; the graph then starts at the earliest anchor whose loop spans
+    the new one. Ours (benchmarks/results/tracking_ablation.md, seeds 0 / 1 / 2): redkitchen
+    0-599 3.00 / 3.03 / 3.22 -> 2.81 / 2.77 / 2.94 cm, 300-599 3.17 / 3.03 / 3.21 -> 3.06 /
+    3.05 / 2.84; the synthetic corridor 0.46 -> 0.48 (a third closure); no change where fewer
+    than two loops close."""
     graph_iterations: int = bounded(5, ge=1)
     """Gauss-Newton iterations of the pose graph."""
 
@@ -146,9 +155,24 @@ class LoopClosure:
     correction_m: float  # translation between the two registrations
     correction_deg: float
     fitness: float  # of the loop registration
+    anchor_keyframe: int = -1  # keyframe ids of the loop edge's two ends (-1: not recorded, a
+    keyframe: int = -1  # closure from an older checkpoint, left out of later graphs)
+    relative: tuple[float, ...] = ()  # the loop edge, anchor <- new keyframe (camera-to-world), row-major 4x4
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "relative", tuple(float(x) for x in self.relative))  # a list from JSON
 
     def to_dict(self) -> dict:
-        return dict(self.__dict__)
+        out = dict(self.__dict__)
+        out["relative"] = list(self.relative)
+        return out
+
+    def edge(self) -> tuple[int, int, torch.Tensor] | None:
+        """The loop edge this closure measured: (anchor keyframe, new keyframe, relative pose),
+        or None where it was not recorded."""
+        if self.anchor_keyframe < 0 or len(self.relative) != 16:
+            return None
+        return self.anchor_keyframe, self.keyframe, torch.tensor(self.relative, dtype=torch.float64).reshape(4, 4)
 
 
 def find_candidates(visible: torch.Tensor, history: Sequence[torch.Tensor], new_id: int,

@@ -75,7 +75,7 @@ def test_loop_closures_survive_a_checkpoint(room12, tmp_path):
     cfg = tiny_config()
     run_slam(obs[:3], None, cfg, checkpoint_dir=tmp_path)
     state = ckpt.load(tmp_path, cfg, obs[:3], "cpu")
-    closure = LoopClosure(2, 2, 0, 1, 0.031, 0.75, 0.93)
+    closure = LoopClosure(2, 2, 0, 1, 0.031, 0.75, 0.93, 0, 1, tuple(float(x) for x in range(16)))
     state.loops.append(closure)
     ckpt.save(tmp_path, state, cfg, obs[:3])
     assert ckpt.load(tmp_path, cfg, obs[:3], "cpu").loops == [closure]

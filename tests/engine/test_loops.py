@@ -252,6 +252,10 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
     assert len(state.loops) == 1 and state.counts["loop_closures"] == 1
     closure = state.loops[0]
     assert closure.anchor_index == 0 and closure.keyframes_moved == 11
+    anchor, keyframe, measured = closure.edge()  # the loop edge later closures keep
+    assert (anchor, keyframe) == (0, 12)
+    err = invert_se3(invert_se3(_true_c2w(0)) @ _true_c2w(12)) @ measured
+    assert float(err[:3, 3].norm()) < 5e-3 and math.degrees(float(se3_log(err)[3:].norm())) < 0.3
     assert 0.03 < closure.correction_m < 0.06
     err = invert_se3(_true_c2w(12)) @ invert_se3(out.world_to_cam)
     assert float(err[:3, 3].norm()) < 5e-3 and math.degrees(float(se3_log(err)[3:].norm())) < 0.3
@@ -337,3 +341,86 @@ def test_analytic_pose_graph_matches_the_autograd_reference():
     fast = loops.optimise_pose_graph(est, fixed, edges, iterations=10, jacobian="analytic")
     exact = loops.optimise_pose_graph(est, fixed, edges, iterations=10, jacobian="autograd")
     assert float((fast - exact).abs().max()) < 2e-5
+
+
+# ----------------------------------------------------------------------------- earlier loop edges
+def _line_state(closures=()):
+    """Eleven keyframes along x (0.1 m apart): exact up to keyframe 6 (as an earlier closure
+    left them), then drifting in the world frame (5 cm and 2.3 deg by keyframe 10); and the
+    given earlier closures."""
+    from gsffkit.engine.config import SlamConfig
+    from gsffkit.engine.keyframes import Keyframe
+    from gsffkit.engine.state import new_state
+
+    state = new_state(SlamConfig())
+    drift = torch.tensor([0.0, 0.05, 0.0, 0.0, 0.0, 0.04], dtype=torch.float64)
+    true = [translation(0.1 * k) for k in range(12)]
+    est = [se3_exp(max(k - 6, 0) / 4 * drift) @ t for k, t in enumerate(true)]
+    for k in range(11):
+        state.keyframes.keyframes.append(Keyframe(3 * k, 3 * k, invert_se3(est[k]), torch.zeros(0, dtype=torch.bool)))
+    state.loops.extend(closures)
+    return state, true, est
+
+
+def _closure(anchor: int, keyframe: int, relative: torch.Tensor) -> loops.LoopClosure:
+    return loops.LoopClosure(3 * keyframe, 3 * keyframe, 3 * anchor, keyframe - anchor - 1, 0.03, 1.0, 0.6,
+                             anchor, keyframe, tuple(relative.reshape(-1).tolist()))
+
+
+def test_a_later_closure_keeps_the_loop_edge_of_an_earlier_one():
+    """An earlier closure measured keyframe 2 -> 6 exactly (and left them so); a new loop from
+    keyframe 4 to a new keyframe 11 spans it. With ``keep_edges`` the graph starts at keyframe
+    2 (fixed), keeps the 2 -> 6 edge within 1 mm / 0.05 deg and puts the new keyframe where the
+    new loop says; without it the graph starts at keyframe 4 and spreads the new correction
+    over 4 -> 6 too, bending the closed loop by over 5 mm."""
+    from gsffkit.engine.closure import _first_node, _graph
+
+    state, true, est = _line_state()
+    earlier = invert_se3(true[2]) @ true[6]
+    state.loops.append(_closure(2, 6, earlier))
+    t_loop = est[4] @ invert_se3(true[4]) @ true[11]  # the new keyframe by the loop edge
+    t_recent = est[10] @ invert_se3(true[10]) @ true[11]  # ... and by the chain (drifted)
+
+    def rel_error(poses, i, k, measured):
+        d = invert_se3(measured) @ invert_se3(poses[i]) @ poses[k]
+        return float(d[:3, 3].norm()), math.degrees(float(se3_log(d)[3:].norm()))
+
+    keep = loops.LoopConfig(keep_edges=True)
+    assert _first_node(state, 4, keep) == 2
+    nodes, out = _graph(state, 2, 4, t_recent, t_loop, keep)
+    assert out[0].equal(nodes[0])  # keyframe 2 stays
+    dist, deg = rel_error(out, 0, 4, earlier)
+    assert dist < 1e-3 and deg < 0.05
+    dist, deg = rel_error(out, 2, 9, invert_se3(est[4]) @ t_loop)
+    assert dist < 1e-3 and deg < 0.05
+
+    drop = loops.LoopConfig(keep_edges=False)
+    assert _first_node(state, 4, drop) == 4
+    nodes, out = _graph(state, 4, 4, t_recent, t_loop, drop)
+    assert rel_error(torch.stack(est[2:7]), 0, 4, earlier)[0] < 1e-9  # closed before
+    after = invert_se3(est[2]) @ out[2]  # keyframe 6 from the unmoved keyframe 2
+    assert float((invert_se3(earlier) @ after)[:3, 3].norm()) > 5e-3
+
+
+def test_first_node_follows_chained_earlier_loops_and_skips_unrecorded_ones():
+    """Loops 1 -> 5 and 3 -> 8 chain: a new loop from 6 starts the graph at 1. A closure from
+    an older checkpoint (no recorded edge) is left out."""
+    from gsffkit.engine.closure import _first_node
+
+    eye = torch.eye(4, dtype=torch.float64)
+    state, _, _ = _line_state([_closure(1, 5, eye), _closure(3, 8, eye)])
+    assert _first_node(state, 6, loops.LoopConfig()) == 1
+    assert _first_node(state, 9, loops.LoopConfig()) == 9  # no earlier loop spans keyframe 9
+    old = loops.LoopClosure(24, 24, 0, 7, 0.03, 1.0, 0.6)
+    assert old.edge() is None
+    state, _, _ = _line_state([old])
+    assert _first_node(state, 4, loops.LoopConfig()) == 4
+
+
+def test_loop_closure_edge_round_trips_through_its_dict():
+    T = twist(0.01, 0.02, -0.03, 0.001, 0.002, 0.003)
+    c = _closure(2, 7, T)
+    back = loops.LoopClosure(**c.to_dict())
+    assert back == c
+    a, k, measured = back.edge()
+    assert (a, k) == (2, 7) and measured.equal(T)
