@@ -72,6 +72,13 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
         return new
     first = _first_node(state, cand.anchor, lc)
     nodes, out = _graph(state, first, cand.anchor, t_recent, t_loop, lc)
+    moved = float((out[:-1, :3, 3] - nodes[:-1, :3, 3]).norm(dim=1).max()) if len(nodes) > 1 else 0.0
+    if not (moved <= lc.max_correction and bool(torch.isfinite(out).all())):
+        # a solution moving an old keyframe further than any accepted disagreement is a failed solve
+        log.warning("frame %d: loop against keyframe %d not applied: its pose graph moves a keyframe by %.2f m "
+                    "(over loops.max_correction %.2f)", new.obs.index, cand.anchor, moved, lc.max_correction)
+        count(state, "loop_refused")
+        return new
     w2c = _apply(state, first, new.position, nodes, out, new.world_to_cam)
     w2c_dev = w2c.to(new.world_to_cam_dev.device, new.world_to_cam_dev.dtype)
     with torch.no_grad():

@@ -97,7 +97,9 @@ class LoopConfig:
     between those keyframes lands 3-12 cm from the ground truth, and taking them costs the
     window 1.72 -> 2.44 cm; the closures that help on 300-599 ask for 0.3-1.8 deg."""
     max_correction: float = bounded(0.3, gt=0)
-    """Metres over which the disagreement is taken for a false match."""
+    """Metres over which the disagreement is taken for a false match; also the most the graph
+    may move an old keyframe (a solution that moves one further is a failed solve, and the
+    closure is refused)."""
     rotation_scale: float = bounded(1.0, gt=0)
     """Metres per radian when rotation and translation are compared or weighted."""
     edge_floor: float = bounded(0.01, gt=0)
@@ -298,7 +300,11 @@ def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge
     """Least-squares poses [n, 4, 4] (camera-to-world, float64) for a graph of relative-pose
     ``edges``; nodes with ``fixed[i]`` stay. Each residual is ``sqrt(w) * log(Z^-1 T_i^-1 T_k)``
     with the rotation part scaled by ``rotation_scale``; Gauss-Newton on left increments
-    ``T_i <- exp(d_i) T_i``.
+    ``T_i <- exp(d_i) T_i``, each step taken only if it lowers the cost, with Levenberg-Marquardt
+    damping (``H + mu diag(H)``) raised until it does. Undamped steps are kept wherever they
+    lower the cost, so well-posed graphs get plain Gauss-Newton; graphs of many stiff loop
+    edges that disagree (redkitchen 0-599 with colour in tracking: 18 closures) made plain
+    Gauss-Newton diverge to 1e42 m.
 
     ``jacobian="analytic"``: d r / d d_k = -d r / d d_i = sqrt(w) S Ad(Z^-1 T_i^-1), the
     first-order form (it drops the inverse left Jacobian of the residual, whose effect on the
@@ -330,15 +336,30 @@ def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge
         return J
 
     zero = torch.zeros(6 * len(free), dtype=torch.float64)
+    eye = torch.eye(6 * len(free), dtype=torch.float64)
+    r = residual(zero)
+    cost = float(r @ r)
+    mu = 0.0  # LM damping, relative to diag(H); 0 = a Gauss-Newton step
     for _ in range(iterations):
-        r = residual(zero)
         if jacobian == "autograd":
             J = torch.autograd.functional.jacobian(residual, zero, vectorize=True)
         else:
             J = analytic()
-        H = J.T @ J + 1e-9 * torch.eye(J.shape[1], dtype=torch.float64)
-        step = torch.linalg.solve(H, -J.T @ r)
-        poses[index] = se3_exp(step.reshape(-1, 6)) @ poses[index]
+        H = J.T @ J + 1e-9 * eye
+        g = J.T @ r
+        while True:
+            step = torch.linalg.solve(H + mu * torch.diag(torch.diagonal(H)), -g)
+            trial = poses.clone()
+            trial[index] = se3_exp(step.reshape(-1, 6)) @ poses[index]
+            r_trial = _residuals(trial, edges, scale)
+            cost_trial = float(r_trial @ r_trial)
+            if math.isfinite(cost_trial) and cost_trial <= cost:
+                break
+            mu = max(1e-4, 10.0 * mu)
+            if mu > 1e8:  # no step lowers the cost: this is the optimum we can reach
+                return poses
+        poses, r, cost = trial, r_trial, cost_trial
+        mu = 0.0 if mu <= 1e-4 else mu / 10.0
         if float(step.abs().max()) < 1e-10:
             break
     return poses

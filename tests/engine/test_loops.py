@@ -291,6 +291,32 @@ def test_close_loop_refuses_a_rotation_over_max_rotation_deg():
     assert state.gmap.means.equal(means) and all(a.equal(b) for a, b in zip(state.world_to_cams, poses))
 
 
+def test_close_loop_refuses_a_graph_solution_that_moves_a_keyframe_too_far(monkeypatch, caplog):
+    """A pose-graph solution that moves an old keyframe further than loops.max_correction is
+    a failed solve: the closure is refused with a warning and nothing moves."""
+    pytest.importorskip("open3d")
+    import logging
+
+    from gsffkit.engine.closure import close_loop
+
+    real = loops.optimise_pose_graph
+
+    def blown(*args, **kwargs):
+        out = real(*args, **kwargs).clone()
+        out[3, 0, 3] += 5.0  # one keyframe thrown 5 m
+        return out
+
+    monkeypatch.setattr(loops, "optimise_pose_graph", blown)
+    state, new, run = _drifted_state()
+    means = state.gmap.means.clone()
+    poses = [T.clone() for T in state.world_to_cams]
+    with caplog.at_level(logging.WARNING, logger="gsffkit.engine.closure"):
+        assert close_loop(state, new, run) is new
+    assert "moves a keyframe by 4.9" in caplog.text and "loops.max_correction" in caplog.text
+    assert not state.loops and state.counts["loop_refused"] == 1
+    assert state.gmap.means.equal(means) and all(a.equal(b) for a, b in zip(state.world_to_cams, poses))
+
+
 def test_close_loop_without_open3d_warns_and_changes_nothing(monkeypatch, caplog):
     from gsffkit.engine.closure import close_loop
 
@@ -424,3 +450,52 @@ def test_loop_closure_edge_round_trips_through_its_dict():
     assert back == c
     a, k, measured = back.edge()
     assert (a, k) == (2, 7) and measured.equal(T)
+
+
+def _plain_gauss_newton(poses, fixed, edges, iterations=5):
+    """The undamped solver the engine used before (every step taken), for the test below."""
+    poses = poses.clone()
+    free = [i for i, f in enumerate(fixed) if not f]
+    index, column = torch.tensor(free), {node: j for j, node in enumerate(free)}
+    ones = torch.ones(6, dtype=torch.float64)
+    for _ in range(iterations):
+        r = loops._residuals(poses, edges, ones)
+        J = torch.zeros(6 * len(edges), 6 * len(free), dtype=torch.float64)
+        for row, e in enumerate(edges):
+            block = math.sqrt(e.weight) * loops.adjoint(invert_se3(e.measured) @ invert_se3(poses[e.i]))
+            for node, sign in ((e.k, 1.0), (e.i, -1.0)):
+                if node in column:
+                    J[6 * row:6 * row + 6, 6 * column[node]:6 * column[node] + 6] += sign * block
+        step = torch.linalg.solve(J.T @ J + 1e-9 * torch.eye(J.shape[1], dtype=torch.float64), -J.T @ r)
+        poses[index] = se3_exp(step.reshape(-1, 6)) @ poses[index]
+    return poses
+
+
+def test_pose_graph_never_raises_its_cost_on_a_graph_plain_gauss_newton_diverges_on():
+    """A graph the engine built on redkitchen 0-599 with colour in tracking (our keyframe
+    estimates and ICP loop edges, tests/engine/data): 73 keyframes, a few already metres off
+    (so their chain edges are nearly free), and 16 stiff loop edges kept from earlier closures.
+    Undamped Gauss-Newton with the first-order Jacobian sends the keyframes to 1e8 m; the
+    damped solver lowers the cost and moves no keyframe more than 20 cm."""
+    from pathlib import Path
+
+    import numpy as np
+
+    data = np.load(Path(__file__).parent / "data" / "pose_graph_diverging.npz")
+    bottom = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), (1, 4))
+    nodes = torch.from_numpy(np.stack([np.concatenate([T, bottom]) for T in data["nodes"]]))
+    edges = [loops.Edge(int(i), int(k), torch.from_numpy(np.concatenate([M, bottom])), float(w))
+             for (i, k), M, w in zip(data["pairs"], data["measured"], data["weights"])]
+    fixed = [True] + [False] * (len(nodes) - 1)
+    ones = torch.ones(6, dtype=torch.float64)
+
+    def cost(p):
+        return float((loops._residuals(p, edges, ones) ** 2).sum())
+
+    plain = _plain_gauss_newton(nodes, fixed, edges)
+    assert not math.isfinite(cost(plain)) or cost(plain) > 1e6 * cost(nodes)  # the failure this guards against
+    out = loops.optimise_pose_graph(nodes, fixed, edges, iterations=5)
+    assert torch.isfinite(out).all()
+    assert cost(out) < cost(nodes)
+    assert float((out[:, :3, 3] - nodes[:, :3, 3]).norm(dim=1).max()) < 0.2
+    assert out[0].equal(nodes[0])
