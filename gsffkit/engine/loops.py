@@ -295,16 +295,19 @@ def adjoint(T: torch.Tensor) -> torch.Tensor:
     return out
 
 
+_COST_TOLERANCE = 1e-6  # relative cost rise a pose-graph step may bring and still be taken
+
+
 def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge], iterations: int = 5,
                         rotation_scale: float = 1.0, jacobian: str = "analytic") -> torch.Tensor:
     """Least-squares poses [n, 4, 4] (camera-to-world, float64) for a graph of relative-pose
     ``edges``; nodes with ``fixed[i]`` stay. Each residual is ``sqrt(w) * log(Z^-1 T_i^-1 T_k)``
     with the rotation part scaled by ``rotation_scale``; Gauss-Newton on left increments
-    ``T_i <- exp(d_i) T_i``, each step taken only if it lowers the cost, with Levenberg-Marquardt
-    damping (``H + mu diag(H)``) raised until it does. Undamped steps are kept wherever they
-    lower the cost, so well-posed graphs get plain Gauss-Newton; graphs of many stiff loop
-    edges that disagree (redkitchen 0-599 with colour in tracking: 18 closures) made plain
-    Gauss-Newton diverge to 1e42 m.
+    ``T_i <- exp(d_i) T_i``, each step taken only if it does not raise the cost (by more than a
+    relative 1e-6, rounding), with Levenberg-Marquardt damping (``H + mu diag(H)``) raised until
+    it does not. Undamped steps are kept wherever they help, so well-posed graphs get plain
+    Gauss-Newton; graphs of many stiff loop edges that disagree (redkitchen 0-599 with colour
+    in tracking: 18 closures) made plain Gauss-Newton diverge to 1e42 m.
 
     ``jacobian="analytic"``: d r / d d_k = -d r / d d_i = sqrt(w) S Ad(Z^-1 T_i^-1), the
     first-order form (it drops the inverse left Jacobian of the residual, whose effect on the
@@ -353,7 +356,9 @@ def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge
             trial[index] = se3_exp(step.reshape(-1, 6)) @ poses[index]
             r_trial = _residuals(trial, edges, scale)
             cost_trial = float(r_trial @ r_trial)
-            if math.isfinite(cost_trial) and cost_trial <= cost:
+            # a step is refused only when it raises the cost clearly: near the optimum the cost
+            # moves by rounding alone, and refusing on that would make the result hang on it
+            if math.isfinite(cost_trial) and cost_trial <= cost * (1.0 + _COST_TOLERANCE):
                 break
             mu = max(1e-4, 10.0 * mu)
             if mu > 1e8:  # no step lowers the cost: this is the optimum we can reach

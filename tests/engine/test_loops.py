@@ -499,3 +499,13 @@ def test_pose_graph_never_raises_its_cost_on_a_graph_plain_gauss_newton_diverges
     assert cost(out) < cost(nodes)
     assert float((out[:, :3, 3] - nodes[:, :3, 3]).norm(dim=1).max()) < 0.2
     assert out[0].equal(nodes[0])
+
+
+def test_pose_graph_takes_plain_gauss_newton_steps_on_a_well_posed_graph():
+    """Damping only steps in where a step raises the cost clearly: on the drifting arc every
+    Gauss-Newton step is taken, as the undamped solver takes it (so the result does not hang
+    on rounding near the optimum)."""
+    _, est, edges = _drifting_arc(40, step=twist(0.05, 0, 0, 0, 0.05, 0))
+    fixed = [True] + [False] * 39
+    out = loops.optimise_pose_graph(est, fixed, edges, iterations=5)
+    assert torch.allclose(out, _plain_gauss_newton(est, fixed, edges, iterations=5), atol=1e-12)
