@@ -138,8 +138,8 @@ def _graph(state: SlamState, first: int, anchor: int, t_recent: torch.Tensor, t_
 def _apply(state: SlamState, first: int, position: int, nodes: torch.Tensor, poses: torch.Tensor,
            tracked: torch.Tensor) -> torch.Tensor:
     """Move keyframes ``first+1 ..`` from ``nodes`` to ``poses`` (camera-to-world, the new
-    keyframe last), their Gaussians and cached views with them, and every frame after the
-    anchor by the blend of its neighbouring keyframes' world corrections ``C = T' T^-1``;
+    keyframe last), their Gaussians and cached views with them, and every frame after keyframe
+    ``first`` by the blend of its neighbouring keyframes' world corrections ``C = T' T^-1``;
     returns the new keyframe's world_to_cam (``tracked`` is the one it was tracked at)."""
     kfs = state.keyframes.keyframes
     moved = range(first + 1, len(kfs))
