@@ -72,7 +72,7 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
         return new
     first = _first_node(state, cand.anchor, lc)
     nodes, out = _graph(state, first, cand.anchor, t_recent, t_loop, lc)
-    moved = float((out[:-1, :3, 3] - nodes[:-1, :3, 3]).norm(dim=1).max()) if len(nodes) > 1 else 0.0
+    moved = float((out[:-1, :3, 3] - nodes[:-1, :3, 3]).norm(dim=1).max())  # the old keyframes (at least the anchor)
     if not (moved <= lc.max_correction and bool(torch.isfinite(out).all())):
         # a solution moving an old keyframe further than any accepted disagreement is a failed solve
         log.warning("frame %d: loop against keyframe %d not applied: its pose graph moves a keyframe by %.2f m "
@@ -96,14 +96,19 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
     return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
 
 
+def _kept_edges(state: SlamState, lc: loops.LoopConfig) -> list[tuple[int, int, torch.Tensor]]:
+    """The loop edges of the closures applied so far (none without ``lc.keep_edges``)."""
+    if not lc.keep_edges:
+        return []
+    return [e for e in (c.edge() for c in state.loops) if e is not None]
+
+
 def _first_node(state: SlamState, anchor: int, lc: loops.LoopConfig) -> int:
     """The graph's first (fixed) keyframe: the anchor, or, with ``lc.keep_edges``, the anchor
     of an earlier closure whose loop spans it (and so on), so that the new correction does not
     bend a loop already closed."""
     first = anchor
-    if not lc.keep_edges:
-        return first
-    edges = [e for e in (c.edge() for c in state.loops) if e is not None]
+    edges = _kept_edges(state, lc)
     changed = True
     while changed:
         changed = False
@@ -127,10 +132,8 @@ def _graph(state: SlamState, first: int, anchor: int, t_recent: torch.Tensor, t_
         edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
     stiff = lc.loop_weight * max(e.weight for e in edges)
     edges.append(loops.Edge(anchor - first, len(nodes) - 1, invert_se3(nodes[anchor - first]) @ t_loop, stiff))
-    if lc.keep_edges:
-        for a, k, measured in (e for e in (c.edge() for c in state.loops) if e is not None):
-            if a >= first:
-                edges.append(loops.Edge(a - first, k - first, measured, stiff))
+    edges += [loops.Edge(a - first, k - first, measured, stiff) for a, k, measured in _kept_edges(state, lc)
+              if a >= first]
     return nodes, loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges,
                                             lc.graph_iterations, lc.rotation_scale)
 

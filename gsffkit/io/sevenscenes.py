@@ -189,9 +189,8 @@ class SevenScenesReader(SequenceReader):
                                        source_index=n))
         color_intr = None
         if opts.register_color:
-            sx, sy = intr.width / CAMERA["width"], intr.height / CAMERA["height"]
-            color_intr = Intrinsics(opts.color_fx * sx, opts.color_fy * sy, opts.color_cx * sx, opts.color_cy * sy,
-                                    intr.width, intr.height)
+            color_intr = Intrinsics(opts.color_fx, opts.color_fy, opts.color_cx, opts.color_cy, CAMERA["width"],
+                                    CAMERA["height"]).resized(intr.width, intr.height)
         spec = ImageSpec(depth_scale=opts.depth_scale, depth_size=intr.size, color_size=intr.size,
                          color_intrinsics=color_intr,
                          crop_edge=opts.crop_edge, depth_invalid=tuple(int(v) for v in opts.invalid_depth),
