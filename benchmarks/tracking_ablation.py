@@ -48,6 +48,18 @@ VARIANTS = (
     "mapping-iters-100:mapping.iterations=100",
     "covisibility:keyframes.window_rule=covisibility",
     "recover:tracking.recover=true",
+    # alpha-normalised depth (on by data for exact / constant-noise depth; forced on elsewhere),
+    # the columns of tracking_ablation.md's table ("W" opacity weight, "A" the mask)
+    "unnormalised-depth:mapping.normalised_depth=false,tracking.normalised_depth=false",
+    "normalised-depth:mapping.normalised_depth=true,tracking.normalised_depth=true",
+    "normalised-w0.05-a0.95:mapping.normalised_depth=true,tracking.normalised_depth=true,mapping.opacity_weight=0.05,"
+    "tracking.normalised_alpha_mask=0.95",
+    "normalised-a0.95:mapping.normalised_depth=true,tracking.normalised_depth=true,tracking.normalised_alpha_mask=0.95",
+    "normalised-w1-a0.95:mapping.normalised_depth=true,tracking.normalised_depth=true,mapping.opacity_weight=1.0,"
+    "tracking.normalised_alpha_mask=0.95",
+    "normalised-both-a0.5:mapping.normalised_depth=true,tracking.normalised_depth=true,tracking.alpha_mask=0.5,"
+    "tracking.normalised_alpha_mask=0.5",
+    "normalised-both-a0.8:mapping.normalised_depth=true,tracking.normalised_depth=true,tracking.alpha_mask=0.8",
 )
 
 

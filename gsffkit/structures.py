@@ -148,7 +148,7 @@ class SequenceInfo:
     extra: dict[str, Any] = field(default_factory=dict)  # reader options and constants used
     rgb_depth_registered: bool = True  # False: colour pixels do not line up with depth pixels
     # (two unregistered cameras, e.g. 7-Scenes); the engine then tracks on depth alone
-    depth_noise: DepthNoise = "unknown"  # from the sensor; the engine weights far depth less when quadratic
+    depth_noise: DepthNoise = "unknown"  # from the sensor; engine.config.adapt_to_sequence follows it
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -122,6 +122,17 @@ def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[s
       noise's own growth) 2.39 / 3.75 cm. On exact (rendered) depth the same weighting loses
       the far walls' constraints (the low-texture office: 1.13 -> 5.70 cm), so it follows the
       data, not the preset.
+    - Depth without range-dependent noise (``info.depth_noise`` "none" or "constant": Replica's
+      rendered depth, the synthetic scenes without a sensor model): mapping fits and tracking
+      reads the rendered depth divided by alpha (``mapping.normalised_depth``,
+      ``tracking.normalised_depth``; the gn tracker's depth term then trusts the map where
+      alpha > ``tracking.normalised_alpha_mask``). The un-normalised depth of
+      eq. 8 settles a surface seen at alpha 0.99 1 % of its range behind the observation, a
+      bias exact depth shows at range. Measured at 320x240, cpu preset
+      (benchmarks/results/tracking_ablation.md): the low-texture office 0.66 -> 0.29 cm, rooms
+      0.41 / 0.32 / 0.30 -> 0.37 / 0.31 / 0.24, the clutter 0.30 -> 0.26. On Kinect depth it is
+      mixed (redkitchen 0-299 1.72 -> 1.91 cm, 300-599 3.06 -> 2.64, TUM 2.78 -> 3.32), so it
+      follows the data.
     """
     keys = {split_override(o)[0] for o in overrides}
     if not info.rgb_depth_registered and "tracking.lambda_t" not in keys and cfg.tracking.lambda_t != 0.0:
@@ -133,7 +144,19 @@ def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[s
         log.info("%s: depth noise grows with range; tracking weights far depth less "
                  "(tracking.gn_depth_noise_power=1; --set tracking.gn_depth_noise_power=0 to override)", info.name)
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, gn_depth_noise_power=1.0))
+    if info.depth_noise in ("none", "constant"):
+        for key, value in _NORMALISED_DEPTH.items():
+            comp, field = key.split(".")
+            if key in keys or getattr(getattr(cfg, comp), field) == value:
+                continue
+            log.info("%s: depth noise does not grow with range; %s=%s (the rendered depth divided by alpha; "
+                     "--set %s=... to override)", info.name, key, value, key)
+            cfg = dataclasses.replace(cfg, **{comp: dataclasses.replace(getattr(cfg, comp), **{field: value})})
     return cfg
+
+
+# What adapt_to_sequence sets for depth without range-dependent noise.
+_NORMALISED_DEPTH = {"mapping.normalised_depth": True, "tracking.normalised_depth": True}
 
 
 def resolve_device(name: str = "auto"):

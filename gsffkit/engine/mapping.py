@@ -107,6 +107,20 @@ class MappingConfig:
     benchmarks/results/tracking_ablation.md): per-frame RPE on redkitchen 300-599 3.24 -> 2.66
     mm and 0.146 -> 0.108 deg, 0-299 3.07 -> 2.54 mm and 0.167 -> 0.123 deg, ATE unchanged
     (4.17 -> 4.21, 1.73 -> 1.72 cm)."""
+    normalised_depth: bool = False
+    """Fit the rendered depth divided by alpha (the surface's own depth) to the observation
+    where alpha > ``alpha_threshold``, plus ``opacity_weight`` x |1 - alpha| on valid depth (so
+    the division is not met by thinning the surface), instead of the un-normalised rendered
+    depth (eq. 8, MonoGS). The un-normalised fit settles a surface seen at alpha < 1 a share
+    (1 - alpha) of its depth behind the observation, which differs from view to view at range.
+    Tracking reads the same quantity (``tracking.normalised_depth``). Default off; the run
+    turns both on for depth whose noise does not grow with range, such as rendered depth
+    (gsffkit.engine.config.adapt_to_sequence)."""
+    opacity_weight: float = bounded(0.2, ge=0)
+    """``normalised_depth``: weight of the |1 - alpha| term, relative to the depth term (ours,
+    benchmarks/results/tracking_ablation.md: at 0.05 the low-texture office's surfaces thin
+    out and tracking is lost from frame 6; at 1.0 the rooms give 0.48 / 0.36 / 0.32 cm
+    against 0.32 / 0.28 / 0.23 at 0.2, both with the depth term's mask at 0.95)."""
     exposure_compensation: bool = True
     """Map a keyframe's colours through the exposure tracking matched it with (gain * rgb +
     bias, clipped to [0, 1]) before growth and the colour loss, so that keyframes taken at
@@ -266,7 +280,13 @@ def global_scale_reg(log_scales: torch.Tensor) -> torch.Tensor:
 def view_loss(out: RenderOutput, view: View, cfg: MappingConfig) -> torch.Tensor:
     """lambda_m * colour L1 + (1 - lambda_m) * depth L1 (MonoGS's masked means)."""
     l_c = masked_l1(out.rgb, view.rgb, view.rgb.sum(-1) > cfg.rgb_boundary_threshold)
-    l_d = masked_l1(out.depth, view.depth, view.depth > 0)
+    valid = view.depth > 0
+    if cfg.normalised_depth:
+        covered = valid & (out.alpha.detach() > cfg.alpha_threshold)
+        l_d = masked_l1(out.depth / out.alpha.clamp_min(1e-6), view.depth, covered)
+        l_d = l_d + cfg.opacity_weight * masked_l1(out.alpha, torch.ones_like(out.alpha), valid)
+    else:
+        l_d = masked_l1(out.depth, view.depth, valid)
     return cfg.lambda_m * l_c + (1.0 - cfg.lambda_m) * l_d
 
 

@@ -9,7 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from gsffkit.eval.render_metrics import DEPTH_L1_DESCRIPTION, PSNR_DESCRIPTION, SSIM_DESCRIPTION, Unavailable
+from gsffkit.eval.render_metrics import (
+    DEPTH_L1_DESCRIPTION,
+    NORMALISED_DEPTH_NOTE,
+    PSNR_DESCRIPTION,
+    SSIM_DESCRIPTION,
+    Unavailable,
+)
 from gsffkit.eval.semantic_metrics import SemanticResult
 from gsffkit.eval.trajectory_metrics import AteProtocol, AteResult, RpeResult
 
@@ -37,15 +43,16 @@ class RenderEval:
     render_features: bool
     backend: str = ""
     frames_without_depth: int = 0  # GT depth all invalid: PSNR over all pixels, no depth L1
+    depth_normalised: bool = False  # depth L1 on rendered depth / alpha (the run's mapping fitted that)
 
     def to_dict(self) -> dict:
         return {
-            "frames_without_depth": self.frames_without_depth,
+            "frames_without_depth": self.frames_without_depth, "depth_normalised": self.depth_normalised,
             "psnr_db": self.psnr_db, "ssim": self.ssim, "depth_l1_cm": self.depth_l1_cm,
             "render_fps": self.render_fps, "num_frames": len(self.frames), "resolution": list(self.resolution),
             "frame_set": self.frame_set, "render_features": self.render_features, "backend": self.backend,
             "protocols": {"psnr": PSNR_DESCRIPTION + "; mean over frames", "ssim": SSIM_DESCRIPTION,
-                          "depth_l1": DEPTH_L1_DESCRIPTION,
+                          "depth_l1": DEPTH_L1_DESCRIPTION + (NORMALISED_DEPTH_NOTE if self.depth_normalised else ""),
                           "render_fps": "frames / seconds spent in render() over the evaluated frames"
                           + (" (rgb + depth + features)" if self.render_features else " (rgb + depth)")},
             "per_frame": [dataclasses.asdict(f) for f in self.frames],

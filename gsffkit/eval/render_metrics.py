@@ -28,6 +28,8 @@ SSIM_DESCRIPTION = ("SSIM: Gaussian window 11x11 sigma 1.5 (3DGS/MonoGS), pytorc
                     "data_range 1, full image, valid convolution")
 PSNR_DESCRIPTION = "PSNR: -10 log10(MSE) over pixels with GT depth > 0 (MonoGS masking), rgb in [0, 1]"
 DEPTH_L1_DESCRIPTION = "depth L1: mean |D_hat - D| over GT depth > 0 (SplaTAM), centimetres"
+NORMALISED_DEPTH_NOTE = ("; D_hat is the rendered depth divided by alpha where alpha >= 0.5, else 0, as the run's"
+                         " mapping fitted it (mapping.normalised_depth)")
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,16 @@ def ssim(pred: torch.Tensor, gt: torch.Tensor) -> float:
     y = gt.permute(2, 0, 1)[None].to(x)
     return float(pm.ssim(x, y, data_range=1.0, size_average=True, win_size=11, win_sigma=1.5,
                          K=(0.01, 0.03)))
+
+
+def rendered_depth(out, normalised: bool, alpha_min: float = 0.5) -> torch.Tensor:
+    """The depth a render predicts: ``out.depth`` as the renderer sums it (MonoGS, SplaTAM),
+    or with ``normalised`` divided by alpha where alpha >= ``alpha_min`` and 0 elsewhere (a
+    map fitted with ``mapping.normalised_depth``)."""
+    if not normalised:
+        return out.depth
+    a = out.alpha
+    return torch.where(a >= alpha_min, out.depth / a.clamp_min(1e-8), torch.zeros_like(a))
 
 
 def depth_l1_cm(pred_depth: torch.Tensor, gt_depth: torch.Tensor) -> float:

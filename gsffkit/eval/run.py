@@ -51,7 +51,7 @@ from gsffkit.eval.records import (
     RunMetrics,
     TrajectoryDetails,
 )
-from gsffkit.eval.render_metrics import Unavailable, depth_l1_cm, psnr, ssim
+from gsffkit.eval.render_metrics import Unavailable, depth_l1_cm, psnr, rendered_depth, ssim
 from gsffkit.eval.report import write_report
 from gsffkit.eval.semantic_metrics import ConfusionAccumulator, SemanticProtocol, decode_labels
 from gsffkit.eval.trajectory_metrics import AteProtocol, AteResult, ate, rotation_scale, rpe
@@ -73,6 +73,16 @@ def _run_render_settings(paths, cls):
     except (OSError, KeyError, TypeError, ValueError, GsffError) as exc:
         log.debug("render settings not read from %s (%s); using defaults", paths.config, exc)
         return cls()
+
+
+def _run_normalised_depth(paths) -> bool:
+    """Whether the run's mapping fitted the rendered depth divided by alpha (config.json
+    ``engine.mapping.normalised_depth``); False when the config does not say."""
+    try:
+        return bool(json.loads(paths.config.read_text())["engine"]["mapping"].get("normalised_depth", False))
+    except (OSError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        log.debug("mapping depth convention not read from %s (%s); un-normalised", paths.config, exc)
+        return False
 
 
 def _vocabulary_classes(names, seq_info, unavailable: list) -> tuple[int, np.ndarray | None]:
@@ -175,6 +185,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
         unavailable.append(Unavailable("render", f"no map checkpoint at {paths.map}"))
     else:
         settings = render_settings or _run_render_settings(paths, RenderSettings)
+        normalised = _run_normalised_depth(paths)
         if backend:
             settings = dataclasses.replace(settings, backend=backend)
         if device is None:
@@ -227,7 +238,9 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
                 except ImportError as exc:  # MissingExtraError: record once, carry on
                     have_ssim = False
                     unavailable.append(Unavailable("ssim", str(exc)))
-            dl1 = depth_l1_cm(out.depth.float(), gt_depth) if bool(mask.any()) else float("nan")
+            # the depth the map predicts: as its mapping fitted it (un-normalised, or / alpha)
+            pred_depth = rendered_depth(out, normalised).float()
+            dl1 = depth_l1_cm(pred_depth, gt_depth) if bool(mask.any()) else float("nan")
             rows.append(FrameRenderMetrics(int(frame_idx[k]), p, s, dl1, dt))
             pred_lab = None
             if acc is not None and labels is not None:
@@ -238,7 +251,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
                     pred_lab = decode_labels(out.features, K).cpu().numpy()
                 acc.update(pred_lab, labels)
             if write and n in keep_images:
-                images.append(FrameImages.capture(frame_idx[k], gt_rgb, pred, gt_depth, out.depth.float(),
+                images.append(FrameImages.capture(frame_idx[k], gt_rgb, pred, gt_depth, pred_depth,
                                                   labels if pred_lab is not None else None, pred_lab))
             report(progress, "eval", len(frame_idx) + n + 1, total, step="render", psnr=p)
         psnrs = [r.psnr_db for r in rows]
@@ -252,6 +265,7 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
             frame_set=f"every {every}th processed frame from position 0 ({len(rows)} of {len(frame_idx)}), keyframes included",
             render_features=semantic, backend=used_backend,
             frames_without_depth=sum(not math.isfinite(r.depth_l1_cm) for r in rows),
+            depth_normalised=normalised,
         )
         if acc is not None:
             try:

@@ -114,7 +114,8 @@ class FolderOptions(LensOverrides):
     depth_noise: DepthNoise = "unknown"
     """How the depth error grows with range: "quadratic" for structured-light and stereo
     cameras (Kinect v1, RealSense D4xx, Structure sensor), "constant", "none" (rendered), or
-    "unknown" (default). With "quadratic" tracking weights far depth less
+    "unknown" (default). With "quadratic" tracking weights far depth less; with "none" or
+    "constant" mapping and tracking read the rendered depth divided by alpha
     (gsffkit.engine.config.adapt_to_sequence)."""
 
 

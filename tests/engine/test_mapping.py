@@ -186,3 +186,46 @@ def test_exposure_compensation_maps_colour_into_the_map_exposure():
     rgb = torch.tensor([[[0.2, 0.5, 0.9]]])
     assert compensate_exposure(rgb, (1.0, 0.0)) is rgb
     torch.testing.assert_close(compensate_exposure(rgb, (1.25, -0.05)), torch.tensor([[[0.2, 0.575, 1.0]]]))
+
+
+def test_normalised_depth_loss_hand_computed():
+    """mapping.normalised_depth: the depth term is |D / alpha - D_obs| where alpha is over
+    alpha_threshold, plus opacity_weight x |1 - alpha| on valid depth (masked means)."""
+    from gsffkit.engine.render.types import RenderOutput
+
+    H, W = 2, 2
+    alpha = torch.tensor([[0.9, 0.4], [1.0, 0.8]])
+    depth = torch.tensor([[1.8, 0.4], [3.0, 2.0]])
+    obs = torch.tensor([[2.1, 1.0], [3.0, 0.0]])  # last pixel: no depth
+    out = RenderOutput(rgb=torch.zeros(H, W, 3), depth=depth, alpha=alpha, features=None, visible=None,
+                       touched=None, radii=None)
+    view = View(torch.zeros(H, W, 3), obs, INTR, torch.eye(4))
+    cfg = MappingConfig(lambda_m=0.0, normalised_depth=True, opacity_weight=0.5)
+    # covered with depth: (0,0) |2.0 - 2.1| and (1,0) |3.0 - 3.0|; alpha term on three valid pixels
+    expected = 0.1 / 4 + 0.5 * (0.1 + 0.6 + 0.0) / 4
+    assert float(mapping.view_loss(out, view, cfg)) == pytest.approx(expected, rel=1e-6)
+    plain = MappingConfig(lambda_m=0.0)
+    assert float(mapping.view_loss(out, view, plain)) == pytest.approx((0.3 + 0.6 + 0.0) / 4, rel=1e-6)
+
+
+@pytest.mark.parametrize("normalised", [False, True])
+def test_normalised_depth_keeps_a_translucent_surface_on_the_observation(normalised):
+    """A plane seen at alpha ~0.8 with only the means free: the un-normalised depth term (eq. 8)
+    pushes the surface behind the observation until alpha x depth matches it; the normalised
+    term keeps the surface (rendered depth / alpha) on it."""
+    rgb, depth = plane(2.0)
+    cfg = MappingConfig(rho_pc=1.0, lambda_m=0.0, lambda_r=0.0, lr_colors=0.0, lr_scales=0.0, lr_opacity=0.0,
+                        lr_means=0.01, normalised_depth=normalised, opacity_weight=0.0)
+    gmap, _ = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, torch.eye(4), None, cfg, gen(), 0)
+    gmap.opacity_logits.fill_(-1.2)  # overlapping splats of opacity 0.1 leave alpha ~0.8
+    view = View(rgb, depth, INTR, torch.eye(4))
+    new, _ = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=60)
+    out = mapping.render_map(new, INTR, torch.eye(4), SETTINGS)
+    inner = (slice(4, -4), slice(4, -4))
+    a = out.alpha.detach()[inner]
+    surface = float((out.depth.detach()[inner] / a).median())
+    assert 0.6 < float(a.median()) < 0.95
+    if normalised:
+        assert surface == pytest.approx(2.0, abs=0.01)
+    else:
+        assert surface > 2.0 + 0.5 * (1 - float(a.median())) * 2.0

@@ -251,6 +251,33 @@ def test_unregistered_colour_tracks_on_depth_alone_unless_overridden():
     assert adapt_to_sequence(user, info, ["tracking.lambda_t=0.3"]).tracking.lambda_t == 0.3
 
 
+def test_depth_without_range_noise_normalises_rendered_depth_unless_overridden():
+    """Rendered or constant-noise depth turns on the alpha-normalised depth in mapping and
+    tracking together; Kinect-like (quadratic) and unknown depth leave both off; a --set of
+    one component's key wins for that component only."""
+    import dataclasses
+
+    from gsffkit.engine.config import adapt_to_sequence
+    from gsffkit.structures import Intrinsics, SequenceInfo
+
+    info = SequenceInfo("replica", "office0", 3, Intrinsics(600.0, 600.0, 599.5, 339.5, 1200, 680), True, False,
+                        6553.5, depth_noise="none")
+    for p in ("cpu", "paper"):
+        cfg = preset(p)
+        assert not cfg.mapping.normalised_depth and not cfg.tracking.normalised_depth
+        for kind in ("none", "constant"):
+            out = adapt_to_sequence(cfg, dataclasses.replace(info, depth_noise=kind))
+            assert out.mapping.normalised_depth and out.tracking.normalised_depth
+            assert out == dataclasses.replace(cfg, mapping=dataclasses.replace(cfg.mapping, normalised_depth=True),
+                                              tracking=dataclasses.replace(cfg.tracking, normalised_depth=True))
+        for kind in ("quadratic", "unknown"):
+            out = adapt_to_sequence(cfg, dataclasses.replace(info, depth_noise=kind))
+            assert not out.mapping.normalised_depth and not out.tracking.normalised_depth
+    user = apply_overrides(preset("cpu"), ["tracking.normalised_depth=false"])
+    out = adapt_to_sequence(user, info, ["tracking.normalised_depth=false"])
+    assert out.mapping.normalised_depth and not out.tracking.normalised_depth
+
+
 def test_quadratic_depth_noise_weights_far_depth_less_unless_overridden():
     """Depth from a structured-light sensor (the reader says "quadratic") turns on the depth-
     noise scale of the gn tracker (power 1); exact, constant or unknown depth leaves it off; a
@@ -266,7 +293,7 @@ def test_quadratic_depth_noise_weights_far_depth_less_unless_overridden():
     assert cfg.tracking.gn_depth_noise_power == 0.0
     assert adapt_to_sequence(cfg, info).tracking.gn_depth_noise_power == 1.0
     for kind in ("none", "constant", "unknown"):
-        assert adapt_to_sequence(cfg, dataclasses.replace(info, depth_noise=kind)) == cfg
+        assert adapt_to_sequence(cfg, dataclasses.replace(info, depth_noise=kind)).tracking.gn_depth_noise_power == 0.0
     assert adapt_to_sequence(preset("paper"), info) == preset("paper")  # a gn-only knob; paper tracks with adam
     user = apply_overrides(cfg, ["tracking.gn_depth_noise_power=0"])
     assert adapt_to_sequence(user, info, ["tracking.gn_depth_noise_power=0"]).tracking.gn_depth_noise_power == 0.0

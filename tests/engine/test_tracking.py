@@ -321,3 +321,30 @@ def test_depth_noise_scale_follows_the_power_law():
         got = gn._depth_inv_scale(pts, TrackingConfig(gn_depth_noise_power=p, gn_depth_ref=1.5))
         torch.testing.assert_close(got, torch.tensor(want), rtol=1e-6, atol=0)
 
+
+
+@pytest.mark.parametrize("normalised", [False, True])
+def test_gn_normalised_depth_reads_the_surface_of_a_translucent_map(scene, normalised):
+    """A map rendered at alpha ~0.99, observed with the depth of its surface (rendered depth /
+    alpha): read as depth / alpha (``normalised_depth``, as mapping fits it then) the true pose
+    is where the tracker stays; read un-normalised (eq. 6), the map looks 1 % nearer than the
+    observation and the tracker moves the camera (by 3-4 cm here)."""
+    from gsffkit.engine.render.api import Camera, render
+
+    gmap, T, rgb, _, _ = scene
+    thin = GaussianMap(means=gmap.means, log_scales=gmap.log_scales,
+                       opacity_logits=torch.full_like(gmap.opacity_logits, 0.5), colors=gmap.colors,
+                       features=gmap.features, created_at=gmap.created_at)
+    out = render(thin.means, thin.log_scales, thin.opacity_logits, thin.colors, Camera.from_intrinsics(K, T),
+                 settings=SETTINGS)
+    a = out.alpha.detach()
+    inner = a > 0.95
+    assert 0.95 < float(a[inner].median()) < 0.995 and float(inner.float().mean()) > 0.8
+    surface = torch.where(inner, out.depth.detach() / a.clamp_min(1e-6), torch.zeros_like(a))
+    cfg = TrackingConfig(solver="gn", gn_use_color=False, normalised_depth=normalised)
+    res = track(out.rgb.detach(), surface, K, thin, T, cfg, SETTINGS)
+    err_t = pose_error(res.world_to_cam, T)[0]
+    if normalised:
+        assert err_t < 2e-4, err_t
+    else:
+        assert err_t > 5e-3, err_t

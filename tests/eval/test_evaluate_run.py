@@ -109,3 +109,30 @@ def test_render_settings_default_to_the_runs_own(tmp_path, gmap):
     gt = store[0].depth
     assert m.render.depth_l1_cm == pytest.approx(100 * gt[gt > 0].mean(), rel=1e-4)
     assert m.render.backend == "torch"
+
+
+def test_depth_l1_reads_depth_as_the_runs_mapping_fitted_it(tmp_path, gmap):
+    """A run whose mapping fitted depth / alpha (config.json engine.mapping.normalised_depth) is
+    scored on depth / alpha; other runs on the renderer's un-normalised depth (SplaTAM)."""
+    import torch
+
+    from gsffkit.engine.gaussians import GaussianMap
+
+    thin = GaussianMap(means=gmap.means, log_scales=gmap.log_scales,
+                       opacity_logits=torch.full_like(gmap.opacity_logits, -0.5), colors=gmap.colors,
+                       features=gmap.features, created_at=gmap.created_at)
+    poses = fakerun.gt_poses(2)
+    store = fakerun.make_source(thin, poses)  # GT depth: the un-normalised render
+    out = fakerun.render_frame(thin, poses[0])
+    gt = store[0].depth
+    a = out.alpha.numpy()
+    assert 0.5 < float(np.median(a[gt > 0])) < 0.95
+    expected_plain_gap = 100 * np.abs(out.depth.numpy() / np.maximum(a, 1e-8) - gt)[(gt > 0) & (a >= 0.5)].mean()
+    assert expected_plain_gap > 1.0  # the two conventions differ by centimetres here
+    expected = 100 * np.abs(np.where(a >= 0.5, out.depth.numpy() / a, 0) - gt)[gt > 0].mean()
+    engine = {"render": {"backend": "torch"}, "mapping": {"normalised_depth": True}}
+    m = evaluate_run(fakerun.make_run(tmp_path / "n", thin, poses, config={"engine": engine}), store, write=False)
+    assert m.render.depth_normalised and m.render.frames[0].depth_l1_cm == pytest.approx(expected, rel=1e-4)
+    assert "divided by alpha" in m.render.to_dict()["protocols"]["depth_l1"]
+    plain = evaluate_run(fakerun.make_run(tmp_path / "p", thin, poses), store, write=False)
+    assert not plain.render.depth_normalised and plain.render.depth_l1_cm == pytest.approx(0.0, abs=1e-3)

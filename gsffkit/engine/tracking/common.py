@@ -63,7 +63,13 @@ def _detached(out: RenderOutput) -> RenderOutput:
                         visible=out.visible, touched=out.touched, radii=out.radii, stats=out.stats)
 
 
+def model_depth(out: RenderOutput, cfg: TrackingConfig) -> torch.Tensor:
+    """The rendered depth tracking compares with the observation: un-normalised (eq. 6), or
+    divided by alpha with ``cfg.normalised_depth`` (as mapping then fits it)."""
+    return out.depth / out.alpha.clamp_min(1e-6) if cfg.normalised_depth else out.depth
+
+
 def _loss(out: RenderOutput, obs_rgb, obs_depth, edge, cfg: TrackingConfig, frame):
-    return tracking_loss(out.rgb, out.depth, out.alpha, obs_rgb, obs_depth, edge, lambda_t=cfg.lambda_t,
+    return tracking_loss(out.rgb, model_depth(out, cfg), out.alpha, obs_rgb, obs_depth, edge, lambda_t=cfg.lambda_t,
                          alpha_mask=cfg.alpha_mask, rgb_boundary_threshold=cfg.rgb_boundary_threshold, frame=frame)
 

@@ -112,6 +112,19 @@ class TrackingConfig:
     holes). Default 4 (ours, benchmarks/results/tracking_ablation.md): room 0.43 -> 0.38 cm,
     the other scenes within their spread; with ``mapping.exposure_compensation`` it is what
     keeps the fixed-exposure scenes under 0.5 cm."""
+    normalised_depth: bool = False
+    """The model's depth is the rendered depth divided by alpha, as mapping fits it with
+    ``mapping.normalised_depth`` (the two go together). Default off (eq. 6: un-normalised); the
+    run turns it on for depth whose noise does not grow with range
+    (gsffkit.engine.config.adapt_to_sequence)."""
+    normalised_alpha_mask: float = bounded(0.8, ge=0, le=1)
+    """gn with ``normalised_depth``: the depth term's model pixels are those with rendered alpha
+    over this, not ``alpha_mask`` (the colour term and the exposure match keep that): the
+    normalised depth holds on partly covered surface too, and MonoGS's 0.95 left a fast,
+    low-resolution run too few pixels (the synthetic room at 160x120, every 4th frame, lost
+    track from its third frame). Ours (benchmarks/results/tracking_ablation.md): 0.8 keeps
+    that run on track and gives the rooms 0.37 / 0.31 / 0.24 cm against 0.32 / 0.28 / 0.23 at
+    0.95; 0.5 (for both terms) room-s0 0.43."""
     gn_use_color: bool = True
     """gn: include the photometric term (False: depth only, an ablation)."""
     quality_depth_tol: float = bounded(0.05, gt=0)

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from gsffkit.engine.lie import invert_se3, se3_exp, se3_log
 from gsffkit.engine.losses import image_gradient
 from gsffkit.engine.render.api import RenderOutput, per_gaussian_is_free
-from gsffkit.engine.tracking.common import _detached, _loss, _render, _with_per_gaussian
+from gsffkit.engine.tracking.common import _detached, _loss, _render, _with_per_gaussian, model_depth
 from gsffkit.engine.tracking.config import TrackingConfig, TrackingResult
 from gsffkit.structures import Intrinsics
 
@@ -248,12 +248,15 @@ def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig,
     maps the observed intensities onto the model's (pooling and blur are linear, so applying
     it per level equals applying it to the image)."""
     alpha = out.alpha.detach()
-    model_ok = alpha > cfg.alpha_mask
-    # Un-normalised rendered depth, as in eq. 6: mapping fits exactly this quantity to the
-    # sensor depth, so it is the model's prediction of the observation (dividing by alpha
-    # measured worse: redkitchen 300-599 4.80 -> 7.59 cm).
-    model_z = torch.where(model_ok, out.depth.detach(), torch.zeros_like(alpha))
-    m_stack = torch.stack([model_z, out.rgb.detach().mean(-1)], -1)
+    model_ok = alpha > (cfg.normalised_alpha_mask if cfg.normalised_depth else cfg.alpha_mask)
+    # The depth quantity mapping fits to the sensor depth (un-normalised as in eq. 6, or divided
+    # by alpha with normalised_depth), so it is the model's prediction of the observation
+    # (dividing by alpha under an un-normalised fit measured worse: redkitchen 300-599 4.80 ->
+    # 7.59 cm).
+    model_z = torch.where(model_ok, model_depth(out, cfg).detach(), torch.zeros_like(alpha))
+    # third channel: the colour term's visibility (alpha_mask), which can be stricter than the
+    # depth term's (normalised_alpha_mask); a pooled pixel keeps it only if all four had it
+    m_stack = torch.stack([model_z, out.rgb.detach().mean(-1), (alpha > cfg.alpha_mask).to(alpha.dtype)], -1)
     m_valid = model_ok
     ext = _extension(model_z, cfg)
     levels = []
@@ -270,7 +273,7 @@ def _build_levels(obs: list[_ObsLevel], out: RenderOutput, cfg: TrackingConfig,
             g = _blur(m_stack[..., 1], cfg.gn_blur)
             gx, gy = image_gradient(g, dark_eps=0.0)
             # Photometric samples need the blur + gradient stencil inside valid model pixels.
-            mv = smooth.to(g.dtype)[None, None]
+            mv = (smooth & (m_stack[..., 2] > 0.999)).to(g.dtype)[None, None]
             r = 1 + 2 * max(0, cfg.gn_blur)
             color_ok = (F.max_pool2d(1.0 - mv, 2 * r + 1, stride=1, padding=r) < 0.5).to(g.dtype)
             grey_grad = torch.stack([g, gx, gy])[None]
