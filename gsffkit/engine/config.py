@@ -145,18 +145,15 @@ def adapt_to_sequence(cfg: SlamConfig, info: SequenceInfo, overrides: Sequence[s
                  "(tracking.gn_depth_noise_power=1; --set tracking.gn_depth_noise_power=0 to override)", info.name)
         cfg = dataclasses.replace(cfg, tracking=dataclasses.replace(cfg.tracking, gn_depth_noise_power=1.0))
     if info.depth_noise in ("none", "constant"):
-        for key, value in _NORMALISED_DEPTH.items():
-            comp, field = key.split(".")
-            if key in keys or getattr(getattr(cfg, comp), field) == value:
+        for comp in ("mapping", "tracking"):
+            part = getattr(cfg, comp)
+            if f"{comp}.normalised_depth" in keys or part.normalised_depth:
                 continue
-            log.info("%s: depth noise does not grow with range; %s=%s (the rendered depth divided by alpha; "
-                     "--set %s=... to override)", info.name, key, value, key)
-            cfg = dataclasses.replace(cfg, **{comp: dataclasses.replace(getattr(cfg, comp), **{field: value})})
+            log.info("%s: depth noise does not grow with range; %s reads the rendered depth divided by alpha "
+                     "(%s.normalised_depth=true; --set %s.normalised_depth=false to override)",
+                     info.name, comp, comp, comp)
+            cfg = dataclasses.replace(cfg, **{comp: dataclasses.replace(part, normalised_depth=True)})
     return cfg
-
-
-# What adapt_to_sequence sets for depth without range-dependent noise.
-_NORMALISED_DEPTH = {"mapping.normalised_depth": True, "tracking.normalised_depth": True}
 
 
 def resolve_device(name: str = "auto"):

@@ -37,7 +37,7 @@ from gsffkit.config import bounded, check_fields
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.lie import se3_exp
 from gsffkit.engine.losses import masked_l1
-from gsffkit.engine.render import Camera, RenderOutput, RenderSettings, render
+from gsffkit.engine.render import Camera, RenderOutput, RenderSettings, render, surface_depth
 from gsffkit.errors import EngineError
 from gsffkit.structures import Intrinsics
 
@@ -186,7 +186,7 @@ def unexplained_mask(depth: torch.Tensor, rendered: RenderOutput | None, cfg: Ma
     covered = valid & ~low
     mask = valid & low
     if bool(covered.any()):
-        dnorm = rendered.depth.detach() / alpha.clamp_min(1e-6)
+        dnorm = surface_depth(rendered.depth.detach(), alpha)
         err = (depth - dnorm).abs()
         med = err[covered].median()
         front = covered & (depth < dnorm) & (err > cfg.depth_error_factor * med)
@@ -283,7 +283,7 @@ def view_loss(out: RenderOutput, view: View, cfg: MappingConfig) -> torch.Tensor
     valid = view.depth > 0
     if cfg.normalised_depth:
         covered = valid & (out.alpha.detach() > cfg.alpha_threshold)
-        l_d = masked_l1(out.depth / out.alpha.clamp_min(1e-6), view.depth, covered)
+        l_d = masked_l1(surface_depth(out.depth, out.alpha), view.depth, covered)
         l_d = l_d + cfg.opacity_weight * masked_l1(out.alpha, torch.ones_like(out.alpha), valid)
     else:
         l_d = masked_l1(out.depth, view.depth, valid)

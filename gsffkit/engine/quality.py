@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 import torch
 
-from gsffkit.engine.render import RenderOutput
+from gsffkit.engine.render import RenderOutput, surface_depth
 from gsffkit.engine.tracking import TrackingConfig
 
 MIN_HISTORY = 4
@@ -58,7 +58,7 @@ def inlier_ratio(rendered: RenderOutput | None, depth: torch.Tensor, tol: float)
     n = int(covered.sum())
     if n == 0:
         return float("nan")
-    d = rendered.depth.detach() / alpha.clamp_min(1e-6)
+    d = surface_depth(rendered.depth.detach(), alpha)
     return float((covered & ((d - depth).abs() < tol)).sum()) / n
 
 

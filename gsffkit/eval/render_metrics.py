@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
+from gsffkit.engine.render.types import surface_depth
 from gsffkit.errors import EvalError, require
 
 SSIM_DESCRIPTION = ("SSIM: Gaussian window 11x11 sigma 1.5 (3DGS/MonoGS), pytorch-msssim ssim, "
@@ -85,10 +86,7 @@ def rendered_depth(out, normalised: bool, alpha_min: float = 0.5) -> torch.Tenso
     """The depth a render predicts: ``out.depth`` as the renderer sums it (MonoGS, SplaTAM),
     or with ``normalised`` divided by alpha where alpha >= ``alpha_min`` and 0 elsewhere (a
     map fitted with ``mapping.normalised_depth``)."""
-    if not normalised:
-        return out.depth
-    a = out.alpha
-    return torch.where(a >= alpha_min, out.depth / a.clamp_min(1e-8), torch.zeros_like(a))
+    return surface_depth(out.depth, out.alpha, alpha_min, eps=1e-8) if normalised else out.depth
 
 
 def depth_l1_cm(pred_depth: torch.Tensor, gt_depth: torch.Tensor) -> float:

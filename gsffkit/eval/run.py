@@ -65,24 +65,32 @@ from gsffkit.trajectory import read_tum
 log = logging.getLogger(__name__)
 
 
-def _run_render_settings(paths, cls):
-    """The RenderSettings the run used (config.json ``engine.render``), else the defaults."""
+def _run_engine_config(paths) -> dict:
+    """The run's resolved engine config (config.json ``engine``), {} when it cannot be read."""
     try:
-        doc = json.loads(paths.config.read_text())
-        return from_dict(cls, doc["engine"]["render"])
-    except (OSError, KeyError, TypeError, ValueError, GsffError) as exc:
-        log.debug("render settings not read from %s (%s); using defaults", paths.config, exc)
+        engine = json.loads(paths.config.read_text())["engine"]
+        if isinstance(engine, dict):
+            return engine
+        raise TypeError(f"engine is a {type(engine).__name__}")
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        log.debug("engine config not read from %s (%s); using defaults", paths.config, exc)
+        return {}
+
+
+def _run_render_settings(engine: dict, cls):
+    """The RenderSettings the run used (``engine.render``), else the defaults."""
+    try:
+        return from_dict(cls, engine["render"])
+    except (KeyError, TypeError, ValueError, GsffError) as exc:
+        log.debug("render settings not in the run's config (%s); using defaults", exc)
         return cls()
 
 
-def _run_normalised_depth(paths) -> bool:
-    """Whether the run's mapping fitted the rendered depth divided by alpha (config.json
-    ``engine.mapping.normalised_depth``); False when the config does not say."""
-    try:
-        return bool(json.loads(paths.config.read_text())["engine"]["mapping"].get("normalised_depth", False))
-    except (OSError, KeyError, TypeError, ValueError, AttributeError) as exc:
-        log.debug("mapping depth convention not read from %s (%s); un-normalised", paths.config, exc)
-        return False
+def _run_normalised_depth(engine: dict) -> bool:
+    """Whether the run's mapping fitted the rendered depth divided by alpha
+    (``engine.mapping.normalised_depth``); False when the config does not say."""
+    mapping = engine.get("mapping")
+    return bool(mapping.get("normalised_depth", False)) if isinstance(mapping, dict) else False
 
 
 def _vocabulary_classes(names, seq_info, unavailable: list) -> tuple[int, np.ndarray | None]:
@@ -184,8 +192,9 @@ def _evaluate(run_dir, paths, info, traj, store, every, render_settings, device,
     if not paths.map.is_file():
         unavailable.append(Unavailable("render", f"no map checkpoint at {paths.map}"))
     else:
-        settings = render_settings or _run_render_settings(paths, RenderSettings)
-        normalised = _run_normalised_depth(paths)
+        engine = _run_engine_config(paths)
+        settings = render_settings or _run_render_settings(engine, RenderSettings)
+        normalised = _run_normalised_depth(engine)
         if backend:
             settings = dataclasses.replace(settings, backend=backend)
         if device is None:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from gsffkit.engine.gaussians import GaussianMap
+from gsffkit.engine.render.types import surface_depth
 from gsffkit.errors import ExportError, GsffError, where
 from gsffkit.runinfo import RunInfo, RunPaths, read_run_info, run_resolution
 from gsffkit.structures import Intrinsics
@@ -146,9 +147,8 @@ class RunScene:
 
 def expected_depth(out, alpha_min: float = 0.5) -> np.ndarray:
     """[H, W] float32 depth normalised by alpha (metres), 0 where alpha < ``alpha_min``."""
-    d = out.depth.numpy().astype(np.float64)
-    a = out.alpha.numpy().astype(np.float64)
-    return np.where(a >= alpha_min, d / np.maximum(a, 1e-8), 0.0).astype(np.float32)
+    d = surface_depth(out.depth.double(), out.alpha.double(), alpha_min, eps=1e-8)
+    return d.numpy().astype(np.float32)
 
 
 def load_scene(run_dir: str | Path, *, need_labels: str | None = None) -> RunScene:

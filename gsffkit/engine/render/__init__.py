@@ -7,6 +7,8 @@ from gsffkit.engine.render.api import (
     per_gaussian_is_free,
     render,
     select_backend,
+    surface_depth,
 )
 
-__all__ = ["Camera", "RenderOutput", "RenderSettings", "per_gaussian_is_free", "render", "select_backend"]
+__all__ = ["Camera", "RenderOutput", "RenderSettings", "per_gaussian_is_free", "render", "select_backend",
+           "surface_depth"]

@@ -37,7 +37,7 @@ import torch
 
 from gsffkit.engine.render import backends
 from gsffkit.engine.render.backends import select_backend
-from gsffkit.engine.render.types import Backend, Camera, RenderOutput, RenderSettings
+from gsffkit.engine.render.types import Backend, Camera, RenderOutput, RenderSettings, surface_depth
 
 
 def render(
@@ -84,4 +84,5 @@ def per_gaussian_is_free(settings: RenderSettings, device: torch.device | str) -
     return backends.per_gaussian_is_free(settings, device)
 
 
-__all__ = ["Backend", "Camera", "RenderOutput", "RenderSettings", "per_gaussian_is_free", "render", "select_backend"]
+__all__ = ["Backend", "Camera", "RenderOutput", "RenderSettings", "per_gaussian_is_free", "render", "select_backend",
+           "surface_depth"]

@@ -60,6 +60,15 @@ class Camera:
                    intrinsics.width, intrinsics.height, world_to_cam)
 
 
+def surface_depth(depth: torch.Tensor, alpha: torch.Tensor, alpha_min: float = 0.0,
+                  eps: float = 1e-6) -> torch.Tensor:
+    """The depth of the surface a pixel shows: the rendered (alpha-weighted) ``depth`` divided
+    by ``alpha`` (clamped at ``eps``), 0 where alpha < ``alpha_min`` (> 0 only). Dtype and
+    device follow the inputs."""
+    d = depth / alpha.clamp_min(eps)
+    return torch.where(alpha >= alpha_min, d, torch.zeros_like(d)) if alpha_min > 0 else d
+
+
 @dataclass
 class RenderOutput:
     """What every backend returns. Images are [H, W, C] (channels last)."""

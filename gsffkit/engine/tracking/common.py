@@ -7,7 +7,7 @@ import torch
 
 from gsffkit.engine.gaussians import GaussianMap
 from gsffkit.engine.losses import tracking_loss
-from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings, render
+from gsffkit.engine.render.api import Camera, RenderOutput, RenderSettings, render, surface_depth
 from gsffkit.engine.tracking.config import TrackingConfig
 from gsffkit.errors import EngineError, where
 from gsffkit.structures import Intrinsics
@@ -66,7 +66,7 @@ def _detached(out: RenderOutput) -> RenderOutput:
 def model_depth(out: RenderOutput, cfg: TrackingConfig) -> torch.Tensor:
     """The rendered depth tracking compares with the observation: un-normalised (eq. 6), or
     divided by alpha with ``cfg.normalised_depth`` (as mapping then fits it)."""
-    return out.depth / out.alpha.clamp_min(1e-6) if cfg.normalised_depth else out.depth
+    return surface_depth(out.depth, out.alpha) if cfg.normalised_depth else out.depth
 
 
 def _loss(out: RenderOutput, obs_rgb, obs_depth, edge, cfg: TrackingConfig, frame):
