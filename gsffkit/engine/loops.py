@@ -21,7 +21,7 @@ At a new keyframe ``n`` (after tracking, before growth):
    relative poses, the new keyframe joined to its predecessor by the second registration; the
    loop edge joins ``a`` to ``n``, and the loop edges of earlier closures stay in the graph.
    Chain edges are weighted by the inverse square of their motion (drift grows with distance
-   travelled), loop edges ``loop_weight`` times the stiffest chain edge.
+   travelled; ``chain_power``), loop edges ``loop_weight`` times the stiffest chain edge.
 4. **Apply** (gsffkit.engine.closure). Each moved keyframe's world correction
    ``C_k = T_k' T_k^-1`` (camera-to-world) moves the Gaussians it created and its own pose;
    the frames between two keyframes get the geodesic blend of their corrections.
@@ -105,8 +105,15 @@ class LoopConfig:
     edge_floor: float = bounded(0.01, gt=0)
     """Metres added to every chain edge's motion before it is inverted into a weight (so a
     standing camera's edge is not infinitely stiff)."""
+    chain_power: float = bounded(2.0, gt=0)
+    """A chain edge's weight is 1 / (edge_floor + its motion)^chain_power: at 2 its error's
+    spread grows in proportion to the motion, at 1 its variance does (a random walk). Ours
+    (benchmarks/results/tracking_ablation.md, seeds 0 / 1 / 2): at 1, redkitchen 0-599 2.81 /
+    2.77 / 2.94 -> 2.66 / 2.76 / 2.96 cm, 300-599 3.06 / 3.05 / 2.84 -> 3.10 / 3.00 / 2.95,
+    the corridor 0.48 -> 0.45; within the seeds' spread, so 2 stays (0.5: 2.75 / 3.18)."""
     loop_weight: float = bounded(100.0, gt=0)
-    """Weight of the loop edge as a multiple of the stiffest chain edge."""
+    """Weight of the loop edge as a multiple of the stiffest chain edge. Ours: 10 gives
+    redkitchen 0-599 3.02 cm and 300-599 3.19, 1000 gives 2.62 and 3.10 (100: 2.81, 3.06)."""
     keep_edges: bool = True
     """Keep the loop edge of every applied closure in the graphs of later ones (a standard
     pose graph), so that a new correction goes into the chain since the last closure instead of
@@ -273,8 +280,9 @@ def motion_size(T: torch.Tensor, rotation_scale: float) -> float:
 
 
 def chain_weight(T: torch.Tensor, cfg: LoopConfig) -> float:
-    """Weight of a chain edge of relative motion ``T`` (the inverse square of its size)."""
-    return 1.0 / (cfg.edge_floor + motion_size(T, cfg.rotation_scale)) ** 2
+    """Weight of a chain edge of relative motion ``T``: its size plus the floor, to the power
+    ``-cfg.chain_power`` (the inverse square by default)."""
+    return 1.0 / (cfg.edge_floor + motion_size(T, cfg.rotation_scale)) ** cfg.chain_power
 
 
 def _residuals(poses: torch.Tensor, edges: list[Edge], scale: torch.Tensor) -> torch.Tensor:

@@ -133,6 +133,18 @@ class MappingConfig:
     0.24 -> 0.27), within the 0.5 cm goal. Switching it on only once the exposure is seen to
     change (a brightness-ratio test) was tried: TUM fr1/rpy 5.0-16 cm, whichever way the
     earlier keyframes were treated."""
+    settled_step: float = bounded(1.0, ge=0, le=1)
+    """Scale of the position step of Gaussians created by keyframes outside the window (1:
+    every Gaussian moves alike; 0: only those of the window's keyframes move), so that drifted
+    new keyframes re-seeing an old place do not bend the map already built there. Ours
+    (benchmarks/results/tracking_ablation.md): at 0.5 / 0.1 / 0, redkitchen 300-599 3.06 ->
+    2.84 / 2.69 / 2.82 cm, but 0-299 1.72 -> 1.77 / 2.00 / 1.85 and 0-599 2.81 -> 3.09 / 2.98 /
+    2.59, so the default is 1."""
+    settled_age: int = bounded(0, ge=0)
+    """Frames: a Gaussian counts as settled (``settled_step``) once the keyframe that created
+    it is outside the window and at least this many frames older than the new keyframe. Ours:
+    at 75 or 150 with ``settled_step`` 0.1, redkitchen 0-299 1.90 / 1.95 cm (2.00 at 0), and at
+    150 300-599 loses the gain (3.05)."""
     lr_pose_rot: float = bounded(0.003 * 0.5, ge=0)
     """Adam lr of a keyframe's rotation delta (MonoGS cam_rot_delta 0.003 x 0.5 in mapping)."""
     lr_pose_trans: float = bounded(0.001 * 0.5, ge=0)
@@ -292,9 +304,11 @@ def view_loss(out: RenderOutput, view: View, cfg: MappingConfig) -> torch.Tensor
 
 def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, settings: RenderSettings,
              generator: torch.Generator, iterations: int | None = None,
-             free_poses: Sequence[bool] | None = None) -> tuple[GaussianMap, MappingStats]:
+             free_poses: Sequence[bool] | None = None,
+             settled: torch.Tensor | None = None) -> tuple[GaussianMap, MappingStats]:
     """Optimise means, scales, opacities and colours on ``views`` (views[0] is the current
-    keyframe) with a fresh Adam. Features are untouched.
+    keyframe) with a fresh Adam. Features are untouched. ``settled`` [N] bool marks the
+    Gaussians whose position step is scaled by ``cfg.settled_step``.
 
     ``free_poses[i]`` True also optimises view i's pose: a left se(3) delta through the
     renderer's ``pose_delta`` (MonoGS's joint keyframe-pose refinement), folded into the pose
@@ -326,6 +340,8 @@ def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, setti
             deltas[i] = (rho, theta)
             groups += [{"params": [rho], "lr": cfg.lr_pose_trans}, {"params": [theta], "lr": cfg.lr_pose_rot}]
     opt = torch.optim.Adam(groups, eps=1e-15)
+    # Adam's step does not scale with the gradient, so the settled rows' step is scaled after it
+    damp = settled.to(means.device) if settled is not None and cfg.settled_step < 1 and bool(settled.any()) else None
     renders = 0
     loss_val = float("nan")
     for _ in range(iterations):
@@ -341,9 +357,12 @@ def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, setti
         loss = loss / len(chosen) + cfg.lambda_r * global_scale_reg(log_scales)
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        before = means.detach()[damp].clone() if damp is not None else None
         opt.step()
         with torch.no_grad():
             colors.clamp_(0.0, 1.0)
+            if damp is not None:
+                means[damp] = before + cfg.settled_step * (means[damp] - before)
         loss_val = float(loss.detach())
     if deltas:
         poses = tuple(_fold(views[i].world_to_cam, deltas[i]) if i in deltas else views[i].world_to_cam

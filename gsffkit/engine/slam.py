@@ -332,8 +332,9 @@ def _keyframe(state: SlamState, new: NewKeyframe, run: RunContext) -> None:
     # the newest pose_window window keyframes (ids[0] is the new one) get their poses refined;
     # keyframe 0 fixes the world frame, replay views stay fixed (MonoGS)
     free = [j < cfg.mapping.pose_window and ids[j] != 0 for j in range(len(ids))]
+    settled = _settled(state, pos, cfg.mapping.settled_age) if cfg.mapping.settled_step < 1 else None
     state.gmap, mstats = mapping.optimise(state.gmap, views, cfg.mapping, cfg.render, state.generator, iters,
-                                          free_poses=free)
+                                          free_poses=free, settled=settled)
     count(state, "mapping_renders", mstats.renders)
     for j, kf_id in enumerate(ids):
         if free[j]:
@@ -404,6 +405,16 @@ def _feature_views(state: SlamState, ids: list[int], views: list[mapping.View], 
         if fv is not None:
             out.append(dataclasses.replace(fv, world_to_cam=v.world_to_cam))
     return out
+
+
+def _settled(state: SlamState, position: int, age: int) -> torch.Tensor:
+    """[N] bool: the Gaussians created by keyframes outside the window and at least ``age``
+    frames before ``position`` (mapping.MappingConfig.settled_step)."""
+    kfs = state.keyframes.keyframes
+    dev = state.gmap.created_at.device
+    old = torch.tensor([k not in state.keyframes.window and kf.position <= position - age for k, kf in enumerate(kfs)],
+                       dtype=torch.bool, device=dev)
+    return old[state.gmap.created_at]
 
 
 def _move_keyframe(state: SlamState, kf_id: int, world_to_cam: torch.Tensor,

@@ -165,6 +165,23 @@ def test_chain_weight_falls_with_motion():
     assert loops.motion_size(twist(0, 0, 0, 0, math.radians(10), 0), 2.0) == pytest.approx(2 * math.radians(10))
 
 
+@pytest.mark.parametrize("power", [1.0, 2.0])
+def test_loop_correction_splits_over_the_chain_as_the_edge_variances(power):
+    """Two chain edges along x of 1 cm and 3 cm (edge floor 1 cm) and a near-rigid loop edge
+    asking for 6 mm more: minimising w1 e1^2 + w2 (d - e1)^2 by hand gives e2 / e1 = w1 / w2
+    = ((0.01 + 0.03) / (0.01 + 0.01))^power, so the longer edge takes 2^power times the share."""
+    cfg = loops.LoopConfig(edge_floor=0.01, chain_power=power, rotation_scale=1.0)
+    nodes = torch.stack([translation(0.0), translation(0.01), translation(0.04)])
+    edges = [loops.Edge(j, j + 1, invert_se3(nodes[j]) @ nodes[j + 1],
+                        loops.chain_weight(invert_se3(nodes[j]) @ nodes[j + 1], cfg)) for j in range(2)]
+    edges.append(loops.Edge(0, 2, translation(0.046), 1e6 * max(e.weight for e in edges)))
+    out = loops.optimise_pose_graph(nodes, [True, False, False], edges, iterations=3)
+    e1 = float(out[1, 0, 3] - nodes[1, 0, 3])
+    e2 = float((out[2, 0, 3] - out[1, 0, 3]) - (nodes[2, 0, 3] - nodes[1, 0, 3]))
+    assert e1 + e2 == pytest.approx(0.006, abs=1e-8)
+    assert e2 / e1 == pytest.approx(2.0 ** power, rel=1e-5)
+
+
 def test_blend_is_the_geodesic_between_two_transforms():
     a, b = twist(0.1, 0, 0, 0, 0, 0.2), twist(0.3, 0.1, 0, 0.1, 0, 0.2)
     assert torch.allclose(loops.blend(a, b, 0.0), a, atol=1e-12)

@@ -229,3 +229,36 @@ def test_normalised_depth_keeps_a_translucent_surface_on_the_observation(normali
         assert surface == pytest.approx(2.0, abs=0.01)
     else:
         assert surface > 2.0 + 0.5 * (1 - float(a.median())) * 2.0
+
+
+def _shifted_plane_map():
+    """A map grown on a plane at 2.0 m, optimised against a view of the plane at 2.1 m (so its
+    means move), and a settled mask over its first half."""
+    rgb, depth = plane(2.0)
+    cfg = MappingConfig(rho_pc=1.0, lambda_r=0.0)
+    gmap, _ = mapping.grow(GaussianMap.empty(0), rgb, depth, INTR, torch.eye(4), None, cfg, gen(), 0)
+    settled = torch.arange(len(gmap)) < len(gmap) // 2
+    return gmap, View(rgb, torch.full_like(depth, 2.1), INTR, torch.eye(4)), settled
+
+
+def test_settled_gaussians_stay_where_they_are_at_step_zero():
+    gmap, view, settled = _shifted_plane_map()
+    cfg = MappingConfig(lambda_r=0.0, settled_step=0.0)
+    new, _ = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=5, settled=settled)
+    assert torch.equal(new.means[settled], gmap.means[settled])
+    assert float((new.means[~settled] - gmap.means[~settled]).abs().max()) > 1e-4
+
+
+def test_settled_step_scales_the_position_step_of_settled_gaussians_only():
+    """One Adam step: the same gradients either way, so a settled row's step at 0.5 is half
+    its step at 1 (to float32 rounding) and the other rows' steps are the same."""
+    gmap, view, settled = _shifted_plane_map()
+    steps = {}
+    for s in (1.0, 0.5):
+        cfg = MappingConfig(lambda_r=0.0, settled_step=s)
+        new, _ = mapping.optimise(gmap, [view], cfg, SETTINGS, gen(), iterations=1, settled=settled)
+        steps[s] = new.means - gmap.means
+    assert float(steps[1.0][settled].abs().max()) > 1e-5
+    # float32 means near 2 m: the steps are resolved to ~2.4e-7 m
+    assert torch.allclose(steps[0.5][settled], 0.5 * steps[1.0][settled], rtol=0, atol=5e-7)
+    assert torch.equal(steps[0.5][~settled], steps[1.0][~settled])

@@ -209,6 +209,28 @@ def test_refined_keyframe_moves_the_frames_it_references():
         assert torch.equal(state.world_to_cams[f], poses[f])
 
 
+def test_settled_gaussians_are_those_of_old_keyframes_outside_the_window():
+    """Keyframes at frames 0, 10, ..., 50 with a window of the newest two: a Gaussian is
+    settled when its keyframe left the window and, with an age, is that many frames old."""
+    import torch
+
+    from gsffkit.engine.gaussians import GaussianMap
+    from gsffkit.engine.keyframes import Keyframe
+    from gsffkit.engine.slam import _settled, new_state
+
+    cfg = tiny_config()
+    state = new_state(cfg)
+    for k in range(6):
+        state.keyframes.add(Keyframe(10 * k, 10 * k, torch.eye(4, dtype=torch.float64),
+                                     torch.zeros(0, dtype=torch.bool)), cfg.keyframes)
+    state.keyframes.window = [5, 4]
+    created = torch.tensor([0, 1, 2, 3, 4, 5, 5, 0])
+    state.gmap = GaussianMap(torch.zeros(8, 3), torch.zeros(8), torch.zeros(8), torch.zeros(8, 3),
+                             torch.zeros(8, 0), created)
+    assert _settled(state, 50, 0).tolist() == [True, True, True, True, False, False, False, True]
+    assert _settled(state, 50, 25).tolist() == [True, True, True, False, False, False, False, True]
+
+
 def test_interpolated_correction_blends_between_the_neighbouring_keyframes():
     """pose_correction="interpolate": a frame between two keyframes gets the part of the moved
     keyframe's correction given by its position (a hand-computed fraction: 1/2 before it, 2/3
