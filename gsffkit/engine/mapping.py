@@ -139,7 +139,8 @@ class MappingConfig:
     new keyframes re-seeing an old place do not bend the map already built there. Ours
     (benchmarks/results/tracking_ablation.md): at 0.5 / 0.1 / 0, redkitchen 300-599 3.06 ->
     2.84 / 2.69 / 2.82 cm, but 0-299 1.72 -> 1.77 / 2.00 / 1.85 and 0-599 2.81 -> 3.09 / 2.98 /
-    2.59, so the default is 1."""
+    2.59 (at 0, seed 1: 0-299 1.77 -> 1.86, 300-599 3.05 -> 2.70, 0-599 2.77 -> 2.65; TUM
+    fr1/rpy 2.78 -> 2.87), so the default is 1."""
     settled_age: int = bounded(0, ge=0)
     """Frames: a Gaussian counts as settled (``settled_step``) once the keyframe that created
     it is outside the window and at least this many frames older than the new keyframe. Ours:
