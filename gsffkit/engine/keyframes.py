@@ -198,9 +198,13 @@ class KeyframeSet:
             v = fit_visibility(kf.visible, n)
             kf.visible = v[keep]
 
+    def outside_window(self) -> list[int]:
+        """Ids of the keyframes not in the window, oldest first."""
+        return [i for i in range(len(self.keyframes)) if i not in self.window]
+
     def replay(self, count: int, generator: torch.Generator) -> list[int]:
         """Up to ``count`` random keyframe ids outside the window (MonoGS's extra views)."""
-        outside = [i for i in range(len(self.keyframes)) if i not in self.window]
+        outside = self.outside_window()
         if count <= 0 or not outside:
             return []
         perm = torch.randperm(len(outside), generator=generator)[:count]

@@ -358,7 +358,7 @@ def optimise(gmap: GaussianMap, views: Sequence[View], cfg: MappingConfig, setti
         loss = loss / len(chosen) + cfg.lambda_r * global_scale_reg(log_scales)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        before = means.detach()[damp].clone() if damp is not None else None
+        before = means.detach()[damp] if damp is not None else None  # boolean indexing copies
         opt.step()
         with torch.no_grad():
             colors.clamp_(0.0, 1.0)

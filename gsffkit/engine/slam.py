@@ -411,9 +411,8 @@ def _settled(state: SlamState, position: int, age: int) -> torch.Tensor:
     """[N] bool: the Gaussians created by keyframes outside the window and at least ``age``
     frames before ``position`` (mapping.MappingConfig.settled_step)."""
     kfs = state.keyframes.keyframes
-    dev = state.gmap.created_at.device
-    old = torch.tensor([k not in state.keyframes.window and kf.position <= position - age for k, kf in enumerate(kfs)],
-                       dtype=torch.bool, device=dev)
+    old = torch.zeros(len(kfs), dtype=torch.bool, device=state.gmap.created_at.device)
+    old[[k for k in state.keyframes.outside_window() if kfs[k].position <= position - age]] = True
     return old[state.gmap.created_at]
 
 

@@ -172,8 +172,8 @@ def test_loop_correction_splits_over_the_chain_as_the_edge_variances(power):
     = ((0.01 + 0.03) / (0.01 + 0.01))^power, so the longer edge takes 2^power times the share."""
     cfg = loops.LoopConfig(edge_floor=0.01, chain_power=power, rotation_scale=1.0)
     nodes = torch.stack([translation(0.0), translation(0.01), translation(0.04)])
-    edges = [loops.Edge(j, j + 1, invert_se3(nodes[j]) @ nodes[j + 1],
-                        loops.chain_weight(invert_se3(nodes[j]) @ nodes[j + 1], cfg)) for j in range(2)]
+    rels = [invert_se3(nodes[j]) @ nodes[j + 1] for j in range(2)]
+    edges = [loops.Edge(j, j + 1, rel, loops.chain_weight(rel, cfg)) for j, rel in enumerate(rels)]
     edges.append(loops.Edge(0, 2, translation(0.046), 1e6 * max(e.weight for e in edges)))
     out = loops.optimise_pose_graph(nodes, [True, False, False], edges, iterations=3)
     e1 = float(out[1, 0, 3] - nodes[1, 0, 3])
