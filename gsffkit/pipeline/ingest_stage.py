@@ -84,11 +84,11 @@ def ingest(spec: str, *, workspace: Workspace | None = None, data_root: str | Pa
     """
     from gsffkit.io.sources import fingerprint
     from gsffkit.io.store import write_store
+
     store_config = _store_config(store_overrides)
     ws = workspace or Workspace()
     options = dict(options or {})
     names_file = options.pop("class_names", None)  # -o class_names=PATH: one name per class id
-    options = dict(options or {})
     on_bad_frame = str(options.pop("on_bad_frame", "error"))
     if on_bad_frame not in ("error", "skip"):
         raise ConfigError(f"on_bad_frame={on_bad_frame!r} must be 'error' or 'skip' (param=on_bad_frame)")
