@@ -25,10 +25,19 @@ from gsffkit.eval.semantic_metrics import (
     decode_labels,
     semantic_metrics,
 )
-from gsffkit.eval.trajectory_metrics import AteProtocol, AteResult, RpeResult, ate, rotation_scale, rpe
+from gsffkit.eval.trajectory_metrics import (
+    AteProtocol,
+    AteResult,
+    RpeResult,
+    ate,
+    rotation_angle_deg,
+    rotation_scale,
+    rpe,
+)
 
 __all__ = [
     "Alignment", "AteProtocol", "AteResult", "ConfusionAccumulator", "FrameRenderMetrics", "RenderEval",
     "RpeResult", "RunMetrics", "SemanticProtocol", "SemanticResult", "Unavailable", "ate", "confusion",
-    "decode_labels", "depth_l1_cm", "evaluate_run", "psnr", "rotation_scale", "rpe", "semantic_metrics", "ssim", "umeyama",
+    "decode_labels", "depth_l1_cm", "evaluate_run", "psnr", "rotation_angle_deg", "rotation_scale", "rpe",
+    "semantic_metrics", "ssim", "umeyama",
 ]

@@ -237,6 +237,11 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
     return (U * D[:, None, :]) @ Vt
 
 
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Rotation angles in degrees of [N, 3, 3] matrices, each taken at its nearest rotation."""
+    return _angle_deg(_orthonormal(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)))
+
+
 def rotation_scale(est_cam_to_world, gt_cam_to_world, *, delta: int = 15, valid=None) -> float:
     """How much the estimate turns for each degree the camera turned: the summed rotation
     angles of the estimate over the pairs (0, delta), (delta, 2 delta), ... divided by the

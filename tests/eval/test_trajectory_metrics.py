@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsffkit.errors import EvalError
-from gsffkit.eval import AteProtocol, ate, rotation_scale, rpe, umeyama
+from gsffkit.eval import AteProtocol, ate, rotation_angle_deg, rotation_scale, rpe, umeyama
 from gsffkit.geometry import invert_se3, pose_from_tq
 
 
@@ -157,6 +157,19 @@ def test_rotation_scale_of_an_under_rotating_estimate():
         rotation_scale(est, gt, delta=0)
     with pytest.raises(EvalError, match="does not rotate"):
         rotation_scale(est, np.tile(np.eye(4), (46, 1, 1)), delta=15)
+
+
+def test_rotation_angle_of_a_slightly_skewed_matrix():
+    # half a degree about a tilted axis, its first column stretched by 2e-4 as 7-Scenes' poses
+    # are: the angle is read at the nearest rotation (the trace alone would read about 1 degree)
+    R = _rot([0.3, 1.0, -0.2], np.radians(0.5))
+    skewed = R.copy()
+    skewed[:, 0] *= 1.0002
+    assert rotation_angle_deg(R)[0] == pytest.approx(0.5, abs=1e-9)
+    assert rotation_angle_deg(skewed)[0] == pytest.approx(0.5, abs=2e-3)
+    naive = np.degrees(np.arccos(np.clip((np.trace(skewed) - 1.0) / 2.0, -1.0, 1.0)))
+    assert abs(naive - 0.5) > 0.05
+    assert rotation_angle_deg(np.stack([np.eye(3), R])).shape == (2,)
 
 
 def _write_tum(path, T):

@@ -1,0 +1,136 @@
+"""Where a run's trajectory error lies, and how far each loop edge it closed is from the
+ground truth: the diagnosis behind the loop-closure rows of tracking_ablation.md.
+
+    python -m benchmarks.loop_edges --only kitchen-all
+    python -m benchmarks.loop_edges --only kitchen-all kitchen-b --set loops.icp_voxel=0.01
+
+For each sequence of :mod:`benchmarks.tracking_suite` (same ingest, 320x240 read-back and
+cpu preset with ``--priors none``), gsffkit runs once with the ``--set`` overrides, then:
+
+- **Error profile**: the position error of every frame after the SE(3) Umeyama alignment of
+  the whole trajectory (the ATE's), as RMS and maximum over blocks of ``--block`` frames.
+- **Loop edges**: for each closure in run.json, the relative pose ICP measured between the new
+  keyframe and its anchor (``LoopClosure.relative``) against the ground truth's relative pose of
+  the same two frames: translation (cm) and rotation (deg) of the difference, beside the
+  registration's fitness and the correction the closure applied.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.tracking_suite import SEQUENCES, SIZE, ate_cm, emit, prepare
+
+
+def error_profile(est: np.ndarray, gt: np.ndarray, block: int, first_index: int = 0) -> list[dict]:
+    """Per-block RMS / max position error (cm) after the SE(3) alignment of all valid frames;
+    blocks are named by frame index (the run's frames are contiguous from ``first_index``)."""
+    from gsffkit.eval.align import umeyama
+
+    ok = np.isfinite(gt).all(axis=(1, 2))
+    align = umeyama(est[ok, :3, 3], gt[ok, :3, 3])
+    err = np.full(len(est), np.nan)
+    err[ok] = np.linalg.norm(align.apply_points(est[ok, :3, 3]) - gt[ok, :3, 3], axis=1) * 100.0
+    rows = []
+    for a in range(0, len(est), block):
+        e = err[a:a + block]
+        e = e[np.isfinite(e)]
+        if e.size:
+            rows.append({"start": first_index + a, "end": first_index + min(a + block, len(est)) - 1, "rms_cm": float(np.sqrt((e ** 2).mean())),
+                         "max_cm": float(e.max())})
+    return rows
+
+
+def edge_errors(closures: list[dict], gt: np.ndarray, first_index: int) -> list[dict]:
+    """Each closure's loop edge (anchor <- new keyframe, camera-to-world) against the ground
+    truth's; frames are looked up by index - ``first_index`` (the run's frames are contiguous)."""
+    from gsffkit.eval import rotation_angle_deg  # at the nearest rotation: 7-Scenes' poses are not orthonormal
+
+    rows = []
+    for c in closures:
+        measured = np.array(c["relative"], dtype=np.float64).reshape(4, 4)
+        a, n = gt[c["anchor_index"] - first_index], gt[c["index"] - first_index]
+        if not (np.isfinite(a).all() and np.isfinite(n).all()):
+            continue
+        diff = np.linalg.inv(np.linalg.inv(a) @ n) @ measured
+        rows.append({"index": c["index"], "anchor_index": c["anchor_index"], "fitness": c["fitness"],
+                     "correction_cm": 100.0 * c["correction_m"], "correction_deg": c["correction_deg"],
+                     "error_cm": float(np.linalg.norm(diff[:3, 3]) * 100.0),
+                     "error_deg": float(rotation_angle_deg(diff[:3, :3])[0])})
+    return rows
+
+
+def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], block: int) -> dict:
+    import torch
+
+    from gsffkit import pipeline
+    from gsffkit.runinfo import RunOptions
+    from gsffkit.trajectory import read_tum
+
+    prep = prepare(seq, ws, stores)
+    torch.set_num_threads(threads)
+    opts = RunOptions(priors="none", preset="cpu", resolution=SIZE, frames=seq.frames, evaluate=False,
+                      run_id="loop-edges", overwrite=True, overrides=overrides)
+    out = pipeline.run(prep.ref.key, workspace=ws, options=opts)
+    est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
+    first = int(out.info.frame_indices[0])
+    profile = error_profile(est, prep.gt, block, first)
+    ok = np.isfinite(prep.gt).all(axis=(1, 2))
+    return {"ate_cm": ate_cm(est, prep.gt), "valid_frames": int(ok.sum()), "profile": profile,
+            "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, first)}
+
+
+def table(name: str, r: dict) -> list[str]:
+    lines = [f"### {name}: ATE {r['ate_cm']:.2f} cm", "",
+             "| frames | " + " | ".join(f"{p['start']}-{p['end']}" for p in r["profile"]) + " |",
+             "|---|" + "---|" * len(r["profile"]),
+             "| RMS cm | " + " | ".join(f"{p['rms_cm']:.2f}" for p in r["profile"]) + " |",
+             "| max cm | " + " | ".join(f"{p['max_cm']:.2f}" for p in r["profile"]) + " |", ""]
+    if r["edges"]:
+        lines += ["| new keyframe (frame) | anchor (frame) | ICP fitness | correction applied cm / deg "
+                  "| loop edge vs ground truth cm / deg |", "|---|---|---|---|---|"]
+        lines += [f"| {e['index']} | {e['anchor_index']} | {e['fitness']:.2f} | {e['correction_cm']:.1f} / "
+                  f"{e['correction_deg']:.2f} | {e['error_cm']:.2f} / {e['error_deg']:.2f} |" for e in r["edges"]]
+    else:
+        lines.append("No loop closed.")
+    return lines + [""]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.loop_edges", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--only", nargs="*", default=["kitchen-all"], help="sequence names of benchmarks.tracking_suite")
+    ap.add_argument("--set", nargs="*", default=[], dest="overrides", help="engine overrides KEY=VALUE")
+    ap.add_argument("--block", type=int, default=50, help="frames per row of the error profile")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=None, help="write the Markdown here")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+    from benchmarks.machine import describe
+    from gsffkit.workspace import Workspace
+
+    machine = describe()
+    rows, stores, lines = {}, {}, []
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="gsff-loop-edges-") as tmp:
+        ws = Workspace(Path(tmp) / "ws")
+        for seq in (s for s in SEQUENCES if s.name in args.only):
+            if not seq.spec.startswith("synthetic/") and not Path(seq.spec).exists():
+                print(f"{seq.name}: {seq.spec} not found, skipped", flush=True)
+                continue
+            rows[seq.name] = run_one(seq, ws, stores, args.threads, tuple(args.overrides), args.block)
+            lines += table(seq.name, rows[seq.name])
+    cmd = " ".join(["python -m benchmarks.loop_edges", *(sys.argv[1:] if argv is None else argv)])
+    text = "\n".join([f"Command: `{cmd}`", f"Machine: {machine}; total {time.perf_counter() - t0:.0f} s", "", *lines])
+    emit(text, args.out, args.json, rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
