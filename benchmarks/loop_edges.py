@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.tracking_suite import SEQUENCES, SIZE, ate_cm, emit, prepare
+from benchmarks.tracking_suite import SEQUENCES, ate_cm, emit, prepare, run_engine
 
 
 def error_profile(est: np.ndarray, gt: np.ndarray, block: int, first_index: int = 0) -> list[dict]:
@@ -42,15 +42,15 @@ def error_profile(est: np.ndarray, gt: np.ndarray, block: int, first_index: int 
         e = err[a:a + block]
         e = e[np.isfinite(e)]
         if e.size:
-            rows.append({"start": first_index + a, "end": first_index + min(a + block, len(est)) - 1, "rms_cm": float(np.sqrt((e ** 2).mean())),
-                         "max_cm": float(e.max())})
+            rows.append({"start": first_index + a, "end": first_index + min(a + block, len(est)) - 1,
+                         "rms_cm": float(np.sqrt((e ** 2).mean())), "max_cm": float(e.max())})
     return rows
 
 
 def edge_errors(closures: list[dict], gt: np.ndarray, first_index: int) -> list[dict]:
     """Each closure's loop edge (anchor <- new keyframe, camera-to-world) against the ground
     truth's; frames are looked up by index - ``first_index`` (the run's frames are contiguous)."""
-    from gsffkit.eval import rotation_angle_deg  # at the nearest rotation: 7-Scenes' poses are not orthonormal
+    from gsffkit.eval import rotation_angle_deg  # at the nearest rotation (7-Scenes' poses are not orthonormal)
 
     rows = []
     for c in closures:
@@ -67,17 +67,10 @@ def edge_errors(closures: list[dict], gt: np.ndarray, first_index: int) -> list[
 
 
 def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], block: int) -> dict:
-    import torch
-
-    from gsffkit import pipeline
-    from gsffkit.runinfo import RunOptions
     from gsffkit.trajectory import read_tum
 
     prep = prepare(seq, ws, stores)
-    torch.set_num_threads(threads)
-    opts = RunOptions(priors="none", preset="cpu", resolution=SIZE, frames=seq.frames, evaluate=False,
-                      run_id="loop-edges", overwrite=True, overrides=overrides)
-    out = pipeline.run(prep.ref.key, workspace=ws, options=opts)
+    out = run_engine(seq, prep, ws, threads, overrides, run_id="loop-edges")
     est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
     first = int(out.info.frame_indices[0])
     profile = error_profile(est, prep.gt, block, first)

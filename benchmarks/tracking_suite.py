@@ -137,20 +137,28 @@ def run_open3d(prep: Prepared) -> dict:
     return row
 
 
-def run_gsffkit(seq: Sequence, prep: Prepared, ws, threads: int, overrides: tuple[str, ...] = (),
-                run_id: str = "suite") -> dict:
-    """gsffkit's cpu preset (``--priors none``, ``--set`` ``overrides``) on the same frames."""
+def run_engine(seq: Sequence, prep: Prepared, ws, threads: int, overrides: tuple[str, ...] = (),
+               run_id: str = "suite"):
+    """gsffkit's cpu preset (``--priors none``, ``--set`` ``overrides``) on the same frames;
+    returns the stage's RunOutcome."""
     import torch
 
     from gsffkit import pipeline
     from gsffkit.runinfo import RunOptions
-    from gsffkit.trajectory import read_tum
 
     torch.set_num_threads(threads)
     opts = RunOptions(priors="none", preset="cpu", resolution=SIZE, frames=seq.frames, evaluate=False,
                       run_id=run_id, overwrite=True, overrides=tuple(overrides))
+    return pipeline.run(prep.ref.key, workspace=ws, options=opts)
+
+
+def run_gsffkit(seq: Sequence, prep: Prepared, ws, threads: int, overrides: tuple[str, ...] = (),
+                run_id: str = "suite") -> dict:
+    """:func:`run_engine`, summarised: ATE, rotation scale, speed and the tracking quality."""
+    from gsffkit.trajectory import read_tum
+
     t0 = time.perf_counter()
-    out = pipeline.run(prep.ref.key, workspace=ws, options=opts)
+    out = run_engine(seq, prep, ws, threads, overrides, run_id)
     wall = time.perf_counter() - t0
     est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
     q = out.info.extra["tracking_quality"]
