@@ -28,9 +28,9 @@ import numpy as np
 from benchmarks.tracking_suite import SEQUENCES, ate_cm, emit, prepare, run_engine
 
 
-def error_profile(est: np.ndarray, gt: np.ndarray, block: int, first_index: int = 0) -> list[dict]:
+def error_profile(est: np.ndarray, gt: np.ndarray, block: int, indices: list[int]) -> list[dict]:
     """Per-block RMS / max position error (cm) after the SE(3) alignment of all valid frames;
-    blocks are named by frame index (the run's frames are contiguous from ``first_index``)."""
+    blocks are named by the frame indices (``indices[p]``: the index of position p) they span."""
     from gsffkit.eval.align import umeyama
 
     ok = np.isfinite(gt).all(axis=(1, 2))
@@ -42,20 +42,21 @@ def error_profile(est: np.ndarray, gt: np.ndarray, block: int, first_index: int 
         e = err[a:a + block]
         e = e[np.isfinite(e)]
         if e.size:
-            rows.append({"start": first_index + a, "end": first_index + min(a + block, len(est)) - 1,
+            rows.append({"start": indices[a], "end": indices[min(a + block, len(est)) - 1],
                          "rms_cm": float(np.sqrt((e ** 2).mean())), "max_cm": float(e.max())})
     return rows
 
 
-def edge_errors(closures: list[dict], gt: np.ndarray, first_index: int) -> list[dict]:
+def edge_errors(closures: list[dict], gt: np.ndarray, indices: list[int]) -> list[dict]:
     """Each closure's loop edge (anchor <- new keyframe, camera-to-world) against the ground
-    truth's; frames are looked up by index - ``first_index`` (the run's frames are contiguous)."""
+    truth's; a closure's frame indices are looked up in ``indices`` (the run's, by position)."""
     from gsffkit.eval import rotation_angle_deg  # at the nearest rotation (7-Scenes' poses are not orthonormal)
 
+    position = {index: p for p, index in enumerate(indices)}
     rows = []
     for c in closures:
         measured = np.array(c["relative"], dtype=np.float64).reshape(4, 4)
-        a, n = gt[c["anchor_index"] - first_index], gt[c["index"] - first_index]
+        a, n = gt[position[c["anchor_index"]]], gt[position[c["index"]]]
         if not (np.isfinite(a).all() and np.isfinite(n).all()):
             continue
         diff = np.linalg.inv(np.linalg.inv(a) @ n) @ measured
@@ -72,11 +73,11 @@ def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], blo
     prep = prepare(seq, ws, stores)
     out = run_engine(seq, prep, ws, threads, overrides, run_id="loop-edges")
     est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
-    first = int(out.info.frame_indices[0])
-    profile = error_profile(est, prep.gt, block, first)
+    indices = [int(i) for i in out.info.frame_indices]
+    profile = error_profile(est, prep.gt, block, indices)
     ok = np.isfinite(prep.gt).all(axis=(1, 2))
     return {"ate_cm": ate_cm(est, prep.gt), "valid_frames": int(ok.sum()), "profile": profile,
-            "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, first)}
+            "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, indices)}
 
 
 def table(name: str, r: dict) -> list[str]:
