@@ -85,7 +85,9 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
         rendered = mapping.render_map(state.gmap, new.tracking_intrinsics, w2c_dev, run.cfg.render)
     count(state, "renders")
     count(state, "loop_closures")
-    measured = kfs[cand.anchor].world_to_cam @ t_loop  # anchor <- new keyframe, as ICP found it
+    # anchor <- new keyframe as ICP found it; not re-derived from the anchor's pose, which the
+    # graph has just moved when it starts at an earlier loop's anchor
+    measured = reg.relative
     closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - first - 1,
                                 float(diff[:3, 3].norm()), degrees, reg.fitness, cand.anchor, kid,
                                 tuple(measured.reshape(-1).tolist()))

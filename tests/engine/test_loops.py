@@ -293,6 +293,36 @@ def test_close_loop_moves_the_drifted_keyframes_their_gaussians_and_frames_back(
         assert state.views[2 * k].world_to_cam.double().sub(kfs[k].world_to_cam).abs().max() < 1e-6
 
 
+def test_close_loop_records_the_registration_even_when_its_graph_moves_the_anchor(monkeypatch):
+    """A loop onto keyframe 1 inside an earlier loop 0 -> 5: the graph starts at keyframe 0
+    and moves the anchor too. The loop edge kept for later closures must still be the
+    relative pose ICP measured, not one re-derived from the anchor's moved pose."""
+    pytest.importorskip("open3d")
+    from gsffkit.engine import closure
+
+    state, new, run = _drifted_state()
+    kfs = state.keyframes.keyframes
+    earlier = kfs[0].world_to_cam @ invert_se3(kfs[5].world_to_cam)  # keyframe 0 <- 5, as estimated
+    state.loops.append(loops.LoopClosure(10, 10, 0, 4, 0.03, 1.0, 0.6, 0, 5, tuple(earlier.reshape(-1).tolist())))
+    monkeypatch.setattr(loops, "find_candidates", lambda *a, **k: [loops.LoopCandidate(1, 0.5, 0.0)])
+    measured = {}
+    real = closure._register
+
+    def register(state, new, source, k, run):
+        measured[k] = real(state, new, source, k, run)
+        return measured[k]
+
+    monkeypatch.setattr(closure, "_register", register)
+    anchor_before = kfs[1].world_to_cam.clone()
+    closure.close_loop(state, new, run)
+
+    assert len(state.loops) == 2
+    a, k, edge = state.loops[-1].edge()
+    assert (a, k) == (1, 12)
+    assert float((kfs[1].world_to_cam - anchor_before).abs().max()) > 1e-4  # the graph moved the anchor
+    assert torch.allclose(edge, measured[1].relative, atol=1e-12, rtol=0)
+
+
 def test_close_loop_refuses_a_rotation_over_max_rotation_deg():
     """The same loop, 1.1 deg of drift: closed under the default cap (2 deg), refused under
     0.5 deg with nothing moved (a long-baseline ICP that wants degrees is taken for a false match)."""
