@@ -3,6 +3,7 @@ ground truth: the diagnosis behind the loop-closure rows of tracking_ablation.md
 
     python -m benchmarks.loop_edges --only kitchen-all
     python -m benchmarks.loop_edges --only kitchen-all kitchen-b --set loops.icp_voxel=0.01
+    python -m benchmarks.loop_edges --only kitchen-all --open3d --ground-truth-edges
 
 For each sequence of :mod:`benchmarks.tracking_suite` (same ingest, 320x240 read-back and
 cpu preset with ``--priors none``), gsffkit runs once with the ``--set`` overrides, then:
@@ -13,11 +14,17 @@ cpu preset with ``--priors none``), gsffkit runs once with the ``--set`` overrid
   keyframe and its anchor (``LoopClosure.relative``) against the ground truth's relative pose of
   the same two frames: translation (cm) and rotation (deg) of the difference, beside the
   registration's fitness and the correction the closure applied.
+- ``--open3d``: Open3D's dense SLAM on the same frames, its error profile beside gsffkit's.
+- ``--ground-truth-edges``: the ceiling of loop closure as it is. Every registration the loop
+  check makes keeps ICP's verdict (accepted or not, at its fitness) but measures the ground
+  truth's relative pose of the two frames instead of ICP's, so the closures are the ones the
+  engine takes and their edges are exact.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import tempfile
 import time
@@ -25,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.redkitchen import run_dense_slam
 from benchmarks.tracking_suite import SEQUENCES, ate_cm, emit, prepare, run_engine
 
 
@@ -67,25 +75,65 @@ def edge_errors(closures: list[dict], gt: np.ndarray, indices: list[int]) -> lis
     return rows
 
 
-def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], block: int) -> dict:
+@contextlib.contextmanager
+def ground_truth_edges(prep):
+    """Within it, each registration of the loop check (gsffkit.engine.closure) that ICP accepts
+    reports the ground truth's relative pose of its two frames, at ICP's fitness."""
+    from unittest import mock
+
+    import torch
+
+    from gsffkit.engine import closure, loops
+
+    pose = {index: prep.gt[p] for p, index in enumerate(prep.indices) if np.isfinite(prep.gt[p]).all()}
+    icp = closure._register
+
+    def register(state, new, source, k, run):
+        reg = icp(state, new, source, k, run)
+        a, n = pose.get(state.keyframes.keyframes[k].index), pose.get(int(new.obs.index))
+        if reg is None or a is None or n is None:
+            return reg
+        rel = np.linalg.inv(a) @ n
+        u, _, vt = np.linalg.svd(rel[:3, :3])  # 7-Scenes' rotations are not quite orthonormal
+        rel[:3, :3] = u @ vt
+        return loops.Registration(torch.from_numpy(rel), reg.fitness, 0.0)
+
+    with mock.patch.object(closure, "_register", register):
+        yield
+
+
+def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], block: int,
+            open3d: bool = False, exact_edges: bool = False) -> dict:
     from gsffkit.trajectory import read_tum
 
     prep = prepare(seq, ws, stores)
-    out = run_engine(seq, prep, ws, threads, overrides, run_id="loop-edges")
+    with ground_truth_edges(prep) if exact_edges else contextlib.nullcontext():
+        out = run_engine(seq, prep, ws, threads, overrides, run_id="loop-edges")
     est = read_tum(out.run_dir / "trajectory.txt").cam_to_world
     indices = [int(i) for i in out.info.frame_indices]
-    profile = error_profile(est, prep.gt, block, indices)
     ok = np.isfinite(prep.gt).all(axis=(1, 2))
-    return {"ate_cm": ate_cm(est, prep.gt), "valid_frames": int(ok.sum()), "profile": profile,
-            "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, indices)}
+    row = {"ate_cm": ate_cm(est, prep.gt), "valid_frames": int(ok.sum()),
+           "profile": error_profile(est, prep.gt, block, indices),
+           "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, indices)}
+    if open3d:
+        dense, _, _ = run_dense_slam(prep.rgbs, prep.depths, prep.K)
+        row["open3d_dense"] = {"ate_cm": ate_cm(dense, prep.gt),
+                               "profile": error_profile(dense, prep.gt, block, list(prep.indices))}
+    return row
 
 
 def table(name: str, r: dict) -> list[str]:
-    lines = [f"### {name}: ATE {r['ate_cm']:.2f} cm", "",
+    dense = r.get("open3d_dense")
+    title = f"### {name}: ATE {r['ate_cm']:.2f} cm" + (f" (Open3D dense SLAM {dense['ate_cm']:.2f})" if dense else "")
+    lines = [title, "",
              "| frames | " + " | ".join(f"{p['start']}-{p['end']}" for p in r["profile"]) + " |",
              "|---|" + "---|" * len(r["profile"]),
              "| RMS cm | " + " | ".join(f"{p['rms_cm']:.2f}" for p in r["profile"]) + " |",
-             "| max cm | " + " | ".join(f"{p['max_cm']:.2f}" for p in r["profile"]) + " |", ""]
+             "| max cm | " + " | ".join(f"{p['max_cm']:.2f}" for p in r["profile"]) + " |"]
+    if dense:
+        lines += ["| Open3D dense SLAM, RMS cm | " + " | ".join(f"{p['rms_cm']:.2f}" for p in dense["profile"]) + " |",
+                  "| Open3D dense SLAM, max cm | " + " | ".join(f"{p['max_cm']:.2f}" for p in dense["profile"]) + " |"]
+    lines.append("")
     if r["edges"]:
         lines += ["| new keyframe (frame) | anchor (frame) | ICP fitness | correction applied cm / deg "
                   "| loop edge vs ground truth cm / deg |", "|---|---|---|---|---|"]
@@ -103,6 +151,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", nargs="*", default=[], dest="overrides", help="engine overrides KEY=VALUE")
     ap.add_argument("--block", type=int, default=50, help="frames per row of the error profile")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--open3d", action="store_true", help="also profile Open3D's dense SLAM on the same frames")
+    ap.add_argument("--ground-truth-edges", action="store_true",
+                    help="loop edges measured from the ground truth (ICP still decides which closures pass)")
     ap.add_argument("--out", type=Path, default=None, help="write the Markdown here")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -118,7 +169,8 @@ def main(argv=None) -> int:
             if not seq.spec.startswith("synthetic/") and not Path(seq.spec).exists():
                 print(f"{seq.name}: {seq.spec} not found, skipped", flush=True)
                 continue
-            rows[seq.name] = run_one(seq, ws, stores, args.threads, tuple(args.overrides), args.block)
+            rows[seq.name] = run_one(seq, ws, stores, args.threads, tuple(args.overrides), args.block,
+                                     args.open3d, args.ground_truth_edges)
             lines += table(seq.name, rows[seq.name])
     cmd = " ".join(["python -m benchmarks.loop_edges", *(sys.argv[1:] if argv is None else argv)])
     text = "\n".join([f"Command: `{cmd}`", f"Machine: {machine}; total {time.perf_counter() - t0:.0f} s", "", *lines])

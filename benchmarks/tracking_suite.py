@@ -109,6 +109,7 @@ class Prepared:
     rgbs: np.ndarray
     depths: np.ndarray
     K: np.ndarray
+    indices: tuple[int, ...] = ()  # the store's frame index of each position
 
 
 def prepare(seq: Sequence, ws, stores: dict) -> Prepared:
@@ -122,8 +123,8 @@ def prepare(seq: Sequence, ws, stores: dict) -> Prepared:
     ref = stores[key]
     with SequenceStore(ref.path) as store:
         positions = parse_frames(seq.frames, len(store))
-        rgbs, depths, gt, intr, _ = read_frames(store, positions)
-    return Prepared(ref, len(positions), gt, rgbs, depths, intr.K)
+        rgbs, depths, gt, intr, indices = read_frames(store, positions)
+    return Prepared(ref, len(positions), gt, rgbs, depths, intr.K, tuple(int(i) for i in indices))
 
 
 def run_open3d(prep: Prepared) -> dict:
