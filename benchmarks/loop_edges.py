@@ -84,6 +84,7 @@ def ground_truth_edges(prep):
     import torch
 
     from gsffkit.engine import closure, loops
+    from gsffkit.eval import nearest_rotation
 
     pose = {index: prep.gt[p] for p, index in enumerate(prep.indices) if np.isfinite(prep.gt[p]).all()}
     icp = closure._register
@@ -94,8 +95,7 @@ def ground_truth_edges(prep):
         if reg is None or a is None or n is None:
             return reg
         rel = np.linalg.inv(a) @ n
-        u, _, vt = np.linalg.svd(rel[:3, :3])  # 7-Scenes' rotations are not quite orthonormal
-        rel[:3, :3] = u @ vt
+        rel[:3, :3] = nearest_rotation(rel[None, :3, :3])[0]  # 7-Scenes' rotations are not quite orthonormal
         return loops.Registration(torch.from_numpy(rel), reg.fitness, 0.0)
 
     with mock.patch.object(closure, "_register", register):
@@ -122,17 +122,21 @@ def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], blo
     return row
 
 
+def profile_rows(label: str, profile: list[dict]) -> list[str]:
+    """The RMS and max rows of an error profile, each named ``label`` + the statistic."""
+    return [f"| {label}{name} cm | " + " | ".join(f"{p[key]:.2f}" for p in profile) + " |"
+            for name, key in (("RMS", "rms_cm"), ("max", "max_cm"))]
+
+
 def table(name: str, r: dict) -> list[str]:
     dense = r.get("open3d_dense")
     title = f"### {name}: ATE {r['ate_cm']:.2f} cm" + (f" (Open3D dense SLAM {dense['ate_cm']:.2f})" if dense else "")
     lines = [title, "",
              "| frames | " + " | ".join(f"{p['start']}-{p['end']}" for p in r["profile"]) + " |",
              "|---|" + "---|" * len(r["profile"]),
-             "| RMS cm | " + " | ".join(f"{p['rms_cm']:.2f}" for p in r["profile"]) + " |",
-             "| max cm | " + " | ".join(f"{p['max_cm']:.2f}" for p in r["profile"]) + " |"]
+             *profile_rows("", r["profile"])]
     if dense:
-        lines += ["| Open3D dense SLAM, RMS cm | " + " | ".join(f"{p['rms_cm']:.2f}" for p in dense["profile"]) + " |",
-                  "| Open3D dense SLAM, max cm | " + " | ".join(f"{p['max_cm']:.2f}" for p in dense["profile"]) + " |"]
+        lines += profile_rows("Open3D dense SLAM, ", dense["profile"])
     lines.append("")
     if r["edges"]:
         lines += ["| new keyframe (frame) | anchor (frame) | ICP fitness | correction applied cm / deg "

@@ -30,6 +30,7 @@ from gsffkit.eval.trajectory_metrics import (
     AteResult,
     RpeResult,
     ate,
+    nearest_rotation,
     rotation_angle_deg,
     rotation_scale,
     rpe,
@@ -38,6 +39,6 @@ from gsffkit.eval.trajectory_metrics import (
 __all__ = [
     "Alignment", "AteProtocol", "AteResult", "ConfusionAccumulator", "FrameRenderMetrics", "RenderEval",
     "RpeResult", "RunMetrics", "SemanticProtocol", "SemanticResult", "Unavailable", "ate", "confusion",
-    "decode_labels", "depth_l1_cm", "evaluate_run", "psnr", "rotation_angle_deg", "rotation_scale", "rpe",
+    "decode_labels", "depth_l1_cm", "evaluate_run", "nearest_rotation", "psnr", "rotation_angle_deg", "rotation_scale", "rpe",
     "semantic_metrics", "ssim", "umeyama",
 ]

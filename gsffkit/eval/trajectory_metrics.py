@@ -228,7 +228,7 @@ def _angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(sin, cos))
 
 
-def _orthonormal(R: np.ndarray) -> np.ndarray:
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
     """The nearest rotations (SVD) to [N, 3, 3] matrices; ground truth such as 7-Scenes' is
     not exactly orthonormal (determinants 0.9998-1.0002), which would bias small angles."""
     U, _, Vt = np.linalg.svd(R)
@@ -239,7 +239,7 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
 
 def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
     """Rotation angles in degrees of [N, 3, 3] matrices, each taken at its nearest rotation."""
-    return _angle_deg(_orthonormal(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)))
+    return _angle_deg(nearest_rotation(np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)))
 
 
 def rotation_scale(est_cam_to_world, gt_cam_to_world, *, delta: int = 15, valid=None) -> float:
@@ -249,7 +249,7 @@ def rotation_scale(est_cam_to_world, gt_cam_to_world, *, delta: int = 15, valid=
     (colour read through the wrong focal length does this: 7-Scenes' colour through the depth
     camera's 585 px gives about 0.9). Pairs touching an invalid GT pose are skipped."""
     est, gt, i, j = _pairs(est_cam_to_world, gt_cam_to_world, delta, False, valid, "rotation scale")
-    turned = [float(_angle_deg(_orthonormal(T[i, :3, :3]).transpose(0, 2, 1) @ _orthonormal(T[j, :3, :3])).sum())
+    turned = [float(_angle_deg(nearest_rotation(T[i, :3, :3]).transpose(0, 2, 1) @ nearest_rotation(T[j, :3, :3])).sum())
               for T in (est, gt)]
     if turned[1] <= 0.0:
         raise EvalError("the ground truth does not rotate between the pairs; no rotation scale (param=gt)")
