@@ -222,8 +222,8 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
 
 def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, cfg: SlamConfig,
            index: int) -> tracking.TrackingResult:
-    """Track one frame; when the result fails the depth-inlier test (``tracking.recover``),
-    track again with a wider search (one more, coarser pyramid level and twice the renders)
+    """Track one frame; when the result is flagged (``tracking.recover``; the depth-inlier or
+    the residual-jump test of gsffkit.engine.quality), track again with a wider search (one more, coarser pyramid level and twice the renders)
     from the previous pose and from the initial guess, and keep the result with the most
     depth inliers (a residual-jump check alone cannot tell a hard frame from a lost one)."""
     tc = cfg.tracking
@@ -231,7 +231,9 @@ def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, c
     if not tc.recover:
         return res
     best = quality.inlier_ratio(res.render, depth, tc.quality_depth_tol)
-    if not (math.isfinite(best) and best < tc.quality_min_inliers):
+    flagged = quality.assess(state.quality, len(state.quality), index, float(res.final_loss), best,
+                             int(res.iterations), bool(res.converged), tc)
+    if not (math.isfinite(best) and flagged.degraded):
         return res
     wide = dataclasses.replace(tc, gn_levels=tc.gn_levels + 1, gn_min_width=max(8, tc.gn_min_width // 2),
                                gn_renders=2 * tc.gn_renders, iters=2 * tc.iters)

@@ -131,7 +131,41 @@ def test_recovery_keeps_the_retry_with_more_depth_inliers(monkeypatch):
     assert state.counts == {"tracking_retries": 1, "tracking_recoveries": 1}
     # off: the first result stands and nothing is retried
     calls.clear()
-    state = new_state(base)
+    off = dataclasses.replace(base, tracking=dataclasses.replace(base.tracking, recover=False))
+    state = new_state(off)
     state.world_to_cams.append(good.double())
-    assert torch.equal(slam._track(state, None, torch.ones(48, 64), intr, bad, base, 7).world_to_cam, bad)
+    assert torch.equal(slam._track(state, None, torch.ones(48, 64), intr, bad, off, 7).world_to_cam, bad)
     assert len(calls) == 1 and state.counts == {}
+
+
+def test_recovery_also_follows_a_residual_jump(monkeypatch):
+    """A frame whose depth inliers pass (0.6 against 0.5) but whose residual jumps past 4x the
+    median of the frames before it is retried too (the fast-rotation room that lost track at 0.53
+    inliers), and one without a jump is not."""
+    good, bad = torch.eye(4), torch.eye(4)
+    bad[1, 3] = 0.3
+    loss = {"first": 0.1}
+
+    def fake_track(rgb, depth, intr, gmap, init, cfg, settings, frame=None):
+        pose = good if torch.equal(init, good) else bad
+        return tracking.TrackingResult(world_to_cam=pose, iterations=1, renders=1, converged=True,
+                                       final_loss=0.01 if pose is good else loss["first"], seconds=0.0, render=pose)
+
+    monkeypatch.setattr(slam.tracking, "track", fake_track)
+    monkeypatch.setattr(slam.quality, "inlier_ratio", lambda r, d, tol: 0.9 if torch.equal(r, good) else 0.6)
+    cfg = preset("cpu")
+    assert cfg.tracking.recover  # the default
+    intr = Intrinsics(fx=50.0, fy=50.0, cx=32.0, cy=24.0, width=64, height=48)
+
+    def run(first_loss):
+        loss["first"] = first_loss
+        state = new_state(cfg)
+        state.world_to_cams.append(good.double())
+        state.quality.extend(slam.quality.FrameQuality(i, i, 0.01, 0.9, 1, True, "") for i in range(5))
+        return slam._track(state, None, torch.ones(48, 64), intr, bad, cfg, 7), state
+
+    res, state = run(0.1)  # 10x the median: retried, the previous pose's retry wins
+    assert torch.equal(res.world_to_cam, good)
+    assert state.counts == {"tracking_retries": 1, "tracking_recoveries": 1}
+    res, state = run(0.03)  # 3x: no jump, not retried
+    assert torch.equal(res.world_to_cam, bad) and state.counts == {}

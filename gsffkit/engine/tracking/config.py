@@ -138,12 +138,16 @@ class TrackingConfig:
     quality_residual_jump: float = bounded(4.0, gt=0)
     """Tracking quality: a frame whose final residual exceeds this times the median of the
     frames before it is flagged (ours)."""
-    recover: bool = False
-    """When a tracked frame's depth inlier ratio is below ``quality_min_inliers``, track it again
-    with a wider search from the previous pose and from the initial guess and keep the best
-    (gsffkit.engine.slam; ours: the anchors' tracking-failure check, re-initialising from the
-    previous pose). Default off: no measured sequence has changed with it yet
-    (benchmarks/results/tracking_ablation.md)."""
+    recover: bool = True
+    """When a tracked frame is flagged by the tracking-quality check (its depth inlier ratio under
+    ``quality_min_inliers``, or its residual over ``quality_residual_jump`` times the median
+    before it), track it again with a wider search from the previous pose and from the initial
+    guess and keep the result with the most depth inliers (gsffkit.engine.slam; ours: the
+    anchors' tracking-failure check, re-initialising from the previous pose). Default on (ours,
+    benchmarks/results/tracking_ablation.md): the fast-rotation synthetic room generated with
+    seeds 21 / 22 lost track without it (75.8 / 10.1 cm; a residual jump at 0.53 inliers, which
+    the inlier test alone let through), 0.13 cm with it; the suite's own sequences, where no frame
+    is flagged, are unchanged."""
     gn_native: bool = True
     """gn: build the normal equations with the compiled kernel on CPU when it is available
     (same math as the torch code, which runs otherwise and is its test reference; ours:
