@@ -146,8 +146,9 @@ class TrackingConfig:
     anchors' tracking-failure check, re-initialising from the previous pose). Default on (ours,
     benchmarks/results/tracking_ablation.md): the fast-rotation synthetic room generated with
     seeds 21 / 22 lost track without it (75.8 / 10.1 cm; a residual jump at 0.53 inliers, which
-    the inlier test alone let through), 0.13 cm with it; the suite's own sequences, where no frame
-    is flagged, are unchanged."""
+    the inlier test alone let through), 0.13 / 0.15 cm with it; TUM fr1/rpy 2.78 -> 2.65 cm (10
+    frames flagged); the sequences where no frame is flagged (redkitchen, the suite's synthetic
+    scenes) do not change."""
     gn_native: bool = True
     """gn: build the normal equations with the compiled kernel on CPU when it is available
     (same math as the torch code, which runs otherwise and is its test reference; ours:
