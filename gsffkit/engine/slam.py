@@ -223,9 +223,11 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
 def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, cfg: SlamConfig,
            index: int) -> tracking.TrackingResult:
     """Track one frame; when the result is flagged (``tracking.recover``; the depth-inlier or
-    the residual-jump test of gsffkit.engine.quality), track again with a wider search (one more, coarser pyramid level and twice the renders)
-    from the previous pose and from the initial guess, and keep the result with the most
-    depth inliers (a residual-jump check alone cannot tell a hard frame from a lost one)."""
+    the residual-jump test of gsffkit.engine.quality), track again with a wider search (one
+    more, coarser pyramid level and twice the renders) from the previous pose, from the initial
+    guess and from the previous pose solving for the turn first (``gn_rotation_first``), and
+    keep the result with the most depth inliers (a residual-jump check alone cannot tell a hard
+    frame from a lost one)."""
     tc = cfg.tracking
     res = tracking.track(rgb, depth, intr, state.gmap, init, tc, cfg.render, frame=index)
     if not tc.recover:
@@ -237,11 +239,12 @@ def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, c
         return res
     wide = dataclasses.replace(tc, gn_levels=tc.gn_levels + 1, gn_min_width=max(8, tc.gn_min_width // 2),
                                gn_renders=2 * tc.gn_renders, iters=2 * tc.iters)
+    turn_first = dataclasses.replace(wide, gn_rotation_first=True)
     previous = state.world_to_cams[-1].to(init.device, init.dtype)
     recovered = False
-    for start in (previous, init):
+    for start, how in ((previous, wide), (init, wide), (previous, turn_first)):
         try:
-            cand = tracking.track(rgb, depth, intr, state.gmap, start, wide, cfg.render, frame=index)
+            cand = tracking.track(rgb, depth, intr, state.gmap, start, how, cfg.render, frame=index)
         except EngineError:
             continue
         ratio = quality.inlier_ratio(cand.render, depth, tc.quality_depth_tol)

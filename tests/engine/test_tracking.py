@@ -110,6 +110,34 @@ def test_gn_recovers_perturbed_pose(scene, seed):
     assert res.render is not None and res.render.visible.any()
 
 
+def test_gn_rotation_only_level_keeps_the_camera_centre(scene):
+    """The rotation-only solve (gn_rotation_first's first pass) turns the camera about its
+    centre: after a level from a 2 deg / 1 cm start the centre has not moved (1e-9 m) while the
+    full solve moves it; and a start off by a pure 3 deg turn is tracked back with it as
+    closely as without it."""
+    from gsffkit.engine.tracking import gn
+
+    gmap, T, rgb, depth, _ = scene
+    start = perturb(T, 0.01, 2.0, 7)
+    levels, cfg = _gn_levels_at(scene, start, use_color=True)
+    eye = torch.eye(4, dtype=torch.float64)
+    M_rot, _ = gn._gn_level(levels[0], eye, cfg, rotation_only=True)
+    M_full, _ = gn._gn_level(levels[0], eye, cfg)
+    centre = lambda W: -(W[:3, :3].T @ W[:3, 3])  # noqa: E731 (camera centre of a world_to_cam)
+    S = start.double()
+    assert torch.allclose(centre(M_rot @ S), centre(S), atol=1e-9)
+    assert not torch.allclose(M_rot[:3, :3], torch.eye(3, dtype=torch.float64), atol=1e-6)
+    assert float((centre(M_full @ S) - centre(S)).norm()) > 1e-4
+    turned = T.clone()
+    c = centre(T.double()).to(T.dtype)
+    turned[:3, :3] = _rz(3.0).to(T.dtype) @ T[:3, :3]
+    turned[:3, 3] = -turned[:3, :3] @ c  # the same centre, turned 3 deg
+    for first in (False, True):
+        res = track(rgb, depth, K, gmap, turned, TrackingConfig(solver="gn", gn_rotation_first=first), SETTINGS)
+        err_t, err_r = pose_error(res.world_to_cam, T)
+        assert err_t < 1e-3 and err_r < 0.05, (first, err_t, err_r)
+
+
 def test_gn_at_the_true_pose_converges_after_one_render(scene):
     gmap, T, rgb, depth, _ = scene
     res = track(rgb, depth, K, gmap, T, TrackingConfig(solver="gn"), SETTINGS)

@@ -106,14 +106,15 @@ def test_recency_window_is_unchanged_by_the_new_rule():
 
 
 def test_recovery_keeps_the_retry_with_more_depth_inliers(monkeypatch):
-    """A frame that fails the inlier test is tracked again (wider search) from the previous pose;
-    the retry with the most inliers is kept, and counted."""
+    """A frame that fails the inlier test is tracked again (wider search) from the previous pose,
+    from the initial guess, and from the previous pose solving for the turn first; the retry with
+    the most inliers is kept, and counted."""
     good, bad = torch.eye(4), torch.eye(4)
     bad[0, 3] = 0.5
     calls = []
 
     def fake_track(rgb, depth, intr, gmap, init, cfg, settings, frame=None):
-        calls.append((init.clone(), cfg.gn_renders))
+        calls.append((init.clone(), cfg.gn_renders, cfg.gn_rotation_first))
         pose = good if torch.equal(init, good) else bad
         return tracking.TrackingResult(world_to_cam=pose, iterations=1, renders=1, converged=True, final_loss=0.0,
                                        seconds=0.0, render=pose)  # the "render" carries the pose
@@ -127,7 +128,9 @@ def test_recovery_keeps_the_retry_with_more_depth_inliers(monkeypatch):
     intr = Intrinsics(fx=50.0, fy=50.0, cx=32.0, cy=24.0, width=64, height=48)
     res = slam._track(state, None, torch.ones(48, 64), intr, bad, cfg, 7)
     assert torch.equal(res.world_to_cam, good)
-    assert [c[1] for c in calls] == [cfg.tracking.gn_renders] + [2 * cfg.tracking.gn_renders] * 2
+    assert [c[1] for c in calls] == [cfg.tracking.gn_renders] + [2 * cfg.tracking.gn_renders] * 3
+    # the starts: previous pose, the initial guess, the previous pose turning first
+    assert [c[2] for c in calls] == [False, False, False, True]
     assert state.counts == {"tracking_retries": 1, "tracking_recoveries": 1}
     # off: the first result stands and nothing is retried
     calls.clear()

@@ -141,14 +141,21 @@ class TrackingConfig:
     recover: bool = True
     """When a tracked frame is flagged by the tracking-quality check (its depth inlier ratio under
     ``quality_min_inliers``, or its residual over ``quality_residual_jump`` times the median
-    before it), track it again with a wider search from the previous pose and from the initial
-    guess and keep the result with the most depth inliers (gsffkit.engine.slam; ours: the
-    anchors' tracking-failure check, re-initialising from the previous pose). Default on (ours,
-    benchmarks/results/tracking_ablation.md): the fast-rotation synthetic room generated with
-    seeds 21 / 22 lost track without it (75.8 / 10.1 cm; a residual jump at 0.53 inliers, which
-    the inlier test alone let through), 0.13 / 0.15 cm with it; TUM fr1/rpy 2.78 -> 2.65 cm (10
-    frames flagged); the sequences where no frame is flagged (redkitchen, the suite's synthetic
-    scenes) do not change."""
+    before it), track it again with a wider search from the previous pose, from the initial
+    guess and from the previous pose solving for the turn first (``gn_rotation_first``), and
+    keep the result with the most depth inliers (gsffkit.engine.slam; ours: the anchors'
+    tracking-failure check, re-initialising from the previous pose). Default on (ours,
+    benchmarks/results/tracking_ablation.md): the fast-rotation synthetic room at seeds 21 / 22 /
+    23 / 31 lost track without it (75.8 / 10.1 / 3.56 / 12.2 cm: residual jumps at 0.51-0.53
+    inliers, which an inlier test alone lets through, and starts a fast turn off, from which the
+    full solve slides sideways), 0.15 / 0.15 / 0.16 / 0.18 cm with it; TUM fr1/rpy 2.78 -> 2.65
+    cm (10 frames flagged); the sequences where no frame is flagged (redkitchen, the suite's
+    synthetic scenes) do not change."""
+    gn_rotation_first: bool = False
+    """gn: on the first render, solve for the rotation alone (the camera turning about its
+    centre) through the pyramid before the full solve. Where the start is off by a fast turn, the
+    full solve can settle on a sideways slide that explains the far surfaces as well (ours). The
+    recovery pass (``recover``) tries it as one of its starts; default off for the first pass."""
     gn_native: bool = True
     """gn: build the normal equations with the compiled kernel on CPU when it is available
     (same math as the torch code, which runs otherwise and is its test reference; ours:

@@ -391,8 +391,9 @@ def _normal_equations_native(nl: _NativeLevel, M: torch.Tensor) -> tuple[torch.T
     return ata.to(M.device), int(n_ok)
 
 
-def _gn_level(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) -> tuple[torch.Tensor, int]:
-    """Gauss-Newton iterations on one level; returns the updated M (float64) and the count."""
+def _gn_level(lv: _Level, M: torch.Tensor, cfg: TrackingConfig, rotation_only: bool = False) -> tuple[torch.Tensor, int]:
+    """Gauss-Newton iterations on one level; returns the updated M (float64) and the count.
+    ``rotation_only``: solve the rotation block alone (the camera turns about its centre)."""
     nl = _native_level(lv, cfg)
     n_it = 0
     for _ in range(max(1, cfg.gn_iters)):
@@ -403,7 +404,10 @@ def _gn_level(lv: _Level, M: torch.Tensor, cfg: TrackingConfig) -> tuple[torch.T
             break
         Hd = Hm + cfg.gn_damping * torch.diag(torch.diagonal(Hm)) + 1e-12 * torch.eye(6, dtype=Hm.dtype, device=Hm.device)
         try:
-            delta = -torch.linalg.solve(Hd, gv)
+            if rotation_only:
+                delta = torch.cat([torch.zeros_like(gv[:3]), -torch.linalg.solve(Hd[3:, 3:], gv[3:])])
+            else:
+                delta = -torch.linalg.solve(Hd, gv)
         except RuntimeError:  # singular: degenerate view (e.g. one plane, no texture)
             break
         if not bool(torch.isfinite(delta).all()):
@@ -435,6 +439,10 @@ def _track_gn(obs_rgb, obs_depth, edge, K, gmap, T0, cfg: TrackingConfig, settin
             history.append(float(_loss(out, matched, obs_depth, edge, cfg, frame).total))
             levels = _build_levels(obs, out, cfg, exposure)
             M = torch.eye(4, dtype=torch.float64, device=T0.device)
+            if cfg.gn_rotation_first and len(history) == 1:
+                for lv in levels:  # turn first, then solve for everything
+                    M, n = _gn_level(lv, M, cfg, rotation_only=True)
+                    iters += n
             for lv in levels:
                 M, n = _gn_level(lv, M, cfg)
                 iters += n
