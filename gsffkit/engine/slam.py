@@ -137,19 +137,22 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
         iters, residual, converged = 0, float("nan"), True
         exposure = (1.0, 0.0)
         rendered = None  # a render at the tracked pose, at the tracking resolution
+        inliers = None  # its depth inlier ratio, where tracking already measured it
         if pos == 0:
             w2c = torch.eye(4, dtype=torch.float64)
         else:
             prev = torch.stack(state.world_to_cams)
             init = tracking.initial_pose(prev, cfg.tracking)
             try:
-                res = _track(state, trgb, tdepth, tintr, init.to(device), cfg, int(obs.index))
+                res, inliers = _track(state, trgb, tdepth, tintr, init.to(device), cfg, int(obs.index))
                 w2c = res.world_to_cam.detach().to("cpu", torch.float64)
                 iters = int(res.iterations)
                 residual, converged = float(res.final_loss), bool(res.converged)
                 exposure = tuple(float(v) for v in res.exposure)
                 if cfg.reuse_tracking_render and res.render is not None:
                     rendered = res.render
+                else:
+                    inliers = None  # measured on a render the quality record does not use
             except EngineError as exc:
                 log.warning("tracking failed at frame %d (%s); keeping the initial pose", obs.index, exc)
                 count(state, "tracking_failures")
@@ -168,9 +171,9 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
                 rendered = mapping.render_map(state.gmap, tintr, w2c_dev, cfg.render)
             count(state, "renders")
         visible = rendered.visible if rendered is not None else torch.zeros(0, dtype=torch.bool, device=device)
-        _record_quality(state, pos, int(obs.index), residual,
-                        quality.inlier_ratio(rendered, tdepth, cfg.tracking.quality_depth_tol) if pos else float("nan"),
-                        iters, converged, cfg)
+        if inliers is None:
+            inliers = quality.inlier_ratio(rendered, tdepth, cfg.tracking.quality_depth_tol) if pos else float("nan")
+        _record_quality(state, pos, int(obs.index), residual, inliers, iters, converged, cfg)
         last = state.keyframes.last
         valid = depth[depth > 0]
         median_depth = float(valid.median()) if valid.numel() else 1.0
@@ -221,22 +224,23 @@ def run_slam(observations: Sequence[Observation], priors: PriorSource | None, cf
 
 
 def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, cfg: SlamConfig,
-           index: int) -> tracking.TrackingResult:
+           index: int) -> tuple[tracking.TrackingResult, float | None]:
     """Track one frame; when the result is flagged (``tracking.recover``; the depth-inlier or
     the residual-jump test of gsffkit.engine.quality), track again with a wider search (one
     more, coarser pyramid level and twice the renders) from the previous pose, from the initial
     guess and from the previous pose solving for the turn first (``gn_rotation_first``), and
     keep the result with the most depth inliers (a residual-jump check alone cannot tell a hard
-    frame from a lost one)."""
+    frame from a lost one). Returns the result and its depth inlier ratio at ``result.render``
+    (None when the recovery pass is off and nothing measured it)."""
     tc = cfg.tracking
     res = tracking.track(rgb, depth, intr, state.gmap, init, tc, cfg.render, frame=index)
     if not tc.recover:
-        return res
+        return res, None
     best = quality.inlier_ratio(res.render, depth, tc.quality_depth_tol)
     flagged = quality.assess(state.quality, len(state.quality), index, float(res.final_loss), best,
                              int(res.iterations), bool(res.converged), tc)
     if not (math.isfinite(best) and flagged.degraded):
-        return res
+        return res, best
     wide = dataclasses.replace(tc, gn_levels=tc.gn_levels + 1, gn_min_width=max(8, tc.gn_min_width // 2),
                                gn_renders=2 * tc.gn_renders, iters=2 * tc.iters)
     turn_first = dataclasses.replace(wide, gn_rotation_first=True)
@@ -254,7 +258,7 @@ def _track(state: SlamState, rgb, depth, intr: Intrinsics, init: torch.Tensor, c
     if recovered:
         count(state, "tracking_recoveries")
         log.info("frame %d: tracking retried with a wider search; depth inlier ratio now %.2f", index, best)
-    return res
+    return res, best
 
 
 WARN_FRAMES = 5

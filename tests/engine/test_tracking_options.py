@@ -126,8 +126,9 @@ def test_recovery_keeps_the_retry_with_more_depth_inliers(monkeypatch):
     state = new_state(cfg)
     state.world_to_cams.append(good.double())
     intr = Intrinsics(fx=50.0, fy=50.0, cx=32.0, cy=24.0, width=64, height=48)
-    res = slam._track(state, None, torch.ones(48, 64), intr, bad, cfg, 7)
+    res, inliers = slam._track(state, None, torch.ones(48, 64), intr, bad, cfg, 7)
     assert torch.equal(res.world_to_cam, good)
+    assert inliers == 0.9  # the kept retry's, handed on to the quality record
     assert [c[1] for c in calls] == [cfg.tracking.gn_renders] + [2 * cfg.tracking.gn_renders] * 3
     # the starts: previous pose, the initial guess, the previous pose turning first
     assert [c[2] for c in calls] == [False, False, False, True]
@@ -137,7 +138,8 @@ def test_recovery_keeps_the_retry_with_more_depth_inliers(monkeypatch):
     off = dataclasses.replace(base, tracking=dataclasses.replace(base.tracking, recover=False))
     state = new_state(off)
     state.world_to_cams.append(good.double())
-    assert torch.equal(slam._track(state, None, torch.ones(48, 64), intr, bad, off, 7).world_to_cam, bad)
+    res, inliers = slam._track(state, None, torch.ones(48, 64), intr, bad, off, 7)
+    assert torch.equal(res.world_to_cam, bad) and inliers is None
     assert len(calls) == 1 and state.counts == {}
 
 
@@ -165,7 +167,7 @@ def test_recovery_also_follows_a_residual_jump(monkeypatch):
         state = new_state(cfg)
         state.world_to_cams.append(good.double())
         state.quality.extend(slam.quality.FrameQuality(i, i, 0.01, 0.9, 1, True, "") for i in range(5))
-        return slam._track(state, None, torch.ones(48, 64), intr, bad, cfg, 7), state
+        return slam._track(state, None, torch.ones(48, 64), intr, bad, cfg, 7)[0], state
 
     res, state = run(0.1)  # 10x the median: retried, the previous pose's retry wins
     assert torch.equal(res.world_to_cam, good)
