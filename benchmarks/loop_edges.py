@@ -96,7 +96,8 @@ def ground_truth_edges(prep):
             return reg
         rel = np.linalg.inv(a) @ n
         rel[:3, :3] = nearest_rotation(rel[None, :3, :3])[0]  # 7-Scenes' rotations are not quite orthonormal
-        return loops.Registration(torch.from_numpy(rel), reg.fitness, 0.0)
+        # ICP's information stays: only where the edge lands changes, not how firmly it holds
+        return loops.Registration(torch.from_numpy(rel), reg.fitness, 0.0, reg.information)
 
     with mock.patch.object(closure, "_register", register):
         yield

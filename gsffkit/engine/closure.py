@@ -71,7 +71,10 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
                   "not corrected", new.obs.index, cand.anchor, size, degrees)
         return new
     first = _first_node(state, cand.anchor, lc)
-    nodes, out = _graph(state, first, cand.anchor, t_recent, t_loop, lc)
+    info = None
+    if lc.information and reg.information is not None:
+        info = loops.normalised_information(reg.information, lc.rotation_scale)
+    nodes, out = _graph(state, first, cand.anchor, t_recent, t_loop, info, lc)
     moved = float((out[:-1, :3, 3] - nodes[:-1, :3, 3]).norm(dim=1).max())  # the old keyframes (at least the anchor)
     if not (moved <= lc.max_correction and bool(torch.isfinite(out).all())):
         # a solution moving an old keyframe further than any accepted disagreement is a failed solve
@@ -90,7 +93,8 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
     measured = reg.relative
     closure = loops.LoopClosure(new.position, int(new.obs.index), kfs[cand.anchor].index, kid - first - 1,
                                 float(diff[:3, 3].norm()), degrees, reg.fitness, cand.anchor, kid,
-                                tuple(measured.reshape(-1).tolist()))
+                                tuple(measured.reshape(-1).tolist()),
+                                () if info is None else tuple(info.reshape(-1).tolist()))
     state.loops.append(closure)
     log.info("frame %d: loop closed against keyframe %d (frame %d): %.1f cm, %.2f deg over %d keyframes",
              closure.index, cand.anchor, closure.anchor_index, 100 * closure.correction_m, closure.correction_deg,
@@ -98,11 +102,12 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
     return dataclasses.replace(new, world_to_cam=w2c, world_to_cam_dev=w2c_dev, rendered=rendered)
 
 
-def _kept_edges(state: SlamState, lc: loops.LoopConfig) -> list[tuple[int, int, torch.Tensor]]:
-    """The loop edges of the closures applied so far (none without ``lc.keep_edges``)."""
+def _kept_edges(state: SlamState, lc: loops.LoopConfig) -> list[tuple[int, int, torch.Tensor, torch.Tensor | None]]:
+    """The loop edges of the closures applied so far, each with its normalised information
+    (None: isotropic); none without ``lc.keep_edges``."""
     if not lc.keep_edges:
         return []
-    return [e for e in (c.edge() for c in state.loops) if e is not None]
+    return [(*e, c.information_matrix()) for c in state.loops if (e := c.edge()) is not None]
 
 
 def _first_node(state: SlamState, anchor: int, lc: loops.LoopConfig) -> int:
@@ -114,18 +119,19 @@ def _first_node(state: SlamState, anchor: int, lc: loops.LoopConfig) -> int:
     changed = True
     while changed:
         changed = False
-        for a, k, _ in edges:
+        for a, k, _, _ in edges:
             if a < first < k:
                 first, changed = a, True
     return first
 
 
 def _graph(state: SlamState, first: int, anchor: int, t_recent: torch.Tensor, t_loop: torch.Tensor,
-           lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
+           information: torch.Tensor | None, lc: loops.LoopConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """The pose graph of a closure (gsffkit.engine.loops step 3): nodes are keyframes
     ``first`` (fixed) .. the newest, then the new keyframe at ``t_recent``; edges the chain, the
     new loop edge from ``anchor`` and, with ``lc.keep_edges``, the loop edges of earlier
-    closures within the nodes. Returns the nodes' camera-to-world poses before and after."""
+    closures within the nodes (each loop edge with its normalised ``information``, None:
+    isotropic). Returns the nodes' camera-to-world poses before and after."""
     kfs = state.keyframes.keyframes
     nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in kfs[first:]] + [t_recent])
     edges = []
@@ -133,8 +139,9 @@ def _graph(state: SlamState, first: int, anchor: int, t_recent: torch.Tensor, t_
         rel = invert_se3(nodes[j]) @ nodes[j + 1]
         edges.append(loops.Edge(j, j + 1, rel, loops.chain_weight(rel, lc)))
     stiff = lc.loop_weight * max(e.weight for e in edges)
-    edges.append(loops.Edge(anchor - first, len(nodes) - 1, invert_se3(nodes[anchor - first]) @ t_loop, stiff))
-    edges += [loops.Edge(a - first, k - first, measured, stiff) for a, k, measured in _kept_edges(state, lc)
+    edges.append(loops.Edge(anchor - first, len(nodes) - 1, invert_se3(nodes[anchor - first]) @ t_loop, stiff,
+                            information))
+    edges += [loops.Edge(a - first, k - first, measured, stiff, info) for a, k, measured, info in _kept_edges(state, lc)
               if a >= first]
     return nodes, loops.optimise_pose_graph(nodes, [True] + [False] * (len(nodes) - 1), edges,
                                             lc.graph_iterations, lc.rotation_scale)

@@ -21,7 +21,9 @@ At a new keyframe ``n`` (after tracking, before growth):
    relative poses, the new keyframe joined to its predecessor by the second registration; the
    loop edge joins ``a`` to ``n``, and the loop edges of earlier closures stay in the graph.
    Chain edges are weighted by the inverse square of their motion (drift grows with distance
-   travelled; ``chain_power``), loop edges ``loop_weight`` times the stiffest chain edge.
+   travelled; ``chain_power``), loop edges ``loop_weight`` times the stiffest chain edge, along
+   their ICP's best-constrained direction, less along the directions it leaves loose
+   (``information``).
 4. **Apply** (gsffkit.engine.closure). Each moved keyframe's world correction
    ``C_k = T_k' T_k^-1`` (camera-to-world) moves the Gaussians it created and its own pose;
    the frames between two keyframes get the geodesic blend of their corrections.
@@ -124,6 +126,16 @@ class LoopConfig:
     than two loops close."""
     graph_iterations: int = bounded(5, ge=1)
     """Gauss-Newton iterations of the pose graph."""
+    information: bool = True
+    """Weight each loop edge by the information of its ICP (point-to-plane, summed over the
+    final correspondences), scaled so that its best-constrained direction keeps
+    ``loop_weight``: a registration that can slide along a table top or a wall corrects the
+    graph across those surfaces and leaves the slide to the chain (Open3D's reconstruction
+    system weights its loop edges the same way). Off: one weight for all six directions. Ours
+    (benchmarks/results/tracking_ablation.md, seeds 0 / 1 / 2): redkitchen 0-599 2.81 / 2.82 /
+    3.01 -> 2.68 / 2.84 / 2.92 cm, 300-599 3.06 / 3.05 / 2.84 -> 3.07 / 2.92 / 2.87, the
+    synthetic corridor 0.48 -> 0.39; the sequences without a closure are unchanged. On 0-599
+    the edges' errors lie mostly along their two weakest directions (1-4 % of the strongest)."""
 
     def __post_init__(self) -> None:
         check_fields(self)
@@ -144,6 +156,7 @@ class Edge:
     k: int
     measured: torch.Tensor  # [4, 4] float64
     weight: float
+    information: torch.Tensor | None = None  # [6, 6] float64, largest eigenvalue 1 (None: identity)
 
 
 @dataclass(frozen=True)
@@ -151,6 +164,9 @@ class Registration:
     relative: torch.Tensor  # [4, 4] float64: target camera <- source camera (T_target^-1 T_source)
     fitness: float  # share of source points with a correspondence at the last scale
     rmse: float  # metres, over those correspondences
+    # [6, 6] float64: point-to-plane information of a right increment [rho, theta] of the source
+    # camera, summed over the final correspondences (None: not measured)
+    information: torch.Tensor | None = None
 
 
 @dataclass(frozen=True)
@@ -167,14 +183,23 @@ class LoopClosure:
     anchor_keyframe: int = -1  # keyframe ids of the loop edge's two ends (-1: not recorded, a
     keyframe: int = -1  # closure from an older checkpoint, left out of later graphs)
     relative: tuple[float, ...] = ()  # the loop edge, anchor <- new keyframe (camera-to-world), row-major 4x4
+    information: tuple[float, ...] = ()  # the loop edge's normalised information, row-major 6x6 (): none
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "relative", tuple(float(x) for x in self.relative))  # a list from JSON
+        object.__setattr__(self, "information", tuple(float(x) for x in self.information))
 
     def to_dict(self) -> dict:
         out = dict(self.__dict__)
         out["relative"] = list(self.relative)
+        out["information"] = list(self.information)
         return out
+
+    def information_matrix(self) -> torch.Tensor | None:
+        """The loop edge's normalised information [6, 6] (:attr:`Edge.information`), or None."""
+        if len(self.information) != 36:
+            return None
+        return torch.tensor(self.information, dtype=torch.float64).reshape(6, 6)
 
     def edge(self) -> tuple[int, int, torch.Tensor] | None:
         """The loop edge this closure measured: (anchor keyframe, new keyframe, relative pose),
@@ -270,7 +295,31 @@ def register_clouds(src, dst, init: torch.Tensor, cfg: LoopConfig) -> Registrati
         log.debug("ICP: %.2f of the points correspond (rmse %.4f m), under loops.min_fitness",
                   0.0 if result is None else result.fitness, 0.0 if result is None else result.inlier_rmse)
         return None
-    return Registration(torch.from_numpy(np.array(T)), float(result.fitness), float(result.inlier_rmse))
+    T = np.array(T)
+    pairs = np.asarray(result.correspondence_set)
+    info = point_to_plane_information(np.asarray(src.points)[pairs[:, 0]],
+                                      np.asarray(dst.normals)[pairs[:, 1]] @ T[:3, :3])
+    return Registration(torch.from_numpy(T), float(result.fitness), float(result.inlier_rmse), torch.from_numpy(info))
+
+
+def point_to_plane_information(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """[6, 6] information (J^T J) of point-to-plane residuals n . (exp(xi) p - q) for a right
+    increment xi = [rho, theta] of the source camera: J = [n, p x n] per correspondence, with
+    source points ``points`` [N, 3] and the target's normals rotated into the source camera
+    ``normals`` [N, 3]."""
+    J = np.concatenate([normals, np.cross(points, normals)], axis=1)
+    return J.T @ J
+
+
+def normalised_information(information: torch.Tensor, rotation_scale: float) -> torch.Tensor:
+    """An edge's information in the graph's scaled coordinates (rotation as ``rotation_scale``
+    metres per radian) divided by its largest eigenvalue: 1 along the best-constrained
+    direction, the share of it elsewhere."""
+    s = torch.tensor([1.0, 1.0, 1.0] + [1.0 / rotation_scale] * 3, dtype=torch.float64)
+    H = s[:, None] * information.to(torch.float64) * s[None, :]
+    H = 0.5 * (H + H.T)
+    top = float(torch.linalg.eigvalsh(H)[-1])
+    return H / top if top > 0 else torch.eye(6, dtype=torch.float64)
 
 
 def motion_size(T: torch.Tensor, rotation_scale: float) -> float:
@@ -285,11 +334,24 @@ def chain_weight(T: torch.Tensor, cfg: LoopConfig) -> float:
     return 1.0 / (cfg.edge_floor + motion_size(T, cfg.rotation_scale)) ** cfg.chain_power
 
 
-def _residuals(poses: torch.Tensor, edges: list[Edge], scale: torch.Tensor) -> torch.Tensor:
+def _whitening(e: Edge, scale: torch.Tensor) -> torch.Tensor:
+    """[6, 6] A with residual A log(Z^-1 T_i^-1 T_k): sqrt(w) S, times L^T where the edge has
+    an information L L^T."""
+    A = math.sqrt(e.weight) * torch.diag(scale)
+    if e.information is not None:
+        eye = torch.eye(6, dtype=torch.float64)
+        A = torch.linalg.cholesky(e.information.to(torch.float64) + 1e-9 * eye).T @ A
+    return A
+
+
+def _residuals(poses: torch.Tensor, edges: list[Edge], scale: torch.Tensor,
+               whitening: list[torch.Tensor] | None = None) -> torch.Tensor:
+    if whitening is None:
+        whitening = [_whitening(e, scale) for e in edges]
     out = []
-    for e in edges:
+    for e, A in zip(edges, whitening):
         rel = invert_se3(poses[e.i]) @ poses[e.k]
-        out.append(math.sqrt(e.weight) * scale * se3_log(invert_se3(e.measured) @ rel))
+        out.append(A @ se3_log(invert_se3(e.measured) @ rel))
     return torch.cat(out)
 
 
@@ -310,14 +372,15 @@ def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge
                         rotation_scale: float = 1.0, jacobian: str = "analytic") -> torch.Tensor:
     """Least-squares poses [n, 4, 4] (camera-to-world, float64) for a graph of relative-pose
     ``edges``; nodes with ``fixed[i]`` stay. Each residual is ``sqrt(w) * log(Z^-1 T_i^-1 T_k)``
-    with the rotation part scaled by ``rotation_scale``; Gauss-Newton on left increments
+    with the rotation part scaled by ``rotation_scale`` (and whitened by the edge's
+    information where it has one); Gauss-Newton on left increments
     ``T_i <- exp(d_i) T_i``, each step taken only if it does not raise the cost (by more than a
     relative 1e-6, rounding), with Levenberg-Marquardt damping (``H + mu diag(H)``) raised until
     it does not. Undamped steps are kept wherever they help, so well-posed graphs get plain
     Gauss-Newton; graphs of many stiff loop edges that disagree (redkitchen 0-599 with colour
     in tracking: 18 closures) made plain Gauss-Newton diverge to 1e42 m.
 
-    ``jacobian="analytic"``: d r / d d_k = -d r / d d_i = sqrt(w) S Ad(Z^-1 T_i^-1), the
+    ``jacobian="analytic"``: d r / d d_k = -d r / d d_i = A Ad(Z^-1 T_i^-1) (A = sqrt(w) S), the
     first-order form (it drops the inverse left Jacobian of the residual, whose effect on the
     optimum is second order in the remaining residuals); "autograd": the exact Jacobian from
     autograd (the reference it is tested against; 1.3 s against 0.05 s for 5 iterations at 50
@@ -329,17 +392,18 @@ def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge
     scale = torch.tensor([1.0, 1.0, 1.0, rotation_scale, rotation_scale, rotation_scale], dtype=torch.float64)
     index = torch.tensor(free)
     column = {node: j for j, node in enumerate(free)}
+    whitening = [_whitening(e, scale) for e in edges]
 
     def residual(delta: torch.Tensor) -> torch.Tensor:
         upd = se3_exp(delta.reshape(-1, 6)) @ poses[index]
         cur = poses.clone()
         cur[index] = upd
-        return _residuals(cur, edges, scale)
+        return _residuals(cur, edges, scale, whitening)
 
     def analytic() -> torch.Tensor:
         J = torch.zeros(6 * len(edges), 6 * len(free), dtype=torch.float64)
-        for row, e in enumerate(edges):
-            block = math.sqrt(e.weight) * scale[:, None] * adjoint(invert_se3(e.measured) @ invert_se3(poses[e.i]))
+        for row, (e, A) in enumerate(zip(edges, whitening)):
+            block = A @ adjoint(invert_se3(e.measured) @ invert_se3(poses[e.i]))
             for node, sign in ((e.k, 1.0), (e.i, -1.0)):
                 if node in column:
                     c = column[node]
@@ -362,7 +426,7 @@ def optimise_pose_graph(poses: torch.Tensor, fixed: list[bool], edges: list[Edge
             step = torch.linalg.solve(H + mu * torch.diag(torch.diagonal(H)), -g)
             trial = poses.clone()
             trial[index] = se3_exp(step.reshape(-1, 6)) @ poses[index]
-            r_trial = _residuals(trial, edges, scale)
+            r_trial = _residuals(trial, edges, scale, whitening)
             cost_trial = float(r_trial @ r_trial)
             # a step is refused only when it raises the cost clearly: near the optimum the cost
             # moves by rounding alone, and refusing on that would make the result hang on it

@@ -112,6 +112,43 @@ def test_register_depth_recovers_a_known_relative_pose():
     assert math.degrees(float(se3_log(err)[3:].norm())) < 0.25
 
 
+def test_point_to_plane_information_matches_the_numerical_jacobian():
+    """J^T J of the point-to-plane residuals n . (exp(xi) p - q) (xi a right increment of the
+    source camera, [rho, theta]) against central differences through se3_exp."""
+    import numpy as np
+
+    gen = np.random.default_rng(3)
+    p = gen.normal(size=(40, 3)) + np.array([0.0, 0.0, 2.0])
+    n = gen.normal(size=(40, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    q = p + 0.01 * gen.normal(size=(40, 3))
+
+    def residuals(xi):
+        T = se3_exp(torch.from_numpy(xi)).numpy()
+        return np.sum(n * (p @ T[:3, :3].T + T[:3, 3] - q), axis=1)
+
+    h = 1e-6
+    J = np.stack([(residuals(h * e) - residuals(-h * e)) / (2 * h) for e in np.eye(6)], axis=1)
+    assert np.allclose(loops.point_to_plane_information(p, n), J.T @ J, rtol=1e-6, atol=1e-6)
+
+
+def test_registration_information_is_blind_along_a_plane():
+    """ICP of a single wall onto itself constrains depth and the two tilts, not the slide along
+    the wall or the turn about its normal: those directions of its normalised information are 0."""
+    pytest.importorskip("open3d")
+    from gsffkit.structures import Intrinsics
+
+    intr = Intrinsics(fx=80.0, fy=80.0, cx=40.0, cy=30.0, width=80, height=60)
+    wall = torch.full((60, 80), 1.5, dtype=torch.float32)  # fronto-parallel at 1.5 m
+    reg = loops.register_depth(wall, intr, wall, intr, torch.eye(4, dtype=torch.float64), loops.LoopConfig())
+    assert reg is not None and reg.information is not None
+    info = loops.normalised_information(reg.information, rotation_scale=1.0)
+    assert float(torch.linalg.eigvalsh(info)[-1]) == pytest.approx(1.0)
+    for blind in (0, 1, 5):  # x, y slide; turn about z
+        assert float(info[blind, blind]) < 1e-9
+    assert float(info[2, 2]) > 0.1 and float(info[3, 3]) > 0.1 and float(info[4, 4]) > 0.1
+
+
 def test_register_depth_refuses_a_poor_overlap():
     pytest.importorskip("open3d")
     from gsffkit.structures import Intrinsics
@@ -149,6 +186,38 @@ def test_pose_graph_removes_most_of_a_drift_around_a_closed_loop():
     assert float(before.max()) > 0.15
     assert float(after.max()) < 0.1 * float(before.max())
     assert float((out[-1, :3, 3] - true[-1, :3, 3]).norm()) < 1e-3  # the loop edge holds
+
+
+def test_loop_edge_information_leaves_its_blind_direction_to_the_chain():
+    """A stiff loop edge that cannot see x (its information is 0 there) corrects y and leaves x
+    where the chain puts it; without the information it moves both."""
+    nodes = torch.stack([translation(0.0), translation(1.0)])
+    chain = loops.Edge(0, 1, translation(1.0), 1.0)
+    info = torch.diag(torch.tensor([0.0, 1.0, 1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
+    blind = loops.Edge(0, 1, translation(1.2, 0.1), 100.0, info)
+    out = loops.optimise_pose_graph(nodes, [True, False], [chain, blind])
+    # (to 1e-4 m: the residuals live in the moving camera's frame, so a small turn trades between them)
+    assert float(out[1, 0, 3]) == pytest.approx(1.0, abs=1e-4)
+    assert float(out[1, 1, 3]) == pytest.approx(0.1 * 100 / 101, abs=1e-4)
+    plain = loops.optimise_pose_graph(nodes, [True, False], [chain, loops.Edge(0, 1, translation(1.2, 0.1), 100.0)])
+    assert float(plain[1, 0, 3]) == pytest.approx((1.0 + 100 * 1.2) / 101, abs=1e-4)
+
+
+def test_analytic_pose_graph_with_information_matches_the_autograd_reference():
+    """The whitened Jacobian against autograd's, with an anisotropic information on the loop edge."""
+    _, est, edges = _drifting_arc(25)
+    info = torch.diag(torch.tensor([0.02, 1.0, 0.3, 0.5, 0.05, 1.0], dtype=torch.float64))
+    edges = edges[:-1] + [loops.Edge(edges[-1].i, edges[-1].k, edges[-1].measured, edges[-1].weight, info)]
+    fixed = [True] + [False] * 24
+    fast = loops.optimise_pose_graph(est, fixed, edges, iterations=10, jacobian="analytic")
+    exact = loops.optimise_pose_graph(est, fixed, edges, iterations=10, jacobian="autograd")
+    assert float((fast - exact).abs().max()) < 2e-5
+
+
+def test_normalised_information_scales_rotation_and_tops_at_one():
+    H = torch.diag(torch.tensor([4.0, 2.0, 1.0, 8.0, 2.0, 2.0], dtype=torch.float64))
+    out = loops.normalised_information(H, rotation_scale=2.0)  # rotation of 1 rad counts as 2 m
+    assert torch.allclose(torch.diagonal(out), torch.tensor([1.0, 0.5, 0.25, 0.5, 0.125, 0.125], dtype=torch.float64))
 
 
 def test_pose_graph_without_free_nodes_returns_the_input():
@@ -460,7 +529,7 @@ def test_a_later_closure_keeps_the_loop_edge_of_an_earlier_one():
 
     keep = loops.LoopConfig(keep_edges=True)
     assert _first_node(state, 4, keep) == 2
-    nodes, out = _graph(state, 2, 4, t_recent, t_loop, keep)
+    nodes, out = _graph(state, 2, 4, t_recent, t_loop, None, keep)
     assert out[0].equal(nodes[0])  # keyframe 2 stays
     dist, deg = rel_error(out, 0, 4, earlier)
     assert dist < 1e-3 and deg < 0.05
@@ -469,7 +538,7 @@ def test_a_later_closure_keeps_the_loop_edge_of_an_earlier_one():
 
     drop = loops.LoopConfig(keep_edges=False)
     assert _first_node(state, 4, drop) == 4
-    nodes, out = _graph(state, 4, 4, t_recent, t_loop, drop)
+    nodes, out = _graph(state, 4, 4, t_recent, t_loop, None, drop)
     assert rel_error(torch.stack(est[2:7]), 0, 4, earlier)[0] < 1e-9  # closed before
     after = invert_se3(est[2]) @ out[2]  # keyframe 6 from the unmoved keyframe 2
     assert float((invert_se3(earlier) @ after)[:3, 3].norm()) > 5e-3
@@ -497,6 +566,10 @@ def test_loop_closure_edge_round_trips_through_its_dict():
     assert back == c
     a, k, measured = back.edge()
     assert (a, k) == (2, 7) and measured.equal(T)
+    assert back.information_matrix() is None
+    info = torch.arange(36, dtype=torch.float64).reshape(6, 6) / 35
+    with_info = loops.LoopClosure(**{**c.to_dict(), "information": info.reshape(-1).tolist()})
+    assert loops.LoopClosure(**with_info.to_dict()).information_matrix().equal(info)
 
 
 def _plain_gauss_newton(poses, fixed, edges, iterations=5):
