@@ -9,12 +9,18 @@ For each sequence of :mod:`benchmarks.tracking_suite` (same ingest, 320x240 read
 cpu preset with ``--priors none``), gsffkit runs once with the ``--set`` overrides, then:
 
 - **Error profile**: the position error of every frame after the SE(3) Umeyama alignment of
-  the whole trajectory (the ATE's), as RMS and maximum over blocks of ``--block`` frames.
+  the whole trajectory (the ATE's), as RMS and maximum over blocks of ``--block`` frames, and
+  each block's translation scale (``gsffkit.eval.translation_scale`` over 15-frame steps: how
+  far the estimate travels for each metre of the ground truth's).
 - **Loop edges**: for each closure in run.json, the relative pose ICP measured between the new
   keyframe and its anchor (``LoopClosure.relative``) against the ground truth's relative pose of
   the same two frames: translation (cm) and rotation (deg) of the difference, beside the
-  registration's fitness and the correction the closure applied.
-- ``--open3d``: Open3D's dense SLAM on the same frames, its error profile beside gsffkit's.
+  registration's fitness and the correction the closure applied; where the closure recorded
+  its ICP's information (``loops.information``), the difference split along the information's
+  eigenvectors: its size along the two loosest directions and the largest along the other four,
+  and those two directions' eigenvalues as shares of the largest.
+- ``--open3d``: Open3D's dense SLAM and its RGB-D odometry on the same frames, their error
+  profiles beside gsffkit's.
 - ``--ground-truth-edges``: the ceiling of loop closure as it is. Every registration the loop
   check makes keeps ICP's verdict (accepted or not, at its fitness) but measures the ground
   truth's relative pose of the two frames instead of ICP's, so the closures are the ones the
@@ -32,13 +38,15 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.redkitchen import run_dense_slam
+from benchmarks.redkitchen import run_dense_slam, run_odometry
 from benchmarks.tracking_suite import SEQUENCES, ate_cm, emit, prepare, run_engine
 
 
 def error_profile(est: np.ndarray, gt: np.ndarray, block: int, indices: list[int]) -> list[dict]:
     """Per-block RMS / max position error (cm) after the SE(3) alignment of all valid frames;
     blocks are named by the frame indices (``indices[p]``: the index of position p) they span."""
+    from gsffkit.errors import EvalError
+    from gsffkit.eval import translation_scale
     from gsffkit.eval.align import umeyama
 
     ok = np.isfinite(gt).all(axis=(1, 2))
@@ -50,15 +58,37 @@ def error_profile(est: np.ndarray, gt: np.ndarray, block: int, indices: list[int
         e = err[a:a + block]
         e = e[np.isfinite(e)]
         if e.size:
+            try:
+                scale = translation_scale(est[a:a + block], gt[a:a + block], delta=15, valid=ok[a:a + block])
+            except EvalError:  # under two 15-frame steps of valid ground truth in the block
+                scale = None
             rows.append({"start": indices[a], "end": indices[min(a + block, len(est)) - 1],
-                         "rms_cm": float(np.sqrt((e ** 2).mean())), "max_cm": float(e.max())})
+                         "rms_cm": float(np.sqrt((e ** 2).mean())), "max_cm": float(e.max()),
+                         "translation_scale": scale})
     return rows
 
 
-def edge_errors(closures: list[dict], gt: np.ndarray, indices: list[int]) -> list[dict]:
+def along_information(diff: np.ndarray, information: list[float], rotation_scale: float) -> dict:
+    """The error twist log(diff) = [rho, theta] (rotation as ``rotation_scale`` metres per
+    radian, the graph's units) split along the eigenvectors of a loop edge's normalised
+    information: cm along the two loosest, the largest |component| of the other four, and the
+    two loosest eigenvalues (shares of the largest, which the normalisation makes 1)."""
+    import torch
+
+    from gsffkit.engine.lie import se3_log
+
+    xi = se3_log(torch.from_numpy(diff)).numpy()
+    xi[3:] *= rotation_scale
+    w, V = np.linalg.eigh(np.array(information, dtype=np.float64).reshape(6, 6))
+    c = V.T @ xi * 100.0
+    return {"loose_cm": [float(c[0]), float(c[1])], "firm_max_cm": float(np.abs(c[2:]).max()),
+            "loose_share": [float(w[0]), float(w[1])]}
+
+
+def edge_errors(closures: list[dict], gt: np.ndarray, indices: list[int], rotation_scale: float = 1.0) -> list[dict]:
     """Each closure's loop edge (anchor <- new keyframe, camera-to-world) against the ground
     truth's; a closure's frame indices are looked up in ``indices`` (the run's, by position)."""
-    from gsffkit.eval import rotation_angle_deg  # at the nearest rotation (7-Scenes' poses are not orthonormal)
+    from gsffkit.eval import nearest_rotation, rotation_angle_deg  # 7-Scenes' poses are not quite orthonormal
 
     position = {index: p for p, index in enumerate(indices)}
     rows = []
@@ -68,10 +98,14 @@ def edge_errors(closures: list[dict], gt: np.ndarray, indices: list[int]) -> lis
         if not (np.isfinite(a).all() and np.isfinite(n).all()):
             continue
         diff = np.linalg.inv(np.linalg.inv(a) @ n) @ measured
-        rows.append({"index": c["index"], "anchor_index": c["anchor_index"], "fitness": c["fitness"],
-                     "correction_cm": 100.0 * c["correction_m"], "correction_deg": c["correction_deg"],
-                     "error_cm": float(np.linalg.norm(diff[:3, 3]) * 100.0),
-                     "error_deg": float(rotation_angle_deg(diff[:3, :3])[0])})
+        row = {"index": c["index"], "anchor_index": c["anchor_index"], "fitness": c["fitness"],
+               "correction_cm": 100.0 * c["correction_m"], "correction_deg": c["correction_deg"],
+               "error_cm": float(np.linalg.norm(diff[:3, 3]) * 100.0),
+               "error_deg": float(rotation_angle_deg(diff[:3, :3])[0])}
+        if len(c.get("information", ())) == 36:
+            diff[:3, :3] = nearest_rotation(diff[None, :3, :3])[0]
+            row.update(along_information(diff, c["information"], rotation_scale))
+        rows.append(row)
     return rows
 
 
@@ -115,35 +149,62 @@ def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], blo
     ok = np.isfinite(prep.gt).all(axis=(1, 2))
     row = {"ate_cm": ate_cm(est, prep.gt), "valid_frames": int(ok.sum()),
            "profile": error_profile(est, prep.gt, block, indices),
-           "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, indices)}
+           "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, indices,
+                                _rotation_scale(overrides))}
     if open3d:
-        dense, _, _ = run_dense_slam(prep.rgbs, prep.depths, prep.K)
-        row["open3d_dense"] = {"ate_cm": ate_cm(dense, prep.gt),
-                               "profile": error_profile(dense, prep.gt, block, list(prep.indices))}
+        for name, fn in (("open3d_dense", run_dense_slam), ("open3d_odometry", run_odometry)):
+            other, _, _ = fn(prep.rgbs, prep.depths, prep.K)
+            row[name] = {"ate_cm": ate_cm(other, prep.gt),
+                         "profile": error_profile(other, prep.gt, block, list(prep.indices))}
     return row
 
 
+def _rotation_scale(overrides: tuple[str, ...]) -> float:
+    """The pose graph's metres per radian (``loops.rotation_scale``) as the run had it."""
+    from gsffkit.config import parse_value
+    from gsffkit.engine.loops import LoopConfig
+
+    for o in overrides:
+        key, _, value = o.partition("=")
+        if key.strip() == "loops.rotation_scale":
+            return float(parse_value(value))
+    return LoopConfig().rotation_scale
+
+
 def profile_rows(label: str, profile: list[dict]) -> list[str]:
-    """The RMS and max rows of an error profile, each named ``label`` + the statistic."""
-    return [f"| {label}{name} cm | " + " | ".join(f"{p[key]:.2f}" for p in profile) + " |"
+    """The RMS, max and translation-scale rows of an error profile, each named ``label`` + the
+    statistic."""
+    rows = [f"| {label}{name} cm | " + " | ".join(f"{p[key]:.2f}" for p in profile) + " |"
             for name, key in (("RMS", "rms_cm"), ("max", "max_cm"))]
+    scales = ("-" if p.get("translation_scale") is None else f"{p['translation_scale']:.3f}" for p in profile)
+    return rows + [f"| {label}translation scale | " + " | ".join(scales) + " |"]
 
 
 def table(name: str, r: dict) -> list[str]:
-    dense = r.get("open3d_dense")
-    title = f"### {name}: ATE {r['ate_cm']:.2f} cm" + (f" (Open3D dense SLAM {dense['ate_cm']:.2f})" if dense else "")
+    dense, odometry = r.get("open3d_dense"), r.get("open3d_odometry")
+    title = f"### {name}: ATE {r['ate_cm']:.2f} cm" + (f" (Open3D dense SLAM {dense['ate_cm']:.2f}" if dense else "")
+    title += f", RGB-D odometry {odometry['ate_cm']:.2f})" if odometry else (")" if dense else "")
     lines = [title, "",
              "| frames | " + " | ".join(f"{p['start']}-{p['end']}" for p in r["profile"]) + " |",
              "|---|" + "---|" * len(r["profile"]),
              *profile_rows("", r["profile"])]
     if dense:
         lines += profile_rows("Open3D dense SLAM, ", dense["profile"])
+    if odometry:
+        lines += profile_rows("Open3D RGB-D odometry, ", odometry["profile"])
     lines.append("")
     if r["edges"]:
         lines += ["| new keyframe (frame) | anchor (frame) | ICP fitness | correction applied cm / deg "
-                  "| loop edge vs ground truth cm / deg |", "|---|---|---|---|---|"]
-        lines += [f"| {e['index']} | {e['anchor_index']} | {e['fitness']:.2f} | {e['correction_cm']:.1f} / "
-                  f"{e['correction_deg']:.2f} | {e['error_cm']:.2f} / {e['error_deg']:.2f} |" for e in r["edges"]]
+                  "| loop edge vs ground truth cm / deg | along the two loosest directions cm (their share "
+                  "of the firmest) | largest along the other four cm |", "|---|---|---|---|---|---|---|"]
+        for e in r["edges"]:
+            loose = firm = "-"
+            if "loose_cm" in e:
+                loose = (f"{e['loose_cm'][0]:+.2f}, {e['loose_cm'][1]:+.2f} "
+                         f"({100 * e['loose_share'][0]:.1f} %, {100 * e['loose_share'][1]:.1f} %)")
+                firm = f"{e['firm_max_cm']:.2f}"
+            lines.append(f"| {e['index']} | {e['anchor_index']} | {e['fitness']:.2f} | {e['correction_cm']:.1f} / "
+                         f"{e['correction_deg']:.2f} | {e['error_cm']:.2f} / {e['error_deg']:.2f} | {loose} | {firm} |")
     else:
         lines.append("No loop closed.")
     return lines + [""]
@@ -156,7 +217,8 @@ def main(argv=None) -> int:
     ap.add_argument("--set", nargs="*", default=[], dest="overrides", help="engine overrides KEY=VALUE")
     ap.add_argument("--block", type=int, default=50, help="frames per row of the error profile")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--open3d", action="store_true", help="also profile Open3D's dense SLAM on the same frames")
+    ap.add_argument("--open3d", action="store_true",
+                    help="also profile Open3D's dense SLAM and RGB-D odometry on the same frames")
     ap.add_argument("--ground-truth-edges", action="store_true",
                     help="loop edges measured from the ground truth (ICP still decides which closures pass)")
     ap.add_argument("--out", type=Path, default=None, help="write the Markdown here")

@@ -71,10 +71,9 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
                   "not corrected", new.obs.index, cand.anchor, size, degrees)
         return new
     first = _first_node(state, cand.anchor, lc)
-    info = None
-    if lc.information and reg.information is not None:
-        info = loops.normalised_information(reg.information, lc.rotation_scale)
-    nodes, out = _graph(state, first, cand.anchor, t_recent, t_loop, info, lc)
+    # recorded either way (run.json: how firmly the edge holds each direction); used with lc.information
+    info = None if reg.information is None else loops.normalised_information(reg.information, lc.rotation_scale)
+    nodes, out = _graph(state, first, cand.anchor, t_recent, t_loop, info if lc.information else None, lc)
     moved = float((out[:-1, :3, 3] - nodes[:-1, :3, 3]).norm(dim=1).max())  # the old keyframes (at least the anchor)
     if not (moved <= lc.max_correction and bool(torch.isfinite(out).all())):
         # a solution moving an old keyframe further than any accepted disagreement is a failed solve
@@ -104,10 +103,10 @@ def close_loop(state: SlamState, new: NewKeyframe, run: RunContext) -> NewKeyfra
 
 def _kept_edges(state: SlamState, lc: loops.LoopConfig) -> list[tuple[int, int, torch.Tensor, torch.Tensor | None]]:
     """The loop edges of the closures applied so far, each with its normalised information
-    (None: isotropic); none without ``lc.keep_edges``."""
+    (None: isotropic, and always without ``lc.information``); none without ``lc.keep_edges``."""
     if not lc.keep_edges:
         return []
-    return [(*e, c.information_matrix()) for c in state.loops if (e := c.edge()) is not None]
+    return [(*e, c.information_matrix() if lc.information else None) for c in state.loops if (e := c.edge()) is not None]
 
 
 def _first_node(state: SlamState, anchor: int, lc: loops.LoopConfig) -> int:

@@ -114,8 +114,10 @@ class LoopConfig:
     2.77 / 2.94 -> 2.66 / 2.76 / 2.96 cm, 300-599 3.06 / 3.05 / 2.84 -> 3.10 / 3.00 / 2.95,
     the corridor 0.48 -> 0.45; within the seeds' spread, so 2 stays (0.5: 2.75 / 3.18)."""
     loop_weight: float = bounded(100.0, gt=0)
-    """Weight of the loop edge as a multiple of the stiffest chain edge. Ours: 10 gives
-    redkitchen 0-599 3.02 cm and 300-599 3.19, 1000 gives 2.62 and 3.10 (100: 2.81, 3.06)."""
+    """Weight of the loop edge (along its firmest direction, with ``information``) as a multiple
+    of the stiffest chain edge. Ours, before ``information``: 10 gives redkitchen 0-599 3.02 cm
+    and 300-599 3.19, 1000 gives 2.62 and 3.10 (100: 2.81, 3.06); with it, 1000 gives 2.69 and
+    3.06 (100: 2.68, 3.07)."""
     keep_edges: bool = True
     """Keep the loop edge of every applied closure in the graphs of later ones (a standard
     pose graph), so that a new correction goes into the chain since the last closure instead of

@@ -34,11 +34,12 @@ from gsffkit.eval.trajectory_metrics import (
     rotation_angle_deg,
     rotation_scale,
     rpe,
+    translation_scale,
 )
 
 __all__ = [
     "Alignment", "AteProtocol", "AteResult", "ConfusionAccumulator", "FrameRenderMetrics", "RenderEval",
     "RpeResult", "RunMetrics", "SemanticProtocol", "SemanticResult", "Unavailable", "ate", "confusion",
     "decode_labels", "depth_l1_cm", "evaluate_run", "nearest_rotation", "psnr", "rotation_angle_deg", "rotation_scale", "rpe",
-    "semantic_metrics", "ssim", "umeyama",
+    "semantic_metrics", "ssim", "translation_scale", "umeyama",
 ]

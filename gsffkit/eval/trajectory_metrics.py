@@ -254,3 +254,17 @@ def rotation_scale(est_cam_to_world, gt_cam_to_world, *, delta: int = 15, valid=
     if turned[1] <= 0.0:
         raise EvalError("the ground truth does not rotate between the pairs; no rotation scale (param=gt)")
     return turned[0] / turned[1]
+
+
+def translation_scale(est_cam_to_world, gt_cam_to_world, *, delta: int = 15, valid=None) -> float:
+    """How far the estimate travels for each metre the camera travelled: the summed distances
+    between the camera centres of the pairs (0, delta), (delta, 2 delta), ... of the estimate,
+    divided by the ground truth's over the same pairs (the translation counterpart of
+    :func:`rotation_scale`; independent of either world frame). 1 is unbiased; under 1 the
+    trajectory falls short of the motion, as a tracker that cannot see a slide along a plane
+    does. Pairs touching an invalid GT pose are skipped."""
+    est, gt, i, j = _pairs(est_cam_to_world, gt_cam_to_world, delta, False, valid, "translation scale")
+    moved = [float(np.linalg.norm(T[j, :3, 3] - T[i, :3, 3], axis=1).sum()) for T in (est, gt)]
+    if moved[1] <= 0.0:
+        raise EvalError("the ground truth does not move between the pairs; no translation scale (param=gt)")
+    return moved[0] / moved[1]

@@ -559,6 +559,19 @@ def test_first_node_follows_chained_earlier_loops_and_skips_unrecorded_ones():
     assert _first_node(state, 4, loops.LoopConfig()) == 4
 
 
+def test_kept_edges_carry_their_information_only_when_the_graph_uses_it():
+    from gsffkit.engine.closure import _kept_edges
+
+    info = torch.diag(torch.tensor([0.02, 1.0, 1.0, 1.0, 0.5, 1.0], dtype=torch.float64))
+    closure = loops.LoopClosure(**{**_closure(1, 5, torch.eye(4, dtype=torch.float64)).to_dict(),
+                                   "information": info.reshape(-1).tolist()})
+    state, _, _ = _line_state([closure])
+    (a, k, _, used), = _kept_edges(state, loops.LoopConfig())
+    assert (a, k) == (1, 5) and used.equal(info)
+    (_, _, _, unused), = _kept_edges(state, loops.LoopConfig(information=False))
+    assert unused is None
+
+
 def test_loop_closure_edge_round_trips_through_its_dict():
     T = twist(0.01, 0.02, -0.03, 0.001, 0.002, 0.003)
     c = _closure(2, 7, T)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsffkit.errors import EvalError
-from gsffkit.eval import AteProtocol, ate, rotation_angle_deg, rotation_scale, rpe, umeyama
+from gsffkit.eval import AteProtocol, ate, rotation_angle_deg, rotation_scale, rpe, translation_scale, umeyama
 from gsffkit.geometry import invert_se3, pose_from_tq
 
 
@@ -157,6 +157,28 @@ def test_rotation_scale_of_an_under_rotating_estimate():
         rotation_scale(est, gt, delta=0)
     with pytest.raises(EvalError, match="does not rotate"):
         rotation_scale(est, np.tile(np.eye(4), (46, 1, 1)), delta=15)
+
+
+def test_translation_scale_of_an_estimate_that_falls_short():
+    # a camera sliding along a curve; the estimate covers 0.9 of every step, in a world frame of
+    # its own (turned and moved), so only the distances between camera centres count
+    n = 46
+    gt = np.tile(np.eye(4), (n, 1, 1))
+    s = np.linspace(0.0, 1.0, n)
+    gt[:, :3, 3] = np.stack([s, 0.3 * np.sin(3 * s), 0.1 * s], 1)
+    est = gt.copy()
+    est[:, :3, 3] = 0.9 * gt[:, :3, 3] @ _rot([0.1, 1.0, 0.3], 0.7).T + np.array([2.0, -1.0, 0.5])
+    assert translation_scale(est, gt, delta=15) == pytest.approx(0.9, abs=1e-12)
+    assert translation_scale(gt, gt, delta=1) == pytest.approx(1.0, abs=1e-12)
+    # a pair touching an invalid ground-truth pose is skipped: with frame 15 invalid only (30, 45) is left
+    est[30:, :3, 3] = gt[30:, :3, 3] + 5.0  # from frame 30 on the steps are exact: ratio 1 over the pair left
+    valid = np.ones(n, bool)
+    valid[15] = False
+    assert translation_scale(est, gt, delta=15, valid=valid) == pytest.approx(1.0, abs=1e-12)
+    with pytest.raises(EvalError, match="param=delta"):
+        translation_scale(est, gt, delta=0)
+    with pytest.raises(EvalError, match="does not move"):
+        translation_scale(est, np.tile(np.eye(4), (n, 1, 1)), delta=15)
 
 
 def test_rotation_angle_of_a_slightly_skewed_matrix():
