@@ -14,7 +14,7 @@ import torch
 
 from gsffkit.engine import loops, mapping
 from gsffkit.engine.context import NewKeyframe, RunContext, count, keyframe_view, move_view
-from gsffkit.engine.lie import invert_se3, se3_log
+from gsffkit.engine.lie import invert_se3, orthonormalise, se3_log
 from gsffkit.engine.state import SlamState
 
 log = logging.getLogger(__name__)
@@ -158,14 +158,15 @@ def _apply(state: SlamState, first: int, position: int, nodes: torch.Tensor, pos
     _move_gaussians(state, corrections)
     for k in moved:
         kf = kfs[k]
-        kf.world_to_cam = kf.world_to_cam @ invert_se3(corrections[k])
+        kf.world_to_cam = orthonormalise(kf.world_to_cam @ invert_se3(corrections[k]))
         move_view(state, kf.position, kf.world_to_cam)
     anchors = [(kfs[first].position, torch.eye(4, dtype=torch.float64))]
     anchors += [(kfs[k].position, corrections[k]) for k in moved]
     anchors.append((position, poses[-1] @ tracked))
     for (p0, c0), (p1, c1) in zip(anchors[:-1], anchors[1:]):
         for f in range(p0 + 1, p1 + 1):
-            state.world_to_cams[f] = state.world_to_cams[f] @ invert_se3(loops.blend(c0, c1, (f - p0) / (p1 - p0)))
+            blended = loops.blend(c0, c1, (f - p0) / (p1 - p0))
+            state.world_to_cams[f] = orthonormalise(state.world_to_cams[f] @ invert_se3(blended))
     return state.world_to_cams[position]
 
 

@@ -642,3 +642,26 @@ def test_pose_graph_takes_plain_gauss_newton_steps_on_a_well_posed_graph():
     fixed = [True] + [False] * 39
     out = loops.optimise_pose_graph(est, fixed, edges, iterations=5)
     assert torch.allclose(out, _plain_gauss_newton(est, fixed, edges, iterations=5), atol=1e-12)
+
+
+def test_repeated_closures_keep_the_keyframe_rotations_orthonormal():
+    """Every closure moves the keyframes by pose x inverse products; a rotation that is only
+    nearly orthonormal (float32 tracking) must not have its error grown by them. Without the
+    projection, fifteen applications took a 1e-6 error to 1 (a run's keyframe ended 1 m off)."""
+    from gsffkit.engine.closure import _apply
+
+    state, new, _ = _drifted_state()
+    g = torch.Generator().manual_seed(1)
+    for kf in state.keyframes.keyframes:
+        E = 1e-6 * torch.randn(3, 3, generator=g, dtype=torch.float64)
+        kf.world_to_cam = kf.world_to_cam.clone()
+        kf.world_to_cam[:3, :3] = kf.world_to_cam[:3, :3] @ (torch.eye(3, dtype=torch.float64) + E + E.T)
+    tracked = new.world_to_cam
+    for i in range(15):
+        nodes = torch.stack([invert_se3(kf.world_to_cam) for kf in state.keyframes.keyframes] + [invert_se3(tracked)])
+        twists = torch.zeros(len(nodes), 6, dtype=torch.float64)
+        twists[1:] = torch.tensor([0.002, -0.001, 0.001, 0.002, -0.003, 0.001], dtype=torch.float64) * (-1) ** i
+        tracked = _apply(state, 0, 24, nodes, se3_exp(twists) @ nodes, tracked)
+    for T in [kf.world_to_cam for kf in state.keyframes.keyframes[1:]] + state.world_to_cams[1:]:
+        R = T[:3, :3]
+        assert float((R.T @ R - torch.eye(3, dtype=torch.float64)).abs().max()) < 1e-9

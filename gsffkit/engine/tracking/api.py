@@ -9,7 +9,7 @@ from typing import Sequence
 import torch
 
 from gsffkit.engine.gaussians import GaussianMap
-from gsffkit.engine.lie import invert_se3
+from gsffkit.engine.lie import invert_se3, orthonormalise
 from gsffkit.engine.losses import edge_mask
 from gsffkit.engine.render.api import RenderSettings
 from gsffkit.engine.tracking.adam import _track_adam
@@ -46,12 +46,8 @@ def initial_pose(prev_world_to_cams: Sequence[torch.Tensor], cfg: TrackingConfig
         raise EngineError(f"unknown tracking init {cfg.init!r} (constant_velocity | previous)" + where(param="init"))
     before = prev_world_to_cams[-2].to(last)
     motion = last @ invert_se3(before)
-    out = motion @ last
-    # Re-orthonormalise the rotation (two products of float32 matrices drift slightly).
-    U, _, Vh = torch.linalg.svd(out[:3, :3])
-    out = out.clone()
-    out[:3, :3] = U @ Vh
-    return out.detach()
+    # re-orthonormalised: two products of float32 matrices drift slightly
+    return orthonormalise(motion @ last).detach()
 
 
 def track(rgb, depth, camera_intrinsics: Intrinsics, gmap: GaussianMap, init_world_to_cam: torch.Tensor,
