@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import sys
 import tempfile
 import time
@@ -150,7 +151,7 @@ def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], blo
     row = {"ate_cm": ate_cm(est, prep.gt), "valid_frames": int(ok.sum()),
            "profile": error_profile(est, prep.gt, block, indices),
            "edges": edge_errors(out.info.extra.get("loop_closures", []), prep.gt, indices,
-                                _rotation_scale(overrides))}
+                                _rotation_scale(out.run_dir))}
     if open3d:
         for name, fn in (("open3d_dense", run_dense_slam), ("open3d_odometry", run_odometry)):
             other, _, _ = fn(prep.rgbs, prep.depths, prep.K)
@@ -159,16 +160,12 @@ def run_one(seq, ws, stores: dict, threads: int, overrides: tuple[str, ...], blo
     return row
 
 
-def _rotation_scale(overrides: tuple[str, ...]) -> float:
-    """The pose graph's metres per radian (``loops.rotation_scale``) as the run had it."""
-    from gsffkit.config import parse_value
-    from gsffkit.engine.loops import LoopConfig
+def _rotation_scale(run_dir: Path) -> float:
+    """The pose graph's metres per radian (``loops.rotation_scale``) as the run resolved it
+    (its config.json: preset, sequence adjustments and ``--set`` applied)."""
+    from gsffkit.runinfo import RunPaths
 
-    for o in overrides:
-        key, _, value = o.partition("=")
-        if key.strip() == "loops.rotation_scale":
-            return float(parse_value(value))
-    return LoopConfig().rotation_scale
+    return float(json.loads(RunPaths(run_dir).config.read_text())["engine"]["loops"]["rotation_scale"])
 
 
 def profile_rows(label: str, profile: list[dict]) -> list[str]:
@@ -182,8 +179,8 @@ def profile_rows(label: str, profile: list[dict]) -> list[str]:
 
 def table(name: str, r: dict) -> list[str]:
     dense, odometry = r.get("open3d_dense"), r.get("open3d_odometry")
-    title = f"### {name}: ATE {r['ate_cm']:.2f} cm" + (f" (Open3D dense SLAM {dense['ate_cm']:.2f}" if dense else "")
-    title += f", RGB-D odometry {odometry['ate_cm']:.2f})" if odometry else (")" if dense else "")
+    peers = [f"{label} {p['ate_cm']:.2f}" for label, p in (("Open3D dense SLAM", dense), ("RGB-D odometry", odometry)) if p]
+    title = f"### {name}: ATE {r['ate_cm']:.2f} cm" + (f" ({', '.join(peers)})" if peers else "")
     lines = [title, "",
              "| frames | " + " | ".join(f"{p['start']}-{p['end']}" for p in r["profile"]) + " |",
              "|---|" + "---|" * len(r["profile"]),
